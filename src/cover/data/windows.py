@@ -1,0 +1,159 @@
+"""Array-backed verifier windows (paper §3.2: tuples (o_t, h_t, l, a_t)) and their episode-wise split."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class ActionStats:
+    """Per-dimension action statistics used to normalise actions; stored with every checkpoint."""
+
+    mean: np.ndarray  # (A,) float32
+    std: np.ndarray  # (A,) float32, floored so constant dimensions do not divide by zero
+
+    @classmethod
+    def from_actions(cls, actions: np.ndarray, mask: np.ndarray | None = None, min_std: float = 1e-3) -> ActionStats:
+        """Statistics over (..., A) actions, counting only steps where `mask` (...) is True."""
+        flat = actions.reshape(-1, actions.shape[-1]).astype(np.float64)
+        if mask is not None:
+            flat = flat[mask.reshape(-1)]
+        if len(flat) == 0:
+            raise ValueError("cannot compute action statistics from zero valid steps")
+        return cls(flat.mean(0).astype(np.float32), np.maximum(flat.std(0), min_std).astype(np.float32))
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, list[float]]) -> ActionStats:
+        return cls(np.asarray(d["mean"], dtype=np.float32), np.asarray(d["std"], dtype=np.float32))
+
+
+@dataclass
+class WindowDataset:
+    """N windows; shapes documented per field. Every array shares the leading dimension N."""
+
+    images: np.ndarray  # (N, H, W, 3) uint8, the frame o_t
+    states: np.ndarray  # (N, S) float32 proprio at t
+    histories: np.ndarray  # (N, C, A) float32 actions t-C..t-1 (zeros where history_mask is False)
+    history_mask: np.ndarray  # (N, C) bool
+    chunks: np.ndarray  # (N, T, A) float32 actions t..t+T-1 (zeros where chunk_mask is False)
+    chunk_mask: np.ndarray  # (N, T) bool
+    task_index: np.ndarray  # (N,) int64 into `tasks`
+    episode: np.ndarray  # (N,) int64 episode id
+    timestep: np.ndarray  # (N,) int64 frame index within the episode
+    tasks: list[str]  # template instruction per task index
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.chunks.shape[-1])
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first inconsistent field."""
+        n = self.images.shape[0]
+        for f in fields(self):
+            if f.name == "tasks":
+                continue
+            value = getattr(self, f.name)
+            if not isinstance(value, np.ndarray):
+                raise ValueError(f"WindowDataset.{f.name} must be a numpy array, got {type(value).__name__}")
+            if value.shape[0] != n:
+                raise ValueError(f"WindowDataset.{f.name} has {value.shape[0]} rows but images has {n}")
+        if self.images.ndim != 4 or self.images.shape[-1] != 3 or self.images.dtype != np.uint8:
+            raise ValueError(f"images must be (N, H, W, 3) uint8, got {self.images.shape} {self.images.dtype}")
+        if self.histories.ndim != 3 or self.chunks.ndim != 3 or self.histories.shape[-1] != self.chunks.shape[-1]:
+            raise ValueError(
+                f"histories (N, C, A) and chunks (N, T, A) must share A, got {self.histories.shape} and {self.chunks.shape}"
+            )
+        if self.history_mask.shape != self.histories.shape[:2] or self.chunk_mask.shape != self.chunks.shape[:2]:
+            raise ValueError("history_mask must be (N, C) and chunk_mask (N, T), matching histories and chunks")
+        for name in ("histories", "chunks", "states"):
+            if not np.isfinite(getattr(self, name)).all():
+                raise ValueError(f"WindowDataset.{name} contains NaN or Inf values")
+        if n and (self.task_index.min() < 0 or self.task_index.max() >= len(self.tasks)):
+            raise ValueError(f"task_index out of range for {len(self.tasks)} tasks")
+        if any(not t.strip() for t in self.tasks):
+            raise ValueError("WindowDataset.tasks contains an empty instruction")
+
+    def instruction(self, i: int) -> str:
+        return self.tasks[int(self.task_index[i])]
+
+    def subset(self, idx: np.ndarray) -> WindowDataset:
+        idx = np.asarray(idx)
+        arrays = {f.name: getattr(self, f.name)[idx] for f in fields(self) if f.name != "tasks"}
+        return WindowDataset(**arrays, tasks=list(self.tasks))
+
+    def split_by_episode(self, val_fraction: float, seed: int = 0) -> tuple[WindowDataset, WindowDataset]:
+        """Train/val split by whole episodes, so no frame, neighbour or rephrase of a val window is trained on."""
+        if not 0.0 < val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+        episodes = np.unique(self.episode)
+        if len(episodes) < 2:
+            raise ValueError("an episode-wise split needs at least 2 episodes")
+        rng = np.random.default_rng(seed)
+        n_val = min(len(episodes) - 1, max(1, round(len(episodes) * val_fraction)))
+        val_eps = rng.choice(episodes, size=n_val, replace=False)
+        is_val = np.isin(self.episode, val_eps)
+        return self.subset(np.flatnonzero(~is_val)), self.subset(np.flatnonzero(is_val))
+
+    def action_stats(self) -> ActionStats:
+        """Statistics over every real step of every window's history and chunk."""
+        actions = np.concatenate([self.histories, self.chunks], axis=1)
+        mask = np.concatenate([self.history_mask, self.chunk_mask], axis=1)
+        return ActionStats.from_actions(actions, mask)
+
+    def save(self, path: str | Path) -> None:
+        """Write an .npz atomically (temp file, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "tasks"}
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
+        os.close(fd)
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, tasks_json=np.asarray(json.dumps(self.tasks)), **arrays)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    @classmethod
+    def load(cls, path: str | Path) -> WindowDataset:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {f.name: z[f.name] for f in fields(cls) if f.name != "tasks"}
+                tasks = json.loads(str(z["tasks_json"]))
+        except (OSError, KeyError, ValueError) as e:
+            raise ValueError(f"{path} is not a readable WindowDataset .npz file ({e})") from e
+        return cls(**arrays, tasks=tasks)
+
+
+def build_windows(
+    actions: np.ndarray, history: int, chunk: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Cut one episode's (L, A) actions into L windows: histories (L,C,A), history_mask, chunks (L,T,A), chunk_mask.
+
+    Steps before the episode start and after its end are zero-padded with mask False.
+    """
+    length, dim = actions.shape
+    padded = np.zeros((history + length + chunk, dim), dtype=np.float32)
+    padded[history : history + length] = actions
+    valid = np.zeros(history + length + chunk, dtype=bool)
+    valid[history : history + length] = True
+    t = np.arange(length)[:, None]
+    hist_idx = t + np.arange(history)[None, :]  # padded index of steps t-C..t-1
+    chunk_idx = t + history + np.arange(chunk)[None, :]  # padded index of steps t..t+T-1
+    return padded[hist_idx], valid[hist_idx], padded[chunk_idx], valid[chunk_idx]
