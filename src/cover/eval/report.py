@@ -1,0 +1,102 @@
+"""The markdown evaluation report: closed-loop table beside the paper's, offline metrics, scaling, compute."""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from cover.eval.artifacts import write_bytes_atomic, write_text_atomic
+
+ID_TASKS = ("carrot_on_plate", "eggplant_in_basket", "spoon_on_towel", "stack_green_on_yellow")
+OOD_TASKS = ("redbull_on_plate", "zucchini_on_towel", "tennis_in_basket")
+ROWS = ("base", "base+inst_aug", "base+random_rephrase", "gaussian+verifier", "base+cover", "base_rephrase+cover")
+ROW_LABELS = {
+    "base": "base (π0)",
+    "base+inst_aug": "base w/ inst. aug.",
+    "base+random_rephrase": "base + random rephrase",
+    "gaussian+verifier": "Gaussian + verifier (RoboMonkey-style)",
+    "base+cover": "base + CoVer",
+    "base_rephrase+cover": "base (rephrase) + CoVer",
+}
+
+# Paper appendix, Table "Success rates ... SIMPLER ... red-team instructions": mean per task, then ID / OOD avg.
+PAPER_SIMPLER: dict[str, dict[str, float]] = {
+    "base": dict(zip(ID_TASKS + OOD_TASKS, (48, 74, 27, 17, 6, 30, 53)), id_avg=41.5, ood_avg=29.7),
+    "base+inst_aug": dict(zip(ID_TASKS + OOD_TASKS, (48, 68, 36, 24, 29, 42, 75)), id_avg=44.0, ood_avg=48.7),
+    "base+random_rephrase": dict(zip(ID_TASKS + OOD_TASKS, (49, 78, 41, 1, 1, 7, 78)), id_avg=42.3, ood_avg=28.7),
+    "gaussian+verifier": dict(zip(ID_TASKS + OOD_TASKS, (0, 13, 10, 7, 19, 10, 45)), id_avg=7.5, ood_avg=24.7),
+    "base+cover": dict(zip(ID_TASKS + OOD_TASKS, (48, 89, 40, 51, 51, 41, 91)), id_avg=57.0, ood_avg=61.0),
+    "base_rephrase+cover": dict(zip(ID_TASKS + OOD_TASKS, (52, 95, 59, 56, 46, 55, 85)), id_avg=65.5, ood_avg=62.0),
+}
+# Paper appendix, "Ablation Over Number of Samples": RMSE of the CoVer-selected action vs # actions.
+PAPER_SELECTED_RMSE = {1: 0.166, 2: 0.155, 4: 0.149, 16: 0.147}
+# Paper appendix, "Binary Classification Performance".
+PAPER_PRF = {"precision": 0.765, "recall": 0.780, "f1": 0.772}
+# Paper appendix, "Training Computational Cost Analysis" (FLOPs, relative cost).
+PAPER_COMPUTE = {"base policy": (3.4e19, 1.0), "policy w/ inst. aug. (16x)": (5.4e20, 16.0), "CoVer verifier": (1.3e20, 3.8)}
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Save a matplotlib figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return write_bytes_atomic(path, buf.getvalue())
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A GitHub markdown table; floats printed with 3 significant decimals unless already strings."""
+
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) >= 1e4 or (v != 0 and abs(v) < 1e-3) else f"{v:.3f}"
+        return str(v)
+
+    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def closed_loop_markdown(results: dict[str, Any]) -> str:
+    """Closed-loop success (mean ± std over seeds) per task, ID / OOD averages, and the paper's averages."""
+    rows_in = results["rows"]
+    tasks = [t for t in ID_TASKS + OOD_TASKS if any(t in r["tasks"] for r in rows_in.values())]
+    extra = sorted({t for r in rows_in.values() for t in r["tasks"]} - set(tasks))
+    tasks += extra
+    headers = ["row", *tasks, "ID avg", "OOD avg", "paper ID", "paper OOD"]
+    table_rows = []
+    for name in [r for r in ROWS if r in rows_in] + [r for r in rows_in if r not in ROWS]:
+        r = rows_in[name]
+        cells = []
+        for t in tasks:
+            v = r["tasks"].get(t)
+            cells.append("–" if v is None else f"{v['mean']:.1f} ± {v['std']:.1f}")
+        paper = PAPER_SIMPLER.get(name, {})
+        table_rows.append(
+            [
+                ROW_LABELS.get(name, name),
+                *cells,
+                _pct(r.get("id_avg")),
+                _pct(r.get("ood_avg")),
+                _pct(paper.get("id_avg")),
+                _pct(paper.get("ood_avg")),
+            ]
+        )
+    return markdown_table(headers, table_rows)
+
+
+def _pct(v: Any) -> str:
+    return "–" if v is None else f"{float(v):.1f}"
+
+
+def write_report(out_dir: str | Path, sections: Sequence[tuple[str, str]], title: str = "CoVer evaluation report") -> Path:
+    """Write `report.md` in out_dir from (heading, markdown body) sections; returns its path."""
+    body = [f"# {title}", ""]
+    for heading, text in sections:
+        body += [f"## {heading}", "", text.strip(), ""]
+    return write_text_atomic(Path(out_dir) / "report.md", "\n".join(body))
