@@ -1,0 +1,76 @@
+"""Selection rules over a (K, M) grid of verifier scores (paper §3.3, Alg. 2 steps 3-4).
+
+Row k holds the scores s_{k,j} of the M action chunks sampled under rephrase l'_k, all scored against the
+user's original instruction l'. Every rule returns (k, j) indices into that grid. Ties break towards the
+lowest index, so row 0 (the user's own instruction) wins a tie and results are reproducible.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _as_grid(scores: torch.Tensor) -> torch.Tensor:
+    """Validate a (K, M) score grid and return it as float64 (exact ties stay exact)."""
+    grid = torch.as_tensor(scores).detach().to("cpu", torch.float64)
+    if grid.ndim != 2 or grid.shape[0] < 1 or grid.shape[1] < 1:
+        raise ValueError(f"scores must be a non-empty (K, M) grid, got shape {tuple(grid.shape)}")
+    if not torch.isfinite(grid).all():
+        bad = (~torch.isfinite(grid)).nonzero().tolist()
+        raise ValueError(
+            f"scores contain non-finite values at (k, j) {bad[:5]}; the verifier produced NaN/inf "
+            "(check its inputs: all-masked history/chunk or non-finite actions)"
+        )
+    return grid
+
+
+def _first_argmax(values: torch.Tensor) -> int:
+    """Index of the first maximum of a 1-D tensor (explicit, not relying on backend tie order)."""
+    return int((values == values.max()).nonzero()[0, 0])
+
+
+def rephrase_scores(scores: torch.Tensor) -> torch.Tensor:
+    """S_k = (1/M) sum_j s_{k,j}: (K, M) -> (K,). Paper §3.3, Alg. 2 line "Select rephrase"."""
+    return _as_grid(scores).mean(dim=1)
+
+
+def select_hierarchical(scores: torch.Tensor) -> tuple[int, int]:
+    """CoVer's rule: k* = argmax_k S_k, then j* = argmax_j s_{k*,j}. scores (K, M) -> (k*, j*)."""
+    grid = _as_grid(scores)
+    k = _first_argmax(grid.mean(dim=1))
+    return k, _first_argmax(grid[k])
+
+
+def select_flat(scores: torch.Tensor) -> tuple[int, int]:
+    """Best-of-N over all K*M candidates, ignoring which rephrase produced them. (K, M) -> (k, j)."""
+    grid = _as_grid(scores)
+    flat = _first_argmax(grid.reshape(-1))
+    return flat // grid.shape[1], flat % grid.shape[1]
+
+
+def gated(score_first: float, tau: float) -> bool:
+    """True when the first candidate (user's instruction, first sample) is trusted as is: s_{1,1} >= tau.
+
+    The reference evaluation scores candidate (1, 1) alone first and runs the full search only when it
+    scores below tau, so confident steps skip verification of the other K*M - 1 candidates.
+    """
+    score = float(score_first)
+    if score != score or tau != tau:  # NaN compares unequal to itself
+        raise ValueError(f"gated() needs finite numbers, got score_first={score_first!r}, tau={tau!r}")
+    return score >= tau
+
+
+def select_softmax(
+    scores: torch.Tensor, temperature: float, generator: torch.Generator | None = None
+) -> tuple[int, int]:
+    """Sample k ~ softmax(S_k / temperature), then j = argmax_j s_{k,j}. (K, M) -> (k, j).
+
+    A stochastic relaxation of `select_hierarchical` (temperature -> 0 recovers it) that keeps exploring
+    rephrases whose mean score is close to the best one.
+    """
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {temperature!r} (use select_hierarchical for greedy)")
+    grid = _as_grid(scores)
+    probs = torch.softmax(grid.mean(dim=1) / temperature, dim=0)
+    k = int(torch.multinomial(probs.float(), 1, generator=generator)[0])
+    return k, _first_argmax(grid[k])

@@ -1,0 +1,80 @@
+"""Selection rules on hand-made (K, M) score grids (paper §3.3, Alg. 2)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from cover.inference.selection import (
+    gated,
+    rephrase_scores,
+    select_flat,
+    select_hierarchical,
+    select_softmax,
+)
+
+
+def test_hierarchical_picks_best_mean_row_not_best_single_score():
+    # Row 1 holds the single best score (0.99) but row 0 has the best mean: CoVer picks row 0.
+    scores = torch.tensor([[0.8, 0.7, 0.9], [0.99, 0.0, 0.1]])
+    assert select_hierarchical(scores) == (0, 2)
+    assert select_flat(scores) == (1, 0)
+    assert torch.allclose(rephrase_scores(scores), torch.tensor([0.8, 0.3633333], dtype=torch.float64))
+
+
+def test_ties_break_towards_lowest_index():
+    scores = torch.tensor([[0.5, 0.5], [0.5, 0.5], [0.1, 0.9]])
+    assert select_hierarchical(scores) == (0, 0)
+    assert select_flat(scores) == (2, 1)
+    assert select_flat(torch.full((3, 4), 0.2)) == (0, 0)
+
+
+def test_single_rephrase_and_single_sample():
+    assert select_hierarchical(torch.tensor([[0.1, 0.3, 0.2]])) == (0, 1)  # K = 1
+    assert select_hierarchical(torch.tensor([[0.1], [0.4], [0.2]])) == (1, 0)  # M = 1
+    assert select_hierarchical(torch.tensor([[0.3]])) == (0, 0)
+    assert select_flat(torch.tensor([[0.1], [0.4], [0.2]])) == (1, 0)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_scores_raise_naming_the_cell(bad):
+    scores = torch.tensor([[0.1, 0.2], [0.3, bad]])
+    for rule in (select_hierarchical, select_flat):
+        with pytest.raises(ValueError, match=r"non-finite.*\[\[1, 1\]\]"):
+            rule(scores)
+    with pytest.raises(ValueError, match="non-finite"):
+        select_softmax(scores, 1.0)
+
+
+def test_bad_shapes_raise():
+    with pytest.raises(ValueError, match=r"\(K, M\)"):
+        select_hierarchical(torch.zeros(3))
+    with pytest.raises(ValueError, match=r"\(K, M\)"):
+        select_flat(torch.zeros(0, 2))
+
+
+def test_gate_threshold_and_nan():
+    assert gated(0.1, 0.1) and gated(0.5, 0.1)
+    assert not gated(0.0999, 0.1)
+    with pytest.raises(ValueError, match="finite"):
+        gated(float("nan"), 0.1)
+
+
+def test_softmax_low_temperature_is_greedy_and_high_temperature_explores():
+    scores = torch.tensor([[0.2, 0.2], [0.5, 0.9], [0.1, 0.0]])
+    gen = torch.Generator().manual_seed(0)
+    assert all(select_softmax(scores, 1e-4, gen) == (1, 1) for _ in range(20))
+    picks = [select_softmax(scores, 10.0, gen)[0] for _ in range(300)]
+    counts = [picks.count(k) for k in range(3)]
+    assert min(counts) > 50  # near-uniform over rephrases at high temperature
+    # Within the sampled row the chunk is still the argmax.
+    assert {select_softmax(scores, 10.0, gen) for _ in range(100)} <= {(0, 0), (1, 1), (2, 0)}
+    with pytest.raises(ValueError, match="temperature"):
+        select_softmax(scores, 0.0, gen)
+
+
+def test_softmax_is_reproducible_with_a_seeded_generator():
+    scores = torch.rand(5, 3, generator=torch.Generator().manual_seed(1))
+    a = [select_softmax(scores, 0.5, torch.Generator().manual_seed(7)) for _ in range(3)]
+    b = [select_softmax(scores, 0.5, torch.Generator().manual_seed(7)) for _ in range(3)]
+    assert a == b
