@@ -1,0 +1,168 @@
+"""InfoNCE / sigmoid losses against naive per-row references; all-gather parity across 2 gloo processes."""
+
+from __future__ import annotations
+
+import math
+import socket
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cover.loss import batch_top1, info_nce, sigmoid_loss
+
+
+def _embeddings(b: int = 6, d: int = 5, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    ctx = F.normalize(torch.randn(b, d, generator=g, dtype=torch.float64), dim=-1)
+    act = F.normalize(torch.randn(b, d, generator=g, dtype=torch.float64), dim=-1)
+    return ctx, act
+
+
+def _naive_info_nce(ctx, act, scale, same=None) -> float:
+    """Alg. 1 written as loops; pairs with same[i][j] (i != j) are skipped in both denominators."""
+    b = len(ctx)
+    total = 0.0
+    for i in range(b):
+        s_ii = scale * float(ctx[i] @ act[i])
+        den_fa = sum(
+            math.exp(scale * float(ctx[i] @ act[j]))
+            for j in range(b)
+            if j == i or same is None or not same[i][j]
+        )
+        den_af = sum(
+            math.exp(scale * float(ctx[j] @ act[i]))
+            for j in range(b)
+            if j == i or same is None or not same[j][i]
+        )
+        total += -(s_ii - math.log(den_fa)) - (s_ii - math.log(den_af))
+    return total / (2 * b)
+
+
+def _naive_sigmoid(ctx, act, scale, bias, same=None) -> float:
+    b = len(ctx)
+    total = 0.0
+    for i in range(b):
+        for j in range(b):
+            positive = i == j or (same is not None and same[i][j])
+            z = (1.0 if positive else -1.0) * (scale * float(ctx[i] @ act[j]) + bias)
+            total += -math.log(1.0 / (1.0 + math.exp(-z)))
+    return total / b
+
+
+def test_info_nce_matches_loop_reference():
+    ctx, act = _embeddings()
+    got = info_nce(ctx, act, 7.0).item()
+    assert got == pytest.approx(_naive_info_nce(ctx, act, 7.0), rel=1e-10)
+
+
+def test_same_target_mask_removes_exactly_those_negatives():
+    ctx, act = _embeddings(b=6)
+    window_ids = torch.tensor([0, 0, 1, 2, 2, 2])
+    same = window_ids[:, None] == window_ids[None, :]
+    reference = _naive_info_nce(ctx, act, 5.0, same.tolist())
+    assert info_nce(ctx, act, 5.0, same).item() == pytest.approx(reference, rel=1e-10)
+    assert info_nce(ctx, act, 5.0, window_ids=window_ids).item() == pytest.approx(reference, rel=1e-10)
+    # the mask matters: without it the loss differs
+    assert abs(info_nce(ctx, act, 5.0).item() - reference) > 1e-3
+
+
+def test_asymmetric_mask_uses_column_for_action_direction():
+    ctx, act = _embeddings(b=4, seed=3)
+    same = torch.zeros(4, 4, dtype=torch.bool)
+    same[0, 2] = True  # context 0 / action 2 is not a negative, but context 2 / action 0 still is
+    assert info_nce(ctx, act, 4.0, same).item() == pytest.approx(
+        _naive_info_nce(ctx, act, 4.0, same.tolist())
+    )
+
+
+def test_sigmoid_loss_matches_loop_reference():
+    ctx, act = _embeddings(seed=1)
+    window_ids = torch.tensor([0, 1, 1, 2, 3, 3])
+    same = (window_ids[:, None] == window_ids[None, :]).tolist()
+    assert sigmoid_loss(ctx, act, 10.0, -3.0).item() == pytest.approx(_naive_sigmoid(ctx, act, 10.0, -3.0))
+    got = sigmoid_loss(ctx, act, 10.0, -3.0, window_ids=window_ids).item()
+    assert got == pytest.approx(_naive_sigmoid(ctx, act, 10.0, -3.0, same))
+
+
+def test_bad_shapes_name_the_problem():
+    ctx, act = _embeddings(b=4)
+    with pytest.raises(ValueError, match="same_target must be"):
+        info_nce(ctx, act, 1.0, torch.zeros(3, 3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="both be"):
+        info_nce(ctx, act[:3], 1.0)
+    with pytest.raises(ValueError, match="either same_target or window_ids"):
+        info_nce(ctx, act, 1.0, torch.zeros(4, 4, dtype=torch.bool), window_ids=torch.arange(4))
+
+
+def test_batch_top1_counts_same_target_hits():
+    ctx = torch.eye(3)
+    act = torch.eye(3)[[1, 0, 2]]  # rows 0 and 1 swapped
+    assert batch_top1(ctx, act) == pytest.approx((1 / 3, 1 / 3))
+    same = torch.tensor([[1, 1, 0], [1, 1, 0], [0, 0, 1]], dtype=torch.bool)
+    assert batch_top1(ctx, act, same) == pytest.approx((1.0, 1.0))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _full_batch_reference(seed: int, b_global: int, loss_name: str):
+    torch.manual_seed(seed)
+    proj = torch.nn.Linear(8, 4, dtype=torch.float64)
+    x = torch.randn(b_global, 8, dtype=torch.float64)
+    y = torch.randn(b_global, 8, dtype=torch.float64)
+    ids = torch.arange(b_global) // 2  # pairs of rephrases of one window
+    return proj, x, y, ids
+
+
+def _loss_of(proj, x, y, ids, loss_name):
+    ctx = F.normalize(proj(x), dim=-1)
+    act = F.normalize(proj(y), dim=-1)
+    if loss_name == "info_nce":
+        return info_nce(ctx, act, 3.0, window_ids=ids)
+    return sigmoid_loss(ctx, act, 3.0, -1.0, window_ids=ids)
+
+
+def _ddp_worker(rank: int, world: int, port: int, loss_name: str, queue) -> None:
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    try:
+        proj, x, y, ids = _full_batch_reference(0, 8, loss_name)
+        b = 8 // world
+        sl = slice(rank * b, (rank + 1) * b)
+        loss = _loss_of(proj, x[sl], y[sl], ids[sl], loss_name)
+        loss.backward()
+        grads = torch.cat([p.grad.flatten() for p in proj.parameters()])
+        dist.all_reduce(grads)  # data parallel: average gradients over ranks
+        grads /= world
+        total = loss.detach().clone()
+        dist.all_reduce(total)
+        if rank == 0:
+            queue.put(((total / world).item(), grads.tolist()))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("loss_name", ["info_nce", "sigmoid"])
+def test_all_gather_loss_and_gradients_equal_full_batch(loss_name):
+    import torch.multiprocessing as mp
+
+    proj, x, y, ids = _full_batch_reference(0, 8, loss_name)
+    loss = _loss_of(proj, x, y, ids, loss_name)
+    loss.backward()
+    ref_grads = torch.cat([p.grad.flatten() for p in proj.parameters()])
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.SimpleQueue()
+    mp.start_processes(
+        _ddp_worker, args=(2, free_port(), loss_name, queue), nprocs=2, join=True, start_method="spawn"
+    )
+    dist_loss, dist_grads = queue.get()
+    assert dist_loss == pytest.approx(loss.item(), rel=1e-10)
+    torch.testing.assert_close(
+        torch.tensor(dist_grads, dtype=torch.float64), ref_grads, rtol=1e-9, atol=1e-12
+    )
