@@ -1,0 +1,333 @@
+"""Closed-loop evaluation: success of each agent row on the ID and OOD tasks (paper §4.4, appendix table).
+
+Every (row, task, instruction, seed) cell runs `episodes` rollouts; episode e of seed s always uses the same
+layout seed for every row, so rows are compared on identical scenes. Success per seed is the fraction of
+its rollouts that succeed; a task reports mean ± std over seeds, and a row its ID and OOD averages.
+Work is spread over `workers` processes (one torch thread each); agents and environments come from
+picklable factories so fakes can stand in for the simulator and the checkpoints in tests.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from cover.eval.artifacts import write_json_atomic, write_text_atomic
+from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS
+from cover.policies.base import ACTIONS_KEY, IMAGE_KEY, PROMPT_KEY, STATE_KEY, Agent
+
+log = logging.getLogger(__name__)
+
+# Keys an agent's infer() output may carry the selected candidate's verifier score under.
+SCORE_KEYS = ("score", "selected_score", "verifier_score")
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """What the closed-loop table runs."""
+
+    rows: tuple[str, ...] = ROWS  # agent rows (paper table order)
+    tasks: tuple[str, ...] = ID_TASKS + OOD_TASKS  # task ids
+    episodes: int = 10  # rollouts per (row, task, instruction, seed)
+    seeds: tuple[int, ...] = (0, 1, 2)  # evaluation seeds; mean ± std is over these
+    workers: int = 2  # processes (one torch thread each); 0 runs in this process
+    videos_per_cell: int = 1  # videos saved per (row, task), from the first seed's first episodes
+    max_chunks: int = 0  # cap on chunk decisions per episode; 0 = the environment's own time limit
+    video_fps: int = 5  # Bridge control rate
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or not self.seeds or not self.rows or not self.tasks:
+            raise ValueError("closed loop needs episodes >= 1 and at least one seed, row and task")
+        if self.workers < 0 or self.videos_per_cell < 0 or self.max_chunks < 0:
+            raise ValueError("workers, videos_per_cell and max_chunks must be >= 0")
+
+
+QUICK = ClosedLoopConfig(episodes=2, seeds=(0, 1, 2), max_chunks=12)
+FULL = ClosedLoopConfig(episodes=8, seeds=(0, 1, 2))
+
+
+class AgentFactory(Protocol):
+    """Builds the agent for one row; called inside the worker process (must be picklable)."""
+
+    def build(self, row: str, task: str, instruction: str) -> Agent: ...
+
+
+class EnvFactory(Protocol):
+    """Builds a gymnasium-style env for a task (reset(seed) -> (obs, info); step(a) -> 5-tuple)."""
+
+    def make(self, task: str) -> Any: ...
+
+
+class SimEnvFactory:
+    """The `cover.sim` MuJoCo suite: gymnasium id `cover/<TaskId>-v0`."""
+
+    def make(self, task: str) -> Any:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        import gymnasium as gym
+
+        from cover.sim import tasks as sim_tasks  # registers the gymnasium ids
+
+        return gym.make(sim_tasks.gym_id(task))
+
+
+@dataclass(frozen=True)
+class _Unit:
+    """One worker job: the episodes of one (row, task, instruction, seed) cell."""
+
+    row: str
+    task: str
+    instruction: str
+    instruction_index: int
+    seed: int
+    episodes: int
+    videos: int  # how many of these episodes to record
+
+
+@dataclass
+class EpisodeResult:
+    row: str
+    task: str
+    instruction: str
+    seed: int
+    episode: int
+    success: bool
+    steps: int  # environment steps taken
+    decisions: int  # chunk decisions (agent.infer calls)
+    decision_time_s: float  # wall time inside agent.infer
+    scores: list[float] = field(default_factory=list)  # verifier score of each executed chunk (if any)
+    video: str | None = None
+
+
+def layout_seed(seed: int, episode: int) -> int:
+    """Environment seed of episode `episode` under evaluation seed `seed`, shared by every row."""
+    return 100_000 * (seed + 1) + episode
+
+
+def _score_of(out: dict[str, Any]) -> float | None:
+    for key in SCORE_KEYS:
+        if key in out and out[key] is not None:
+            return float(np.asarray(out[key]).reshape(-1)[0])
+    return None
+
+
+def run_episode(
+    agent: Agent, env: Any, instruction: str, seed: int, max_chunks: int = 0, keep_frames: bool = False
+) -> tuple[bool, int, int, float, list[float], list[np.ndarray]]:
+    """One rollout; returns (success, steps, decisions, decision seconds, scores, frames)."""
+    obs, info = env.reset(seed=seed)
+    agent.reset()
+    frames = [obs["image"]] if keep_frames else []
+    steps = decisions = 0
+    spent = 0.0
+    scores: list[float] = []
+    success = bool(info.get("success", False))
+    done = success
+    while not done:
+        t0 = time.perf_counter()
+        out = agent.infer({IMAGE_KEY: obs["image"], STATE_KEY: obs["state"], PROMPT_KEY: instruction})
+        spent += time.perf_counter() - t0
+        decisions += 1
+        s = _score_of(out)
+        if s is not None:
+            scores.append(s)
+        for action in np.asarray(out[ACTIONS_KEY]):
+            obs, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            if keep_frames:
+                frames.append(obs["image"])
+            success = success or bool(info.get("success", False))
+            if terminated or truncated or success:
+                done = True
+                break
+        if max_chunks and decisions >= max_chunks:
+            done = True
+    return success, steps, decisions, spent, scores, frames
+
+
+# Per-worker state: factories set once by the initializer, agents and envs cached across units.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(agent_factory: AgentFactory, env_factory: EnvFactory, video_dir: str | None, fps: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    _WORKER.update(agents=agent_factory, envs=env_factory, video_dir=video_dir, fps=fps, cache={}, env_cache={})
+
+
+def _run_unit(unit: _Unit, max_chunks: int) -> list[EpisodeResult]:
+    cache, env_cache = _WORKER["cache"], _WORKER["env_cache"]
+    key = (unit.row, unit.task, unit.instruction)
+    if key not in cache:
+        cache.clear()  # one agent alive at a time keeps worker memory flat
+        cache[key] = _WORKER["agents"].build(unit.row, unit.task, unit.instruction)
+    agent = cache[key]
+    if unit.task not in env_cache:
+        env_cache[unit.task] = _WORKER["envs"].make(unit.task)
+    env = env_cache[unit.task]
+    results = []
+    for e in range(unit.episodes):
+        record = e < unit.videos and _WORKER["video_dir"] is not None
+        success, steps, decisions, spent, scores, frames = run_episode(
+            agent, env, unit.instruction, layout_seed(unit.seed, e), max_chunks, keep_frames=record
+        )
+        video = None
+        if record and frames:
+            from cover.sim.video import record_video
+
+            name = f"{unit.row}__{unit.task}__i{unit.instruction_index}_s{unit.seed}_e{e}.mp4".replace("+", "-")
+            video = str(Path(_WORKER["video_dir"]) / name)
+            record_video(frames, video, fps=_WORKER["fps"])
+        results.append(
+            EpisodeResult(unit.row, unit.task, unit.instruction, unit.seed, e, success, steps, decisions, spent, scores, video)
+        )
+    return results
+
+
+def _units(cfg: ClosedLoopConfig, instructions: dict[str, list[str]]) -> list[_Unit]:
+    units = []
+    for task in cfg.tasks:
+        if not instructions.get(task):
+            raise ValueError(f"no instructions for task {task!r}; the instruction set covers {sorted(instructions)}")
+    for row in cfg.rows:
+        for task in cfg.tasks:
+            videos_left = cfg.videos_per_cell
+            for i, ins in enumerate(instructions[task]):
+                for seed in cfg.seeds:
+                    n_vid = min(videos_left, cfg.episodes) if seed == cfg.seeds[0] else 0
+                    videos_left -= n_vid
+                    units.append(_Unit(row, task, ins, i, seed, cfg.episodes, n_vid))
+    return units
+
+
+def aggregate(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """The results JSON: {"rows": {ROW: {"id_avg", "ood_avg", "tasks": {TASK: {"mean", "std"}}}}} in percent."""
+    rows: dict[str, Any] = {}
+    for row in cfg.rows:
+        tasks: dict[str, dict[str, float]] = {}
+        for task in cfg.tasks:
+            per_seed = []
+            for seed in cfg.seeds:
+                hits = [e.success for e in episodes if e.row == row and e.task == task and e.seed == seed]
+                if hits:
+                    per_seed.append(100.0 * float(np.mean(hits)))
+            if per_seed:
+                tasks[task] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed))}
+        id_means = [tasks[t]["mean"] for t in tasks if t in ID_TASKS]
+        ood_means = [tasks[t]["mean"] for t in tasks if t in OOD_TASKS]
+        rows[row] = {
+            "id_avg": float(np.mean(id_means)) if id_means else None,
+            "ood_avg": float(np.mean(ood_means)) if ood_means else None,
+            "tasks": tasks,
+        }
+    return {"rows": rows}
+
+
+def decision_rates(episodes: Sequence[EpisodeResult]) -> dict[str, float]:
+    """Chunk decisions per second of agent time, per row (single-threaded worker)."""
+    out = {}
+    for row in dict.fromkeys(e.row for e in episodes):
+        n = sum(e.decisions for e in episodes if e.row == row)
+        t = sum(e.decision_time_s for e in episodes if e.row == row)
+        out[row] = n / t if t > 0 else float("nan")
+    return out
+
+
+def run_closed_loop(
+    cfg: ClosedLoopConfig,
+    agent_factory: AgentFactory,
+    instructions: dict[str, list[str]],
+    out_dir: str | Path,
+    env_factory: EnvFactory | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Run every cell, write results.json / episodes.jsonl / videos under out_dir, return the results dict.
+
+    `instructions` maps task id -> the instructions to evaluate (each one is its own set of cells);
+    `progress(n)` is called with the episodes finished after each unit.
+    """
+    out = Path(out_dir)
+    video_dir = out / "videos" if cfg.videos_per_cell else None
+    if video_dir is not None:
+        video_dir.mkdir(parents=True, exist_ok=True)
+    env_factory = env_factory or SimEnvFactory()
+    units = _units(cfg, instructions)
+    episodes: list[EpisodeResult] = []
+    t0 = time.perf_counter()
+    init_args = (agent_factory, env_factory, None if video_dir is None else str(video_dir), cfg.video_fps)
+    if cfg.workers == 0:
+        _init_worker(*init_args)
+        for u in units:
+            episodes += _run_unit(u, cfg.max_chunks)
+            if progress:
+                progress(u.episodes)
+    else:
+        ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch / OpenGL state
+        with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=init_args) as pool:
+            futures = [pool.submit(_run_unit, u, cfg.max_chunks) for u in units]
+            for fut in as_completed(futures):
+                res = fut.result()
+                episodes += res
+                if progress:
+                    progress(len(res))
+    wall = time.perf_counter() - t0
+    episodes.sort(key=lambda e: (cfg.rows.index(e.row), cfg.tasks.index(e.task), e.instruction, e.seed, e.episode))
+    results = aggregate(episodes, cfg)
+    rates = decision_rates(episodes)
+    results["decisions_per_second"] = rates
+    results["wall_time_s"] = wall
+    results["episodes"] = len(episodes)
+    write_json_atomic(out / "results.json", results)
+    write_text_atomic(out / "episodes.jsonl", "".join(json.dumps(asdict(e)) + "\n" for e in episodes))
+    write_json_atomic(out / "config.json", {"closed_loop": cfg, "instructions": instructions})
+    log.info("closed loop: %d episodes in %.1f s", len(episodes), wall)
+    return results
+
+
+def load_episodes(path: str | Path) -> list[EpisodeResult]:
+    """Read episodes.jsonl back (for score-over-time plots)."""
+    lines = Path(path).read_text().splitlines()
+    return [EpisodeResult(**json.loads(line)) for line in lines if line.strip()]
+
+
+def plot_scores_over_time(episodes: Sequence[EpisodeResult], path: str | Path, row: str | None = None) -> bool:
+    """Verifier score of the executed chunk vs chunk index, successful vs failed rollouts (appendix figure).
+
+    Returns False (and writes nothing) when no episode carries scores.
+    """
+    eps = [e for e in episodes if e.scores and (row is None or e.row == row)]
+    if not eps:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cover.eval.report import save_figure
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for ok, color, label in ((True, "tab:green", "success"), (False, "tab:red", "failure")):
+        group = [e.scores for e in eps if e.success == ok]
+        for s in group:
+            ax.plot(np.arange(len(s)), s, color=color, alpha=0.15, lw=0.8)
+        if group:
+            n = max(len(s) for s in group)
+            mean = [np.mean([s[t] for s in group if len(s) > t]) for t in range(n)]
+            ax.plot(np.arange(n), mean, color=color, lw=2.0, label=f"{label} (n={len(group)})")
+    ax.set_xlabel("chunk decision")
+    ax.set_ylabel("verifier score of executed chunk")
+    ax.legend()
+    ax.set_title(f"Verifier scores over rollouts{'' if row is None else f' ({row})'}")
+    save_figure(fig, path)
+    return True

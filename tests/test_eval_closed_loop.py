@@ -1,0 +1,92 @@
+import json
+
+import numpy as np
+import pytest
+
+from cover.eval.closed_loop import ClosedLoopConfig, load_episodes, plot_scores_over_time, run_closed_loop
+from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, closed_loop_markdown
+
+# Row strength: probability-like push toward success; "base+cover" should win, "gaussian+verifier" lose.
+_STRENGTH = {r: i / (len(ROWS) - 1) for i, r in enumerate(ROWS)}
+
+
+class _FakeEnv:
+    """Success once the summed first action coordinate passes a seed-dependent goal within 10 steps."""
+
+    def reset(self, seed=None):
+        self.goal = 1.0 + (seed % 7) * 0.5
+        self.pos, self.t = 0.0, 0
+        return self._obs(), {"success": False}
+
+    def _obs(self):
+        return {"image": np.zeros((8, 8, 3), np.uint8), "state": np.array([self.pos], np.float32)}
+
+    def step(self, action):
+        self.pos += float(action[0])
+        self.t += 1
+        ok = self.pos >= self.goal
+        return self._obs(), float(ok), ok, self.t >= 10, {"success": ok}
+
+
+class _FakeAgent:
+    def __init__(self, push):
+        self.push = push
+
+    def infer(self, obs):
+        return {"actions": np.full((2, 7), self.push, np.float32), "score": self.push}
+
+    def reset(self):
+        pass
+
+    @property
+    def metadata(self):
+        return {}
+
+
+class _Agents:
+    def build(self, row, task, instruction):
+        assert instruction.startswith(task)
+        return _FakeAgent(0.45 * _STRENGTH[row])
+
+
+class _Envs:
+    def make(self, task):
+        return _FakeEnv()
+
+
+def _instructions():
+    return {t: [f"{t} red-team", f"{t} other"] for t in ID_TASKS + OOD_TASKS}
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_closed_loop_json_shape_and_ordering(tmp_path, workers):
+    cfg = ClosedLoopConfig(episodes=4, seeds=(0, 1, 2), workers=workers, videos_per_cell=0)
+    res = run_closed_loop(cfg, _Agents(), _instructions(), tmp_path, env_factory=_Envs())
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert set(on_disk["rows"]) == set(ROWS)
+    for row in ROWS:
+        r = on_disk["rows"][row]
+        assert set(r) == {"id_avg", "ood_avg", "tasks"}
+        assert set(r["tasks"]) == set(ID_TASKS + OOD_TASKS)
+        for v in r["tasks"].values():
+            assert set(v) == {"mean", "std"} and 0.0 <= v["mean"] <= 100.0
+        assert r["id_avg"] == pytest.approx(np.mean([r["tasks"][t]["mean"] for t in ID_TASKS]))
+    rows = res["rows"]
+    assert rows["base_rephrase+cover"]["id_avg"] > rows["base"]["id_avg"] + 15
+    assert rows["base"]["id_avg"] == 0.0  # zero push never reaches the goal
+    eps = load_episodes(tmp_path / "episodes.jsonl")
+    assert len(eps) == len(ROWS) * 7 * 2 * 3 * 4
+    assert all(e.decisions >= 1 for e in eps)
+    assert res["decisions_per_second"]["base"] > 0
+    md = closed_loop_markdown(on_disk)
+    for t in ID_TASKS + OOD_TASKS:
+        assert t in md
+    assert "41.5" in md  # the paper's base ID average printed beside ours
+    assert plot_scores_over_time(eps, tmp_path / "scores.png")
+    assert (tmp_path / "scores.png").stat().st_size > 1000
+
+
+def test_closed_loop_names_missing_task(tmp_path):
+    cfg = ClosedLoopConfig(episodes=1, seeds=(0,), workers=0, videos_per_cell=0)
+    with pytest.raises(ValueError, match="no instructions for task 'carrot_on_plate'"):
+        run_closed_loop(cfg, _Agents(), {"x": ["y"]}, tmp_path, env_factory=_Envs())
