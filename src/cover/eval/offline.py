@@ -1,0 +1,207 @@
+"""Offline verifier evaluation on held-out windows (paper appendix "Verifier Performance Analysis").
+
+Given a verifier, optionally a base policy, and held-out windows (unseen layouts; instructions replaced by
+held-out phrasings where given), computes:
+  top-1 retrieval  the ground-truth action window against 63 from other episodes (pool of 64);
+  P / R / F1       ground-truth vs random (other-episode) action windows, threshold fixed on a validation
+                   half of the episodes and reported on the other half;
+  selected RMSE    RMSE of the verifier's pick among n policy candidates, n in (1, 2, 4, 16), with the
+                   oracle (best of n) beside it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from cover.data.windows import WindowDataset
+from cover.eval import metrics
+from cover.policies.base import ChunkPolicy
+
+
+class VerifierLike(Protocol):
+    """The part of the verifier contract (docs/architecture.md) the evaluation uses."""
+
+    def encode_context(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor: ...
+
+    def encode_actions(
+        self, histories: torch.Tensor, chunks: torch.Tensor, history_mask: torch.Tensor, chunk_mask: torch.Tensor
+    ) -> torch.Tensor: ...
+
+    def score(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor: ...
+
+
+@dataclass(frozen=True)
+class OfflineConfig:
+    """What the offline evaluation measures."""
+
+    pool_size: int = 64  # retrieval pool: ground truth + 63 distractors (paper appendix)
+    max_queries: int = 1000  # held-out windows evaluated (paper: 1,000 tuples)
+    candidate_ns: tuple[int, ...] = (1, 2, 4, 16)  # policy candidates for the selected-RMSE table
+    max_policy_queries: int = 200  # windows for the policy-candidate table (it costs max(ns) samples each)
+    batch_size: int = 64  # windows per encoder call
+    seed: int = 0  # query subsampling, pools, negatives, policy noise
+
+
+QUICK = OfflineConfig(max_queries=256, max_policy_queries=48)
+FULL = OfflineConfig(max_queries=1000, max_policy_queries=200)
+
+
+def _batches(n: int, size: int):
+    for s in range(0, n, size):
+        yield slice(s, min(n, s + size))
+
+
+@torch.no_grad()
+def encode_windows(verifier: VerifierLike, data: WindowDataset, instructions: Sequence[str], batch_size: int = 64):
+    """(N, D) context and (N, D) action embeddings of every window, under the given instructions."""
+    ctx, act = [], []
+    for sl in _batches(len(data), batch_size):
+        ctx.append(verifier.encode_context(torch.from_numpy(data.images[sl]), list(instructions[sl])))
+        act.append(
+            verifier.encode_actions(
+                torch.from_numpy(data.histories[sl]),
+                torch.from_numpy(data.chunks[sl]),
+                torch.from_numpy(data.history_mask[sl]),
+                torch.from_numpy(data.chunk_mask[sl]),
+            )
+        )
+    return torch.cat(ctx), torch.cat(act)
+
+
+@torch.no_grad()
+def retrieval_accuracy(
+    verifier: VerifierLike, data: WindowDataset, instructions: Sequence[str], pool_size: int = 64, seed: int = 0,
+    batch_size: int = 64,
+) -> float:
+    """Top-1 action retrieval with a pool of `pool_size` (ground truth + distractors from other episodes)."""
+    ctx, act = encode_windows(verifier, data, instructions, batch_size)
+    pools = metrics.retrieval_pools(len(data), pool_size, seed, groups=data.episode)
+    scores = verifier.score(ctx, act[torch.from_numpy(pools)])  # (N, P)
+    return metrics.top1_retrieval(scores)
+
+
+def _align_chunks(cands: torch.Tensor, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fit policy chunks (..., Tp, A) to the verifier's window length t: truncate, or zero-pad with mask False."""
+    tp = cands.shape[-2]
+    mask = torch.ones((*cands.shape[:-2], t), dtype=torch.bool)
+    if tp >= t:
+        return cands[..., :t, :], mask
+    pad = torch.zeros((*cands.shape[:-2], t - tp, cands.shape[-1]), dtype=cands.dtype)
+    mask[..., tp:] = False
+    return torch.cat([cands, pad], -2), mask
+
+
+@torch.no_grad()
+def policy_candidate_table(
+    verifier: VerifierLike, policy: ChunkPolicy, data: WindowDataset, instructions: Sequence[str],
+    ns: Sequence[int], seed: int = 0, batch_size: int = 8,
+) -> dict[str, dict[int, float]]:
+    """{"selected": {n: RMSE}, "oracle": {n: RMSE}} over policy candidates scored against each instruction."""
+    nmax = max(ns)
+    gen = torch.Generator().manual_seed(seed)
+    t = data.chunks.shape[1]
+    all_scores, all_cands = [], []
+    for sl in _batches(len(data), batch_size):
+        b = sl.stop - sl.start
+        ins = list(instructions[sl])
+        imgs = torch.from_numpy(data.images[sl])
+        cands = policy.sample_chunks(
+            imgs.repeat_interleave(nmax, 0),
+            torch.from_numpy(data.states[sl]).repeat_interleave(nmax, 0),
+            [s for s in ins for _ in range(nmax)],
+            None,
+            gen,
+        )
+        cands, cmask = _align_chunks(cands.float(), t)
+        ctx = verifier.encode_context(imgs, ins)
+        hist = torch.from_numpy(data.histories[sl]).repeat_interleave(nmax, 0)
+        hmask = torch.from_numpy(data.history_mask[sl]).repeat_interleave(nmax, 0)
+        emb = verifier.encode_actions(hist, cands, hmask, cmask)
+        all_scores.append(verifier.score(ctx, emb.reshape(b, nmax, -1)).numpy())
+        all_cands.append(cands.reshape(b, nmax, t, -1).numpy())
+    scores, cands = np.concatenate(all_scores), np.concatenate(all_cands)
+    target, mask = data.chunks, data.chunk_mask
+    selected = metrics.selected_rmse(scores, cands, target, ns, mask)
+    oracle = {}
+    for n in ns:
+        err = ((cands[:, :n] - target[:, None]) ** 2 * mask[:, None, :, None]).sum((-2, -1))
+        pick = err.argmin(1)
+        oracle[int(n)] = metrics.rmse(cands[np.arange(len(cands)), pick], target, mask)
+    return {"selected": selected, "oracle": oracle}
+
+
+def _split_episodes(data: WindowDataset, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    eps = np.unique(data.episode)
+    rng = np.random.default_rng(seed)
+    val_eps = rng.choice(eps, size=max(1, len(eps) // 2), replace=False)
+    is_val = np.isin(data.episode, val_eps)
+    return np.flatnonzero(is_val), np.flatnonzero(~is_val)
+
+
+@torch.no_grad()
+def binary_classification(
+    verifier: VerifierLike, data: WindowDataset, instructions: Sequence[str], seed: int = 0, batch_size: int = 64
+) -> dict[str, float]:
+    """P/R/F1 of ground-truth (positive) vs other-episode (negative) actions; threshold fixed on a val half."""
+    ctx, act = encode_windows(verifier, data, instructions, batch_size)
+    rng = np.random.default_rng(seed + 1)
+    n = len(data)
+    neg_idx = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        others = np.flatnonzero(data.episode != data.episode[i])
+        neg_idx[i] = rng.choice(others)
+    pos = verifier.score(ctx, act[:, None]).squeeze(1).numpy()
+    neg = verifier.score(ctx, act[torch.from_numpy(neg_idx)][:, None]).squeeze(1).numpy()
+    val, test = _split_episodes(data, seed)
+    threshold = metrics.choose_threshold(pos[val], neg[val])
+    p, r, f1 = metrics.precision_recall_f1(pos[test], neg[test], threshold)
+    return {"precision": p, "recall": r, "f1": f1, "threshold": threshold, "val_windows": len(val), "test_windows": len(test)}
+
+
+def subsample(data: WindowDataset, max_n: int, seed: int) -> tuple[WindowDataset, np.ndarray]:
+    """At most max_n windows, uniformly without replacement (sorted, so episodes stay contiguous)."""
+    if len(data) <= max_n:
+        return data, np.arange(len(data))
+    idx = np.sort(np.random.default_rng(seed).choice(len(data), size=max_n, replace=False))
+    return data.subset(idx), idx
+
+
+def evaluate_offline(
+    verifier: VerifierLike,
+    data: WindowDataset,
+    cfg: OfflineConfig,
+    instructions: Sequence[str] | None = None,
+    policy: ChunkPolicy | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """All offline metrics on held-out `data`; `instructions` (N) replaces the templates (held-out phrasings)."""
+    if len(np.unique(data.episode)) < 2:
+        raise ValueError("offline evaluation needs held-out windows from at least 2 episodes")
+    ins_all = list(instructions) if instructions is not None else [data.instruction(i) for i in range(len(data))]
+    if len(ins_all) != len(data):
+        raise ValueError(f"instructions has {len(ins_all)} entries for {len(data)} windows")
+    sub, idx = subsample(data, cfg.max_queries, cfg.seed)
+    ins = [ins_all[i] for i in idx]
+    pool = min(cfg.pool_size, len(sub))
+    out: dict[str, Any] = {"num_queries": len(sub), "pool_size": pool}
+    out["top1_retrieval"] = retrieval_accuracy(verifier, sub, ins, pool, cfg.seed, cfg.batch_size)
+    out["top1_chance"] = 1.0 / pool
+    if progress:
+        progress("retrieval")
+    out["binary"] = binary_classification(verifier, sub, ins, cfg.seed, cfg.batch_size)
+    if progress:
+        progress("binary classification")
+    if policy is not None:
+        psub, pidx = subsample(sub, cfg.max_policy_queries, cfg.seed + 2)
+        out["candidates"] = policy_candidate_table(
+            verifier, policy, psub, [ins[i] for i in pidx], cfg.candidate_ns, cfg.seed
+        )
+        out["candidates"]["num_queries"] = len(psub)
+        if progress:
+            progress("policy candidates")
+    return out

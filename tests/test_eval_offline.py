@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cover.data.windows import WindowDataset
+from cover.eval.offline import OfflineConfig, evaluate_offline
+
+
+def _data(n_eps=24, per=10, seed=0):
+    rng = np.random.default_rng(seed)
+    n = n_eps * per
+    images = np.zeros((n, 4, 4, 3), np.uint8)
+    images[:, 0, 0, 0] = np.arange(n) % 256
+    images[:, 0, 0, 1] = np.arange(n) // 256
+    chunks = rng.normal(size=(n, 4, 7)).astype(np.float32)
+    return WindowDataset(
+        images=images,
+        states=np.zeros((n, 3), np.float32),
+        histories=np.zeros((n, 6, 7), np.float32),
+        history_mask=np.zeros((n, 6), bool),
+        chunks=chunks,
+        chunk_mask=np.ones((n, 4), bool),
+        task_index=np.zeros(n, np.int64),
+        episode=np.repeat(np.arange(n_eps), per),
+        timestep=np.tile(np.arange(per), n_eps),
+        tasks=["put the carrot on the plate"],
+    )
+
+
+class _OracleVerifier:
+    """Knows each window's true chunk from its image: a perfect verifier (noise=0) or a blurred one."""
+
+    def __init__(self, chunks, noise=0.0, seed=0):
+        self.chunks = torch.from_numpy(chunks).flatten(1)
+        self.noise, self.g = noise, torch.Generator().manual_seed(seed)
+
+    def _idx(self, images):
+        return images[:, 0, 0, 0].long() + 256 * images[:, 0, 0, 1].long()
+
+    def encode_context(self, images, instructions):
+        c = self.chunks[self._idx(images)]
+        return F.normalize(c + self.noise * torch.randn(c.shape, generator=self.g), dim=-1)
+
+    def encode_actions(self, histories, chunks, history_mask, chunk_mask):
+        return F.normalize(chunks.flatten(1), dim=-1)
+
+    def score(self, context, actions):
+        return torch.einsum("bd,bnd->bn", context, actions)
+
+
+class _RandomVerifier(_OracleVerifier):
+    def encode_context(self, images, instructions):
+        return F.normalize(torch.randn((len(images), 28), generator=self.g), dim=-1)
+
+
+class _NoisyPolicy:
+    action_dim, chunk_size = 7, 4
+
+    def __init__(self, chunks):
+        self.chunks = torch.from_numpy(chunks)
+
+    def sample_chunks(self, images, states, instructions, noise=None, generator=None):
+        idx = images[:, 0, 0, 0].long() + 256 * images[:, 0, 0, 1].long()
+        return self.chunks[idx] + 0.5 * torch.randn(self.chunks[idx].shape, generator=generator)
+
+    def reset(self):
+        pass
+
+
+def test_offline_perfect_vs_random_verifier():
+    data = _data()
+    cfg = OfflineConfig(max_queries=240, max_policy_queries=40)
+    good = evaluate_offline(_OracleVerifier(data.chunks), data, cfg, policy=_NoisyPolicy(data.chunks))
+    assert good["top1_retrieval"] == 1.0
+    assert good["binary"]["f1"] > 0.95
+    sel = good["candidates"]["selected"]
+    assert sel[16] < sel[4] < sel[1]  # more candidates, a better pick (perfect verifier)
+    assert good["candidates"]["oracle"][16] <= sel[16] + 1e-9
+    bad = evaluate_offline(_RandomVerifier(data.chunks), data, cfg)
+    assert bad["top1_retrieval"] < 0.08  # chance is 1/64
+    assert bad["binary"]["f1"] < 0.8
+    mid = evaluate_offline(_OracleVerifier(data.chunks, noise=0.25), data, cfg)
+    assert bad["top1_retrieval"] < mid["top1_retrieval"] <= 1.0
+
+
+def test_offline_rejects_single_episode():
+    data = _data(n_eps=1, per=70)
+    with pytest.raises(ValueError, match="at least 2 episodes"):
+        evaluate_offline(_OracleVerifier(data.chunks), data, OfflineConfig())
