@@ -77,7 +77,9 @@ def check_texts(texts: list[str]) -> None:
         raise ValueError("texts is empty; pass one instruction per batch element")
     for i, t in enumerate(texts):
         if not isinstance(t, str) or not t.strip():
-            raise ValueError(f"instruction {i} is empty or not a string ({t!r}); every instruction needs words")
+            raise ValueError(
+                f"instruction {i} is empty or not a string ({t!r}); every instruction needs words"
+            )
 
 
 def fingerprint(payload: dict[str, Any]) -> str:
@@ -134,7 +136,9 @@ class Backbone(nn.Module):
 
     @contextlib.contextmanager
     def _image_mode(self) -> Iterator[None]:
-        grad = contextlib.nullcontext() if self.image_trainable and torch.is_grad_enabled() else torch.no_grad()
+        grad = (
+            contextlib.nullcontext() if self.image_trainable and torch.is_grad_enabled() else torch.no_grad()
+        )
         with grad, self._autocast():
             yield
 

@@ -24,7 +24,9 @@ def sincos_2d(height: int, width: int, dim: int) -> torch.Tensor:
     if quarter == 0:
         return code
     omega = 1.0 / (10000 ** (torch.arange(quarter, dtype=torch.float32) / quarter))
-    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij"
+    )
     parts = []
     for pos in (ys.flatten(), xs.flatten()):
         angle = pos[:, None] * omega[None, :]
@@ -43,7 +45,11 @@ class PatchConvNet(nn.Module):
         chans = [3, 32, 64, 128, width]
         layers: list[nn.Module] = []
         for cin, cout in zip(chans[:-1], chans[1:]):
-            layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(min(8, cout), cout), nn.GELU()]
+            layers += [
+                nn.Conv2d(cin, cout, 3, stride=2, padding=1),
+                nn.GroupNorm(min(8, cout), cout),
+                nn.GELU(),
+            ]
         layers.append(nn.Conv2d(width, width, 1))
         self.net = nn.Sequential(*layers)
         self.grid = image_size // GRID_STRIDE
@@ -78,7 +84,9 @@ class MiniLMConvNetBackbone(Backbone):
         size = self.config.image_size
         pixels = images.permute(0, 3, 1, 2).float() / 127.5 - 1.0  # (B, 3, H, W) in [-1, 1]
         if pixels.shape[-2:] != (size, size):
-            pixels = F.interpolate(pixels, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+            pixels = F.interpolate(
+                pixels, size=(size, size), mode="bilinear", antialias=True, align_corners=False
+            )
         tokens = self.image_tower(pixels)
         return tokens, torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device)
 
@@ -105,4 +113,3 @@ def _weights_signature(folder: Path) -> list[tuple[str, int]]:
     """Names and byte sizes of a model folder's weight files: cheap, and changes when the weights do."""
     files = sorted(p for p in folder.iterdir() if p.suffix in (".safetensors", ".bin"))
     return [(p.name, p.stat().st_size) for p in files]
-

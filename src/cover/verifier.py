@@ -1,0 +1,693 @@
+"""The CoVer verifier (paper §3.2, Alg. 1 lines 9-11; Fig. "verifier training"): text-aware visual attention
+fuses frozen image and text tokens into F_combined, a transformer encodes the action history + future chunk
+into A, both are L2-normalised and their cosine is the alignment score s(f, a) = <f, a>.
+
+The context (image + instruction) and action paths are separate methods because at test time the context is
+computed while the policy samples and only `encode_actions` + `score` sit on the critical path (paper §4.5).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cover.backbones import Backbone, BackboneConfig, build_backbone
+from cover.backbones.base import check_images, check_texts
+from cover.data.windows import ActionStats
+from cover.types import ActionSpec
+
+log = logging.getLogger(__name__)
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+CHECKPOINT_FORMAT = "cover-verifier"
+CHECKPOINT_VERSION = 1
+MAX_LOGIT_SCALE = 100.0  # CLIP's clamp on the learnable temperature
+
+
+class CheckpointError(ValueError):
+    """A verifier checkpoint folder is missing, unreadable or does not match its config."""
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# config
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class VerifierConfig:
+    """Architecture of the verifier head and the backbone it sits on."""
+
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)  # frozen image/text towers
+    actions: ActionSpec = field(default_factory=ActionSpec)  # action dim A, history C and chunk T
+    embed_dim: int = 256  # D, the shared embedding space of f and a
+    width: int = 256  # hidden width of the fusion and action transformer
+    fusion_heads: int = 4  # attention heads of the text-to-image cross attention
+    fusion_layers: int = 1  # stacked cross-attention blocks (text tokens query image patches)
+    action_layers: int = 2  # transformer encoder layers over the C + T action steps
+    action_heads: int = 4  # attention heads of the action encoder
+    dropout: float = 0.0  # dropout inside both transformers
+    logit_scale_init: float = 1 / 0.07  # initial InfoNCE temperature 1/tau (CLIP), stored as its log
+
+    def __post_init__(self) -> None:
+        for name in ("embed_dim", "width", "fusion_heads", "fusion_layers", "action_layers", "action_heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"VerifierConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("fusion_heads", "action_heads"):
+            if self.width % getattr(self, name):
+                raise ValueError(
+                    f"VerifierConfig.width={self.width} must be divisible by {name}={getattr(self, name)}"
+                )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"VerifierConfig.dropout must be in [0, 1), got {self.dropout}")
+        if not 0.0 < self.logit_scale_init <= MAX_LOGIT_SCALE:
+            raise ValueError(
+                f"logit_scale_init must be in (0, {MAX_LOGIT_SCALE}], got {self.logit_scale_init}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> VerifierConfig:
+        if not isinstance(d, dict):
+            raise ValueError(f"a VerifierConfig dict is expected, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown VerifierConfig fields {unknown}; known fields: {sorted(known)}")
+        d = dict(d)
+        if "backbone" in d:
+            d["backbone"] = BackboneConfig.from_dict(d["backbone"])
+        if "actions" in d:
+            d["actions"] = ActionSpec(**d["actions"])
+        return cls(**d)
+
+    @classmethod
+    def preset(cls, name: str, actions: ActionSpec | None = None) -> VerifierConfig:
+        """A named size: embedded `debug`/`tiny`/`small`/`base` or the paper's `clip-b16`/`siglip2-b16`/`siglip2-l16`."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown verifier preset {name!r}; presets: {sorted(PRESETS)}")
+        cfg = PRESETS[name]
+        return cfg if actions is None else replace(cfg, actions=actions)
+
+
+def _embedded(
+    width: int, fusion: int, action: int, heads: int, image_width: int, image_size: int = 128
+) -> VerifierConfig:
+    return VerifierConfig(
+        backbone=BackboneConfig(kind="minilm_convnet", image_size=image_size, image_width=image_width),
+        embed_dim=width,
+        width=width,
+        fusion_heads=heads,
+        fusion_layers=fusion,
+        action_layers=action,
+        action_heads=heads,
+    )
+
+
+def _paper(model: str, width: int, fusion: int, action: int, heads: int, text_tokens: int) -> VerifierConfig:
+    return VerifierConfig(
+        backbone=BackboneConfig(kind="hf", model=model, max_text_tokens=text_tokens),
+        embed_dim=width,
+        width=width,
+        fusion_heads=heads,
+        fusion_layers=fusion,
+        action_layers=action,
+        action_heads=heads,
+    )
+
+
+# Embedded sizes (minilm_convnet backbone) for the offline model-size sweep, and the paper's three backbones
+# (appendix table "Verifier model size specifications"; the paper gives backbones, the head sizes are ours).
+PRESETS: dict[str, VerifierConfig] = {
+    "debug": _embedded(width=32, fusion=1, action=1, heads=2, image_width=32, image_size=32),
+    "tiny": _embedded(width=64, fusion=1, action=1, heads=2, image_width=64),
+    "small": _embedded(width=128, fusion=1, action=2, heads=4, image_width=128),
+    "base": _embedded(width=256, fusion=2, action=4, heads=8, image_width=256),
+    "clip-b16": _paper(
+        "openai/clip-vit-base-patch16", width=512, fusion=2, action=4, heads=8, text_tokens=77
+    ),
+    "siglip2-b16": _paper(
+        "google/siglip2-base-patch16-224", width=768, fusion=2, action=4, heads=12, text_tokens=64
+    ),
+    "siglip2-l16": _paper(
+        "google/siglip2-large-patch16-256", width=1024, fusion=4, action=6, heads=16, text_tokens=64
+    ),
+}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# head: every trainable part
+# ----------------------------------------------------------------------------------------------------------------
+class CrossAttentionBlock(nn.Module):
+    """Pre-norm block where text tokens (queries) attend over image patches (keys/values), then an MLP."""
+
+    def __init__(self, width: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.norm_q = nn.LayerNorm(width)
+        self.norm_kv = nn.LayerNorm(width)
+        self.attn = nn.MultiheadAttention(width, heads, dropout=dropout, batch_first=True)
+        self.norm_mlp = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(
+            nn.Linear(width, 4 * width), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * width, width)
+        )
+
+    def forward(self, queries: torch.Tensor, patches: torch.Tensor, patch_pad: torch.Tensor) -> torch.Tensor:
+        """queries (B, L, W), patches (B, P, W), patch_pad (B, P) bool True = padding -> (B, L, W)."""
+        kv = self.norm_kv(patches)
+        attended, _ = self.attn(self.norm_q(queries), kv, kv, key_padding_mask=patch_pad, need_weights=False)
+        x = queries + attended
+        return x + self.mlp(self.norm_mlp(x))
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of x (B, L, W) over the L positions where mask (B, L) is True -> (B, W)."""
+    weights = mask.to(x.dtype).unsqueeze(-1)
+    return (x * weights).sum(1) / weights.sum(1).clamp_min(1.0)
+
+
+class VerifierHead(nn.Module):
+    """Fusion, action encoder, logit scale and action-statistics buffers: all that training updates."""
+
+    def __init__(self, config: VerifierConfig, image_dim: int, text_dim: int) -> None:
+        super().__init__()
+        self.config = config
+        self.image_dim, self.text_dim = int(image_dim), int(text_dim)
+        w, spec = config.width, config.actions
+        # -- text-aware visual attention (paper §3.2 "Verifier Training and Architecture") --
+        # LayerNorm first: towers differ widely in feature scale (random convnet vs. pretrained ViT)
+        self.image_proj = nn.Sequential(nn.LayerNorm(image_dim), nn.Linear(image_dim, w))
+        self.text_proj = nn.Sequential(nn.LayerNorm(text_dim), nn.Linear(text_dim, w))
+        self.fusion = nn.ModuleList(
+            CrossAttentionBlock(w, config.fusion_heads, config.dropout) for _ in range(config.fusion_layers)
+        )
+        self.fuse_mlp = nn.Sequential(
+            nn.LayerNorm(3 * w), nn.Linear(3 * w, w), nn.GELU(), nn.Linear(w, config.embed_dim)
+        )
+        # -- action encoder over [CLS, h_{t-C..t-1}, a_{t..t+T-1}] --
+        steps = spec.history + spec.chunk
+        self.action_in = nn.Linear(spec.dim, w)
+        self.action_pos = nn.Parameter(torch.randn(1, steps, w) * 0.02)
+        self.action_segment = nn.Embedding(2, w)  # 0 = history, 1 = future chunk
+        self.action_cls = nn.Parameter(torch.randn(1, 1, w) * 0.02)
+        layer = nn.TransformerEncoderLayer(
+            w,
+            config.action_heads,
+            4 * w,
+            config.dropout,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.action_encoder = nn.TransformerEncoder(
+            layer, config.action_layers, norm=nn.LayerNorm(w), enable_nested_tensor=False
+        )
+        self.action_out = nn.Linear(w, config.embed_dim)
+        segment = torch.cat([torch.zeros(spec.history), torch.ones(spec.chunk)]).long()
+        self.register_buffer("segment_ids", segment, persistent=False)
+        # -- temperature and action statistics (checkpointed with the weights) --
+        self.log_logit_scale = nn.Parameter(torch.tensor(math.log(config.logit_scale_init)))
+        self.register_buffer("action_mean", torch.zeros(spec.dim))
+        self.register_buffer("action_std", torch.ones(spec.dim))
+
+    def logit_scale(self) -> torch.Tensor:
+        """exp of the learnable log scale, clamped at 100 as in CLIP."""
+        return self.log_logit_scale.exp().clamp(max=MAX_LOGIT_SCALE)
+
+    def set_action_stats(self, stats: ActionStats) -> None:
+        """Store per-dimension mean/std (A,) used to normalise every action before encoding."""
+        a = self.config.actions.dim
+        mean = torch.as_tensor(stats.mean, dtype=torch.float32).reshape(-1)
+        std = torch.as_tensor(stats.std, dtype=torch.float32).reshape(-1)
+        if mean.numel() != a or std.numel() != a:
+            raise ValueError(
+                f"action stats have dimension {mean.numel()}/{std.numel()} but the verifier expects A={a}"
+            )
+        if not (torch.isfinite(mean).all() and torch.isfinite(std).all()) or (std <= 0).any():
+            raise ValueError(
+                "action stats must be finite with std > 0 (use ActionStats.from_actions, which floors std)"
+            )
+        self.action_mean.copy_(mean)
+        self.action_std.copy_(std)
+
+    def action_stats(self) -> ActionStats:
+        return ActionStats(self.action_mean.cpu().numpy().copy(), self.action_std.cpu().numpy().copy())
+
+    # -- context path ------------------------------------------------------------------------------------------
+    def fuse(
+        self,
+        image_tokens: torch.Tensor,
+        image_mask: torch.Tensor,
+        text_tokens: torch.Tensor,
+        text_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """image (B,P,Di) + mask (B,P), text (B,L,Dt) + mask (B,L) -> F_combined (B, D), L2-normalised."""
+        check_context_features(
+            image_tokens, image_mask, text_tokens, text_mask, self.image_dim, self.text_dim
+        )
+        image_mask, text_mask = image_mask.bool(), text_mask.bool()
+        patches = self.image_proj(image_tokens.float())  # (B, P, W)
+        text = self.text_proj(text_tokens.float())  # (B, L, W)
+        x = text
+        for block in self.fusion:
+            x = block(x, patches, ~image_mask)  # each text token gathers the patches it refers to
+        visual = masked_mean(x, text_mask)  # instruction-relevant visual features, (B, W)
+        words = masked_mean(text, text_mask)  # (B, W)
+        fused = self.fuse_mlp(torch.cat([visual, words, visual * words], dim=-1))
+        return F.normalize(fused, dim=-1)
+
+    # -- action path -------------------------------------------------------------------------------------------
+    def encode_actions(
+        self,
+        histories: torch.Tensor,
+        chunks: torch.Tensor,
+        history_mask: torch.Tensor | None = None,
+        chunk_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """histories (B,C,A), chunks (B,T,A), masks (B,C)/(B,T) bool (True = real step) -> A (B, D) L2-normalised."""
+        history_mask, chunk_mask = check_actions(
+            histories, chunks, history_mask, chunk_mask, self.config.actions
+        )
+        device = self.action_pos.device
+        steps = torch.cat([histories, chunks], dim=1).to(device=device, dtype=torch.float32)  # (B, C+T, A)
+        valid = torch.cat([history_mask, chunk_mask], dim=1).to(device)  # (B, C+T)
+        x = self.action_in((steps - self.action_mean) / self.action_std)
+        x = x + self.action_pos + self.action_segment(self.segment_ids)
+        x = torch.cat([self.action_cls.expand(x.shape[0], -1, -1), x], dim=1)  # (B, 1+C+T, W)
+        # padded steps are keys nobody may attend to, so their values never reach the CLS output
+        pad = torch.cat([torch.zeros_like(valid[:, :1]), ~valid], dim=1)
+        x = self.action_encoder(x, src_key_padding_mask=pad)
+        return F.normalize(self.action_out(x[:, 0]), dim=-1)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# input validation
+# ----------------------------------------------------------------------------------------------------------------
+def check_context_features(
+    image_tokens: torch.Tensor,
+    image_mask: torch.Tensor,
+    text_tokens: torch.Tensor,
+    text_mask: torch.Tensor,
+    image_dim: int,
+    text_dim: int,
+) -> None:
+    """Raise ValueError naming the first feature tensor whose shape does not fit."""
+    if image_tokens.ndim != 3 or image_tokens.shape[-1] != image_dim:
+        raise ValueError(f"image_tokens must be (B, P, {image_dim}), got {tuple(image_tokens.shape)}")
+    if text_tokens.ndim != 3 or text_tokens.shape[-1] != text_dim:
+        raise ValueError(f"text_tokens must be (B, L, {text_dim}), got {tuple(text_tokens.shape)}")
+    if image_mask.shape != image_tokens.shape[:2]:
+        raise ValueError(f"image_mask must be {tuple(image_tokens.shape[:2])}, got {tuple(image_mask.shape)}")
+    if text_mask.shape != text_tokens.shape[:2]:
+        raise ValueError(f"text_mask must be {tuple(text_tokens.shape[:2])}, got {tuple(text_mask.shape)}")
+    if image_tokens.shape[0] != text_tokens.shape[0]:
+        raise ValueError(
+            f"batch sizes differ: {image_tokens.shape[0]} images but {text_tokens.shape[0]} instructions"
+        )
+    if not image_mask.bool().any(1).all():
+        raise ValueError("every image needs at least one valid patch (an image_mask row is all False)")
+    if not text_mask.bool().any(1).all():
+        raise ValueError("every instruction needs at least one valid token (a text_mask row is all False)")
+
+
+def check_actions(
+    histories: torch.Tensor,
+    chunks: torch.Tensor,
+    history_mask: torch.Tensor | None,
+    chunk_mask: torch.Tensor | None,
+    spec: ActionSpec,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validate one action batch against `spec`; return the (B, C) and (B, T) bool masks (all True if None)."""
+    for name, x, steps, what in (
+        ("histories", histories, spec.history, "C"),
+        ("chunks", chunks, spec.chunk, "T"),
+    ):
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        if x.ndim != 3:
+            raise ValueError(
+                f"{name} must be (B, {what}, A) = (B, {steps}, {spec.dim}), got {tuple(x.shape)}"
+            )
+        if x.shape[-1] != spec.dim:
+            raise ValueError(
+                f"{name} action dimension: expected A={spec.dim}, got {x.shape[-1]} (shape {tuple(x.shape)})"
+            )
+        if x.shape[1] != steps:
+            raise ValueError(
+                f"{name} must have {what}={steps} steps, got {x.shape[1]} (shape {tuple(x.shape)})"
+            )
+        if not x.is_floating_point():
+            raise ValueError(f"{name} must be a float tensor, got {x.dtype}")
+        if not torch.isfinite(x).all():
+            raise ValueError(f"{name} contains NaN or Inf values; padded steps must hold zeros")
+    if histories.shape[0] != chunks.shape[0]:
+        raise ValueError(
+            f"batch sizes differ: histories has {histories.shape[0]} rows, chunks {chunks.shape[0]}"
+        )
+    masks = []
+    for name, mask, x in (("history_mask", history_mask, histories), ("chunk_mask", chunk_mask, chunks)):
+        if mask is None:
+            mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
+        elif tuple(mask.shape) != tuple(x.shape[:2]):
+            raise ValueError(f"{name} must be {tuple(x.shape[:2])}, got {tuple(mask.shape)}")
+        masks.append(mask.bool())
+    return masks[0], masks[1]
+
+
+def check_batch(n_images: int, instructions: list[str]) -> None:
+    check_texts(instructions)
+    if len(instructions) != n_images:
+        raise ValueError(f"batch sizes differ: {n_images} images but {len(instructions)} instructions")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# scoring and the text cache (shared with ensembles)
+# ----------------------------------------------------------------------------------------------------------------
+def cosine_scores(context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Cosine of context (B, D) with actions (B, N, D) -> (B, N); or context (D,) with actions (N, D) -> (N,)."""
+    if context.ndim == 1 and actions.ndim == 2:
+        return cosine_scores(context[None], actions[None])[0]
+    if context.ndim != 2 or actions.ndim != 3:
+        raise ValueError(
+            f"score takes context (B, D) with actions (B, N, D), or (D,) with (N, D); "
+            f"got {tuple(context.shape)} and {tuple(actions.shape)}"
+        )
+    if context.shape[0] != actions.shape[0] or context.shape[-1] != actions.shape[-1]:
+        raise ValueError(
+            f"context {tuple(context.shape)} and actions {tuple(actions.shape)} disagree on B or D"
+        )
+    context = F.normalize(context, dim=-1)
+    actions = F.normalize(actions, dim=-1)
+    return torch.einsum("bd,bnd->bn", context, actions.to(context.dtype))
+
+
+def pad_tokens(items: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack per-text (L_i, D) tokens + (L_i,) masks into (B, max L, D) and (B, max L), zero/False padded."""
+    length = max(t.shape[0] for t, _ in items)
+    tokens = items[0][0].new_zeros(len(items), length, items[0][0].shape[-1])
+    mask = torch.zeros(len(items), length, dtype=torch.bool, device=tokens.device)
+    for i, (t, m) in enumerate(items):
+        tokens[i, : t.shape[0]] = t
+        mask[i, : m.shape[0]] = m
+    return tokens, mask
+
+
+class TextFeatureCache:
+    """Per-instruction text-tower features kept from boot time (paper §3.3: embeddings cached before the robot moves).
+
+    Features are stored trimmed to each instruction's own tokens, so a cached and a freshly computed
+    instruction give identical context embeddings regardless of what else was in the batch.
+    """
+
+    def __init__(self) -> None:
+        self._store: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __len__(self) -> int:
+        return len(self._store)
+
+    def __contains__(self, text: str) -> bool:
+        return text in self._store
+
+    def clear(self) -> None:
+        self._store.clear()
+
+    @staticmethod
+    def _compute(backbone: Backbone, texts: list[str]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        tokens, mask = backbone.encode_texts(texts)
+        out = []
+        for i in range(len(texts)):
+            n = int(mask[i].nonzero().max()) + 1 if mask[i].any() else 1
+            out.append((tokens[i, :n], mask[i, :n]))
+        return out
+
+    def add(self, backbone: Backbone, texts: list[str]) -> None:
+        check_texts(texts)
+        todo = [t for t in dict.fromkeys(texts) if t not in self._store]
+        if todo:
+            self._store.update(zip(todo, self._compute(backbone, todo)))
+
+    def lookup(self, backbone: Backbone, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """B instructions -> (B, L, Dt), (B, L); misses are computed now but not stored (memory stays bounded)."""
+        check_texts(texts)
+        misses = [t for t in dict.fromkeys(texts) if t not in self._store]
+        fresh = dict(zip(misses, self._compute(backbone, misses))) if misses else {}
+        device = backbone.device
+        items = [self._store[t] if t in self._store else fresh[t] for t in texts]
+        tokens, mask = pad_tokens([(t.to(device), m.to(device)) for t, m in items])
+        return tokens, mask
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# checkpoints: config.json + model.safetensors, written atomically, never unpickled
+# ----------------------------------------------------------------------------------------------------------------
+def write_checkpoint(directory: str | Path, meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> Path:
+    """Write config.json + model.safetensors into a temp folder next to `directory`, then rename it into place."""
+    from safetensors.torch import save_file
+
+    directory = Path(directory)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
+    try:
+        (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / WEIGHTS_FILE))
+        old = None
+        if directory.exists():
+            old = directory.with_name(f".{directory.name}.old.{os.getpid()}")
+            os.replace(directory, old)
+        os.replace(tmp, directory)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return directory
+
+
+def read_checkpoint(
+    directory: str | Path, expected_type: str | None = None
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """(metadata, tensors) of a checkpoint folder; CheckpointError names the missing or broken part."""
+    from safetensors.torch import load_file
+
+    directory = Path(directory)
+    meta = read_checkpoint_meta(directory)
+    if expected_type is not None and meta["type"] != expected_type:
+        raise CheckpointError(
+            f"{directory} holds a {meta['type']!r} checkpoint, not a {expected_type!r}; "
+            "load it with cover.ensemble.load_verifier, which detects the type"
+        )
+    weights = directory / WEIGHTS_FILE
+    if not weights.is_file():
+        raise CheckpointError(
+            f"{weights} is missing; a checkpoint folder needs {CONFIG_FILE} and {WEIGHTS_FILE}"
+        )
+    try:
+        tensors = load_file(str(weights))
+    except Exception as e:  # safetensors raises its own error type for truncated or corrupt files
+        raise CheckpointError(
+            f"{weights} is corrupt or truncated ({type(e).__name__}: {e}); re-save the model"
+        ) from e
+    return meta, tensors
+
+
+def read_checkpoint_meta(directory: str | Path) -> dict[str, Any]:
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CheckpointError(f"no checkpoint folder at {directory}")
+    path = directory / CONFIG_FILE
+    if not path.is_file():
+        raise CheckpointError(
+            f"{path} is missing; a checkpoint folder needs {CONFIG_FILE} and {WEIGHTS_FILE}"
+        )
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path} is not valid JSON ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT or "config" not in meta:
+        raise CheckpointError(f"{path} is not a {CHECKPOINT_FORMAT} config (missing 'format' or 'config')")
+    if meta.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{path} has checkpoint version {meta.get('version')}, this code reads {CHECKPOINT_VERSION}"
+        )
+    if meta.get("type") not in ("verifier", "ensemble"):
+        raise CheckpointError(f"{path} has unknown checkpoint type {meta.get('type')!r}")
+    try:
+        meta["config"] = VerifierConfig.from_dict(meta["config"])
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path} holds a config that does not parse: {e}") from e
+    return meta
+
+
+def load_module_strict(
+    module: nn.Module, tensors: dict[str, torch.Tensor], prefix: str, source: Path
+) -> None:
+    """Load `prefix`-ed tensors into module; CheckpointError names any missing, unexpected or mis-shaped key."""
+    own = module.state_dict()
+    got = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+    missing = sorted(set(own) - set(got))
+    unexpected = sorted(set(got) - set(own))
+    if missing:
+        raise CheckpointError(
+            f"{source}: key {prefix}{missing[0]} is missing ({len(missing)} missing in all)"
+        )
+    if unexpected:
+        raise CheckpointError(
+            f"{source}: unexpected key {prefix}{unexpected[0]} ({len(unexpected)} unexpected); "
+            "the weights do not match config.json"
+        )
+    for k, v in got.items():
+        if tuple(v.shape) != tuple(own[k].shape):
+            raise CheckpointError(
+                f"{source}: key {prefix}{k} has shape {tuple(v.shape)} but config.json implies {tuple(own[k].shape)}"
+            )
+    module.load_state_dict(got, strict=True)
+
+
+def checkpoint_tensors(backbone: Backbone, heads: dict[str, nn.Module]) -> dict[str, torch.Tensor]:
+    """Head weights under their prefixes, plus the image tower only when it was trained end-to-end."""
+    tensors: dict[str, torch.Tensor] = {}
+    for prefix, head in heads.items():
+        tensors.update({prefix + k: v for k, v in head.state_dict().items()})
+    if backbone.image_trainable:
+        tensors.update({"backbone.image_tower." + k: v for k, v in backbone.image_tower.state_dict().items()})
+    return tensors
+
+
+def checkpoint_meta(kind: str, config: VerifierConfig, backbone: Backbone, members: int) -> dict[str, Any]:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "type": kind,
+        "members": members,
+        "backbone_cache_key": backbone.cache_key,
+        "config": config.to_dict(),
+    }
+
+
+def resolve_backbone(
+    meta: dict[str, Any], tensors: dict[str, torch.Tensor], backbone: Backbone | None, source: Path
+) -> Backbone:
+    """Build the checkpoint's backbone (or check a given one) and restore a trained image tower."""
+    config: VerifierConfig = meta["config"]
+    if backbone is None:
+        backbone = build_backbone(config.backbone)
+    elif backbone.cache_key != meta.get("backbone_cache_key"):
+        log.warning("the backbone passed to from_pretrained differs from the one %s was trained with", source)
+    if backbone.image_trainable:
+        load_module_strict(backbone.image_tower, tensors, "backbone.image_tower.", source)
+    return backbone
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the verifier
+# ----------------------------------------------------------------------------------------------------------------
+class Verifier(nn.Module):
+    """Frozen backbone (outside the head) + one trainable `VerifierHead`."""
+
+    def __init__(
+        self, config: VerifierConfig, backbone: Backbone | None = None, head: VerifierHead | None = None
+    ):
+        super().__init__()
+        self.config = config
+        self.backbone = backbone if backbone is not None else build_backbone(config.backbone)
+        self.head = (
+            head
+            if head is not None
+            else VerifierHead(config, self.backbone.image_dim, self.backbone.text_dim)
+        )
+        check_head_fits(self.head, self.backbone)
+        self.text_cache = TextFeatureCache()
+
+    # -- context -----------------------------------------------------------------------------------------------
+    def cache_texts(self, instructions: list[str]) -> None:
+        """Boot time: compute and keep the text-tower features of these instructions."""
+        self.text_cache.add(self.backbone, instructions)
+
+    def encode_context(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
+        """images (B, H, W, 3) uint8 + B instructions -> f (B, D) L2-normalised."""
+        check_images(images)
+        check_batch(images.shape[0], instructions)
+        image_tokens, image_mask = self.backbone.encode_images(images)
+        text_tokens, text_mask = self.text_cache.lookup(self.backbone, instructions)
+        return self.head.fuse(image_tokens, image_mask, text_tokens, text_mask)
+
+    def encode_context_features(
+        self,
+        image_tokens: torch.Tensor,
+        image_mask: torch.Tensor,
+        text_tokens: torch.Tensor,
+        text_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """Precomputed tower features (B,P,Di)/(B,P), (B,L,Dt)/(B,L) -> f (B, D)."""
+        return self.head.fuse(image_tokens, image_mask, text_tokens, text_mask)
+
+    # -- actions and scores ------------------------------------------------------------------------------------
+    def encode_actions(
+        self,
+        histories: torch.Tensor,
+        chunks: torch.Tensor,
+        history_mask: torch.Tensor | None = None,
+        chunk_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """histories (B,C,A), chunks (B,T,A) -> a (B, D) L2-normalised."""
+        return self.head.encode_actions(histories, chunks, history_mask, chunk_mask)
+
+    def score(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """context (B, D), actions (B, N, D) -> (B, N) cosine; also (D,), (N, D) -> (N,)."""
+        return cosine_scores(context, actions)
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        instructions: list[str],
+        histories: torch.Tensor,
+        chunks: torch.Tensor,
+        history_mask: torch.Tensor | None = None,
+        chunk_mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One window batch -> (f (B, D), a (B, D)), the two sides of the InfoNCE logits."""
+        return self.encode_context(images, instructions), self.encode_actions(
+            histories, chunks, history_mask, chunk_mask
+        )
+
+    def set_action_stats(self, stats: ActionStats) -> None:
+        self.head.set_action_stats(stats)
+
+    def logit_scale(self) -> torch.Tensor:
+        return self.head.logit_scale()
+
+    # -- checkpoints -------------------------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """config.json (resolved config) + model.safetensors (head + action stats), atomically."""
+        meta = checkpoint_meta("verifier", self.config, self.backbone, members=1)
+        return write_checkpoint(directory, meta, checkpoint_tensors(self.backbone, {"head.": self.head}))
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | Path, backbone: Backbone | None = None, device: str | torch.device = "cpu"
+    ) -> Verifier:
+        """Load a `save_pretrained` folder; pass `backbone` to share already-built towers."""
+        directory = Path(directory)
+        meta, tensors = read_checkpoint(directory, expected_type="verifier")
+        backbone = resolve_backbone(meta, tensors, backbone, directory)
+        head = VerifierHead(meta["config"], backbone.image_dim, backbone.text_dim)
+        load_module_strict(head, tensors, "head.", directory)
+        return cls(meta["config"], backbone, head).to(device)
+
+
+def check_head_fits(head: VerifierHead, backbone: Backbone) -> None:
+    if (head.image_dim, head.text_dim) != (backbone.image_dim, backbone.text_dim):
+        raise ValueError(
+            f"head expects image/text dims {head.image_dim}/{head.text_dim} but the backbone gives "
+            f"{backbone.image_dim}/{backbone.text_dim}; build the head from this backbone's dims"
+        )
