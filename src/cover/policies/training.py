@@ -1,0 +1,378 @@
+"""Training the embedded flow policy: the paper's π0 (template instructions) and "π0 (rephrase)" (§4.3).
+
+"π0 (rephrase)" (appendix "Baselines") is trained on instruction-augmented data: here each sample's instruction
+is drawn uniformly from its template's rephrases, the template included. Both variants see the same number of
+samples, so their training FLOPs are equal; the paper's 16× cost of the augmented policy (appendix "Training
+Computational Cost Analysis") comes from training on a 16× larger augmented dataset at equal epochs, which
+`PolicyTrainResult.instruction_variants` lets the evaluation report alongside the measured FLOPs.
+
+Compute is measured, not estimated: one full training step (forward + backward) runs under
+`torch.utils.flop_counter.FlopCounterMode`; divided by the batch size it gives FLOPs per sample, times the
+samples seen gives the run's total, plus the one-time forward of the frozen text tower over every distinct
+instruction (its features are cached; no backward runs through it).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from cover.data.windows import ActionStats, WindowDataset
+from cover.policies.flow import (
+    POLICY_PRESETS,
+    FlowPolicy,
+    PolicyConfig,
+    TextEncoder,
+    flow_interpolate,
+    pad_tokens,
+    to_pixels,
+)
+
+logger = logging.getLogger(__name__)
+
+ProgressFn = Callable[[int, int, float], None]  # (step done, total steps, loss of that step)
+
+
+@dataclass(frozen=True)
+class PolicyTrainConfig:
+    """One policy training run; the resolved config is written into the checkpoint's config.json."""
+
+    policy: PolicyConfig = field(
+        default_factory=PolicyConfig
+    )  # architecture (A, T, S are taken from the data)
+    steps: int = 600  # optimizer steps (the cosine schedule spans them)
+    batch_size: int = 64  # windows per step
+    noise_per_sample: int = 4  # (τ, ε) draws per window: the context is encoded once and shared by them
+    lr: float = 1e-3  # AdamW peak learning rate
+    weight_decay: float = 1e-4  # AdamW decoupled weight decay
+    warmup_steps: int = 30  # linear warmup before the cosine decay
+    min_lr_ratio: float = 0.05  # final learning rate as a fraction of the peak
+    grad_clip: float = 1.0  # max global gradient norm
+    shift_pixels: int = 2  # random-shift augmentation (pixels at image_size); 0 disables it
+    val_fraction: float = 0.1  # share of episodes held out for the action-MSE check
+    val_max_windows: int = 512  # held-out windows scored (a fixed seeded subset)
+    time_limit_s: float | None = None  # wall-clock cap; the schedule then anneals on elapsed time
+    seed: int = 0  # data order, noise, augmentation and initialisation
+    device: str = "cpu"  # torch device of the trainable net
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or self.noise_per_sample < 1:
+            raise ValueError("steps, batch_size and noise_per_sample must be >= 1")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        if self.time_limit_s is not None and self.time_limit_s <= 0:
+            raise ValueError(f"time_limit_s must be positive or None, got {self.time_limit_s}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["policy"] = self.policy.to_dict()
+        return d
+
+
+TRAIN_PRESETS: dict[str, PolicyTrainConfig] = {
+    # tests: seconds on one CPU core
+    "tiny": PolicyTrainConfig(
+        policy=POLICY_PRESETS["tiny"],
+        steps=60,
+        batch_size=16,
+        noise_per_sample=2,
+        warmup_steps=5,
+        val_max_windows=64,
+    ),
+    # the demo: two of these (base + rephrase) on ~5-10k frames within the CPU budget of a 2-core machine
+    "default": PolicyTrainConfig(policy=POLICY_PRESETS["default"], steps=800, time_limit_s=200.0),
+}
+
+
+@dataclass
+class PolicyTrainResult:
+    """What a run produced and cost; also stored under "training" in the checkpoint's config.json."""
+
+    out_dir: str  # checkpoint directory (config.json + model.safetensors)
+    steps: int  # optimizer steps actually taken
+    seconds: float  # wall-clock training time (excluding the held-out evaluation)
+    final_loss: float  # mean flow-matching loss over the last 10% of steps
+    loss_curve: list[tuple[int, float]]  # (step, mean loss since the previous point)
+    val_mse: float  # held-out action MSE in normalised units (predicting the mean scores ~1.0)
+    val_mse_env: float  # the same in environment units
+    val_windows: int  # held-out windows scored
+    train_windows: int  # windows in the training split
+    rephrase: bool  # trained with rephrase augmentation ("π0 (rephrase)")
+    instruction_variants: float  # mean instructions per template seen in training (1.0 = templates only)
+    num_parameters: int  # trainable parameters (frozen text tower excluded)
+    flops_per_sample: float  # measured forward + backward FLOPs per training window
+    samples_seen: int  # steps × batch_size
+    one_time_flops: float  # frozen text-tower forward over every distinct instruction
+    train_flops: float  # flops_per_sample × samples_seen + one_time_flops
+    flops_method: str  # how the FLOPs were obtained
+    stopped_by_time_limit: bool  # True when time_limit_s ended the run before `steps`
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["loss_curve"] = [list(p) for p in self.loss_curve]
+        return d
+
+
+def load_rephrase_bank(path: str | Path) -> dict[str, list[str]]:
+    """Read a rephrase bank JSON {template: [rephrase, ...]} with a clear error on bad content."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"rephrase bank {path} does not exist; build one with `cover data rephrase-bank`"
+        )
+    try:
+        bank = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"rephrase bank {path} is not valid JSON ({e})") from e
+    validate_rephrase_bank(bank)
+    return bank
+
+
+def validate_rephrase_bank(bank: Any) -> None:
+    if not isinstance(bank, dict) or not all(
+        isinstance(k, str) and isinstance(v, list) and all(isinstance(r, str) for r in v)
+        for k, v in bank.items()
+    ):
+        raise ValueError("a rephrase bank must be a JSON object {template: [rephrase, ...]} of strings")
+
+
+def instruction_pools(tasks: list[str], bank: dict[str, list[str]] | None) -> list[list[str]]:
+    """Per task index, the instructions a sample may be trained with: the template, plus its rephrases."""
+    if bank is None:
+        return [[t] for t in tasks]
+    validate_rephrase_bank(bank)
+    covered = [t for t in tasks if bank.get(t)]
+    if not covered:
+        raise ValueError(
+            f"the rephrase bank has no entry for any of the dataset's {len(tasks)} task templates "
+            f"(e.g. {tasks[0]!r}); it was built for another dataset"
+        )
+    if len(covered) < len(tasks):
+        logger.warning(
+            "rephrase bank covers %d of %d templates; the rest train on the template only",
+            len(covered),
+            len(tasks),
+        )
+    return [list(dict.fromkeys([t, *(r.strip() for r in bank.get(t, []) if r.strip())])) for t in tasks]
+
+
+def sample_flow_time(n: int, generator: torch.Generator) -> torch.Tensor:
+    """(n,) flow times τ emphasising the noisy end, as π0: 1 − (0.999·Beta(1.5, 1) + 0.001).
+
+    Beta(α, 1) has CDF x^α, so U^(1/α) samples it with a plain uniform draw (and the caller's generator).
+    """
+    beta = torch.rand(n, generator=generator) ** (1.0 / 1.5)
+    return 1.0 - (0.999 * beta + 0.001)
+
+
+def flow_matching_loss(velocity: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Masked MSE between predicted and target velocities (N, T, A); mask (N, T) drops padded chunk steps."""
+    weight = mask.to(velocity.dtype)[..., None]
+    return ((velocity - target) ** 2 * weight).sum() / (weight.sum() * velocity.shape[-1]).clamp_min(1.0)
+
+
+def random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """(B, C, S, S) -> same shape, each image translated by up to ±pad pixels (edge-replicated, as DrQ)."""
+    if pad <= 0:
+        return pixels
+    b, _, s, _ = pixels.shape
+    padded = torch.nn.functional.pad(pixels, (pad, pad, pad, pad), mode="replicate")
+    dy, dx = (torch.randint(0, 2 * pad + 1, (b,), generator=generator) for _ in range(2))
+    rows = (dy[:, None] + torch.arange(s)[None]).to(pixels.device)  # (B, S)
+    cols = (dx[:, None] + torch.arange(s)[None]).to(pixels.device)
+    batch = torch.arange(b, device=pixels.device)[:, None, None]
+    return padded.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)
+
+
+def lr_factor(progress: float, warmup: float, min_ratio: float) -> float:
+    """Linear warmup over the first `warmup` fraction, then cosine decay to min_ratio; progress in [0, 1]."""
+    if progress < warmup:
+        return max(progress / warmup, 1e-3)
+    t = min(1.0, (progress - warmup) / max(1e-8, 1.0 - warmup))
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+@torch.no_grad()
+def heldout_action_mse(
+    policy: FlowPolicy, data: WindowDataset, max_windows: int, seed: int = 0, batch_size: int = 128
+) -> tuple[float, float, int]:
+    """One sampled chunk per held-out window (template instruction, seeded noise) vs the recorded chunk.
+
+    Returns (MSE in normalised units, MSE in environment units, windows scored); padded steps are excluded.
+    """
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(len(data), size=min(max_windows, len(data)), replace=False))
+    gen = torch.Generator().manual_seed(seed)
+    std = policy.action_stats.std.astype(np.float64)
+    sq_norm = sq_env = count = 0.0
+    for start in range(0, len(idx), batch_size):
+        rows = idx[start : start + batch_size]
+        pred = policy.sample_chunks(
+            torch.from_numpy(data.images[rows]),
+            torch.from_numpy(data.states[rows]),
+            [data.instruction(i) for i in rows],
+            generator=gen,
+        ).numpy()
+        err = (pred - data.chunks[rows]) * data.chunk_mask[rows][..., None]
+        sq_env += float((err.astype(np.float64) ** 2).sum())
+        sq_norm += float(((err / std) ** 2).sum())
+        count += float(data.chunk_mask[rows].sum()) * data.action_dim
+    count = max(count, 1.0)
+    return sq_norm / count, sq_env / count, len(idx)
+
+
+def train_policy(
+    cfg: PolicyTrainConfig,
+    data: WindowDataset,
+    out_dir: str | Path,
+    rephrase_bank: dict[str, list[str]] | None = None,
+    text_encoder: TextEncoder | None = None,
+    progress: ProgressFn | None = None,
+) -> PolicyTrainResult:
+    """Train a FlowPolicy on `data` (optionally with rephrase augmentation) and save it to `out_dir`."""
+    if len(data) == 0:
+        raise ValueError("cannot train a policy on an empty WindowDataset")
+    if data.states.ndim != 2:
+        raise ValueError(f"WindowDataset.states must be (N, S), got {data.states.shape}")
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    train, val = data.split_by_episode(cfg.val_fraction, seed=cfg.seed)
+
+    config = cfg.policy.replace(
+        action_dim=data.action_dim, chunk_size=int(data.chunks.shape[1]), state_dim=int(data.states.shape[1])
+    )
+    action_stats = ActionStats.from_actions(train.chunks, train.chunk_mask)
+    state_stats = ActionStats.from_actions(train.states)
+    policy = FlowPolicy(config, action_stats, state_stats, text_encoder=text_encoder).to(cfg.device)
+    net, dev = policy.net, policy.device
+
+    # every instruction a sample can be trained with, encoded once by the frozen tower (features cached)
+    pools = instruction_pools(train.tasks, rephrase_bank)
+    strings = list(dict.fromkeys(s for pool in pools for s in pool))
+    string_id = {s: i for i, s in enumerate(strings)}
+    with FlopCounterMode(display=False) as counter:
+        feats = policy.text.features(strings)
+    text_flops = float(counter.get_total_flops())
+    bank_tokens, bank_mask = pad_tokens(feats, dev)  # (U, L, Dt), (U, L)
+    pool_ids = [torch.tensor([string_id[s] for s in pool]) for pool in pools]
+    pool_size = torch.tensor([len(p) for p in pool_ids])
+    pool_table = torch.nn.utils.rnn.pad_sequence(pool_ids, batch_first=True)  # (tasks, max pool)
+
+    optim = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    a_mean, a_std = torch.from_numpy(action_stats.mean), torch.from_numpy(action_stats.std)
+    r = cfg.noise_per_sample
+
+    def step_loss(rows: np.ndarray) -> torch.Tensor:
+        images = torch.from_numpy(train.images[rows])
+        pixels = random_shift(to_pixels(images, config.image_size), cfg.shift_pixels, gen).to(dev)
+        states = policy.normalize_states(torch.from_numpy(train.states[rows]).to(dev))
+        task = torch.from_numpy(train.task_index[rows])
+        choice = (torch.rand(len(rows), generator=gen) * pool_size[task]).long()  # uniform within the pool
+        sid = pool_table[task, choice].to(dev)
+        ctx = net.encode_context(pixels, states, bank_tokens[sid], bank_mask[sid])
+        chunks = ((torch.from_numpy(train.chunks[rows]) - a_mean) / a_std).to(dev)
+        mask = torch.from_numpy(train.chunk_mask[rows]).to(dev)
+        index = torch.arange(len(rows), device=dev).repeat_interleave(r)  # r noise draws share one context
+        noise = torch.randn(len(index), *chunks.shape[1:], generator=gen).to(dev)
+        tau = sample_flow_time(len(index), gen).to(dev)
+        x, target = flow_interpolate(chunks[index], noise, tau)
+        return flow_matching_loss(net.velocity(x, tau, ctx, index), target, mask[index])
+
+    net.train()
+    losses: list[float] = []
+    curve: list[tuple[int, float]] = []
+    flops_per_sample = 0.0
+    log_every = max(1, cfg.steps // 50)
+    warmup = cfg.warmup_steps / cfg.steps
+    start = time.perf_counter()
+    stopped = False
+    step = 0
+    for step in range(1, cfg.steps + 1):
+        elapsed = time.perf_counter() - start
+        frac = (step - 1) / cfg.steps
+        if cfg.time_limit_s is not None:
+            if elapsed >= cfg.time_limit_s:
+                stopped, step = True, step - 1
+                break
+            frac = max(frac, elapsed / cfg.time_limit_s)  # anneal on whichever budget runs out first
+        for group in optim.param_groups:
+            group["lr"] = cfg.lr * lr_factor(frac, warmup, cfg.min_lr_ratio)
+        rows = rng.integers(0, len(train), size=cfg.batch_size)
+        if step == 1:
+            with FlopCounterMode(display=False) as counter:  # forward + backward of one real step
+                loss = step_loss(rows)
+                loss.backward()
+            flops_per_sample = counter.get_total_flops() / cfg.batch_size
+        else:
+            loss = step_loss(rows)
+            loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+        optim.step()
+        optim.zero_grad(set_to_none=True)
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise FloatingPointError(
+                f"policy training diverged at step {step} (loss {value}); lower lr (now {cfg.lr})"
+            )
+        losses.append(value)
+        if step % log_every == 0 or step == cfg.steps:
+            curve.append((step, float(np.mean(losses[-log_every:]))))
+        if progress is not None:
+            progress(step, cfg.steps, value)
+    seconds = time.perf_counter() - start
+    if stopped:
+        logger.info(
+            "policy training stopped by time_limit_s=%.0f after %d/%d steps",
+            cfg.time_limit_s,
+            step,
+            cfg.steps,
+        )
+    net.eval()
+
+    val_mse, val_mse_env, n_val = heldout_action_mse(policy, val, cfg.val_max_windows, seed=cfg.seed)
+    tail = losses[-max(1, len(losses) // 10) :] if losses else [float("nan")]
+    samples = step * cfg.batch_size
+    result = PolicyTrainResult(
+        out_dir=str(out_dir),
+        steps=step,
+        seconds=seconds,
+        final_loss=float(np.mean(tail)),
+        loss_curve=curve,
+        val_mse=val_mse,
+        val_mse_env=val_mse_env,
+        val_windows=n_val,
+        train_windows=len(train),
+        rephrase=rephrase_bank is not None,
+        instruction_variants=float(np.mean([len(p) for p in pools])),
+        num_parameters=policy.num_parameters(),
+        flops_per_sample=float(flops_per_sample),
+        samples_seen=samples,
+        one_time_flops=text_flops,
+        train_flops=float(flops_per_sample) * samples + text_flops,
+        flops_method=(
+            "measured: one forward+backward step under torch FlopCounterMode / batch size, × samples seen; "
+            "plus the frozen text tower's forward over each distinct instruction once"
+        ),
+        stopped_by_time_limit=stopped,
+    )
+    policy.save_pretrained(out_dir, extra={"training": result.to_dict(), "train_config": cfg.to_dict()})
+    logger.info(
+        "trained policy in %.0f s (%d steps): final loss %.4f, held-out MSE %.4f (normalised), saved to %s",
+        seconds,
+        step,
+        result.final_loss,
+        val_mse,
+        out_dir,
+    )
+    return result
