@@ -1,0 +1,218 @@
+"""LeRobot v3.0 writer/reader: round trip, layout, atomicity and clear errors on broken folders."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from cover.data.lerobot import (
+    ACTION_KEY,
+    IMAGE_KEY,
+    STATE_KEY,
+    DatasetFormatError,
+    FeatureKeys,
+    LeRobotWriter,
+    default_features,
+    load_windows,
+    read_meta,
+    write_dataset,
+)
+from cover.data.windows import build_windows
+
+
+def _episodes(n=3, size=16, seed=0, smooth=False):
+    rng = np.random.default_rng(seed)
+    eps = []
+    for i in range(n):
+        length = 4 + 3 * i
+        if smooth:  # gradients compress well, so lossy video stays close
+            base = np.linspace(0, 255, size, dtype=np.float32)
+            img = np.stack([np.broadcast_to(base[None, :, None] * (0.5 + 0.1 * t), (size, size, 3)) for t in range(length)])
+            images = np.clip(img, 0, 255).astype(np.uint8)
+        else:
+            images = rng.integers(0, 256, (length, size, size, 3), dtype=np.uint8)
+        eps.append(
+            {
+                IMAGE_KEY: images,
+                STATE_KEY: rng.normal(size=(length, 5)).astype(np.float32),
+                ACTION_KEY: rng.normal(size=(length, 7)).astype(np.float32),
+                "task": f"put object {i % 2} on the plate",
+            }
+        )
+    return eps
+
+
+@pytest.fixture()
+def dataset(tmp_path):
+    eps = _episodes()
+    root = write_dataset(tmp_path / "ds", eps, fps=5, features=default_features(16, 5), robot_type="widowx")
+    return root, eps
+
+
+def test_round_trip_gives_identical_windows(dataset):
+    root, eps = dataset
+    w = load_windows(root, history=6, chunk=4)
+    assert len(w) == sum(len(e[ACTION_KEY]) for e in eps)
+    assert w.tasks == ["put object 0 on the plate", "put object 1 on the plate"]
+    start = 0
+    for i, ep in enumerate(eps):
+        n = len(ep[ACTION_KEY])
+        sl = slice(start, start + n)
+        np.testing.assert_array_equal(w.images[sl], ep[IMAGE_KEY])  # PNG is lossless
+        np.testing.assert_array_equal(w.states[sl], ep[STATE_KEY])
+        h, hm, c, cm = build_windows(ep[ACTION_KEY], 6, 4)
+        np.testing.assert_array_equal(w.histories[sl], h)
+        np.testing.assert_array_equal(w.history_mask[sl], hm)
+        np.testing.assert_array_equal(w.chunks[sl], c)
+        np.testing.assert_array_equal(w.chunk_mask[sl], cm)
+        assert (w.episode[sl] == i).all() and (w.timestep[sl] == np.arange(n)).all()
+        assert {w.instruction(j) for j in range(start, start + n)} == {ep["task"]}
+        start += n
+    # the first window of an episode has no history; the last has one real future step
+    assert not w.history_mask[0].any() and w.chunk_mask[len(eps[0][ACTION_KEY]) - 1].sum() == 1
+
+
+def test_episode_subset_and_layout(dataset):
+    root, eps = dataset
+    w = load_windows(root, history=2, chunk=3, episodes=[2])
+    np.testing.assert_array_equal(w.images, eps[2][IMAGE_KEY])
+    assert (w.episode == 2).all()
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["total_frames"] == 4 + 7 + 10
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert info["features"][key]["shape"] == [1]
+    stats = json.loads((root / "meta/stats.json").read_text())
+    assert np.array(stats[IMAGE_KEY]["mean"]).shape == (3, 1, 1)
+    assert stats[ACTION_KEY]["count"] == [21]
+    all_actions = np.concatenate([e[ACTION_KEY] for e in eps])
+    np.testing.assert_allclose(stats[ACTION_KEY]["mean"], all_actions.mean(0), atol=1e-5)
+    np.testing.assert_allclose(stats[ACTION_KEY]["std"], all_actions.std(0), atol=1e-5)
+    ep_table = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+    assert ep_table.column("dataset_to_index").to_pylist() == [4, 11, 21]
+    assert "stats/action/mean" in ep_table.column_names
+    frames = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    assert frames.column("index").to_pylist() == list(range(21))
+    assert frames.schema.field(IMAGE_KEY).type == pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+
+def test_files_roll_over_at_the_size_limit(tmp_path):
+    eps = _episodes(n=4)
+    root = write_dataset(tmp_path / "ds", eps, 5, default_features(16, 5), data_files_size_in_mb=0)
+    files = sorted((root / "data/chunk-000").glob("*.parquet"))
+    assert len(files) == 4  # every episode starts a new file once the (zero) budget is used
+    w = load_windows(root)
+    np.testing.assert_array_equal(w.images[-13:], eps[3][IMAGE_KEY])
+
+
+def test_video_feature_round_trip(tmp_path):
+    eps = _episodes(n=2, size=32, smooth=True)
+    root = write_dataset(tmp_path / "ds", eps, 5, default_features(32, 5, video=True))
+    assert (root / f"videos/{IMAGE_KEY}/chunk-000/file-000.mp4").is_file()
+    w = load_windows(root)
+    ref = np.concatenate([e[IMAGE_KEY] for e in eps]).astype(np.float32)
+    assert np.abs(w.images.astype(np.float32) - ref).mean() < 3.0  # lossy h264, near-lossless settings
+    np.testing.assert_array_equal(w.chunks[:, 0][w.chunk_mask[:, 0]], np.concatenate([e[ACTION_KEY] for e in eps]))
+
+
+def test_writer_is_atomic(tmp_path):
+    root = tmp_path / "ds"
+    with pytest.raises(RuntimeError, match="boom"), LeRobotWriter(root, 5, default_features(16, 5)) as writer:
+        ep = _episodes(1)[0]
+        writer.add_frame({k: ep[k][0] for k in (IMAGE_KEY, STATE_KEY, ACTION_KEY)}, "task")
+        writer.save_episode()
+        raise RuntimeError("boom")
+    assert not root.exists() and list(tmp_path.iterdir()) == []
+    write_dataset(root, _episodes(1), 5, default_features(16, 5))
+    with pytest.raises(FileExistsError, match="overwrite=True"):
+        LeRobotWriter(root, 5, default_features(16, 5))
+
+
+def test_writer_rejects_bad_frames(tmp_path):
+    writer = LeRobotWriter(tmp_path / "ds", 5, default_features(16, 5))
+    with pytest.raises(KeyError, match="missing features"):
+        writer.add_frame({IMAGE_KEY: np.zeros((16, 16, 3), np.uint8)}, "t")
+    with pytest.raises(ValueError, match="uint8"):
+        writer.add_frame({IMAGE_KEY: np.zeros((16, 16, 3)), STATE_KEY: np.zeros(5), ACTION_KEY: np.zeros(7)}, "t")
+    with pytest.raises(ValueError, match="no episodes"):
+        writer.finalize()
+    with pytest.raises(ValueError, match="contain no '/'"):
+        LeRobotWriter(tmp_path / "x", 5, {"a/b": {"dtype": "float32", "shape": [2]}})
+
+
+def _broken(dataset, tmp_path):
+    root, _ = dataset
+    copy = tmp_path / "broken"
+    shutil.copytree(root, copy)
+    return copy
+
+
+def test_missing_info_json(dataset, tmp_path):
+    root = _broken(dataset, tmp_path)
+    (root / "meta/info.json").unlink()
+    with pytest.raises(DatasetFormatError, match="info.json"):
+        load_windows(root)
+
+
+def test_wrong_codebase_version(dataset, tmp_path):
+    root = _broken(dataset, tmp_path)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["codebase_version"] = "v2.1"
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetFormatError, match="v2.1.*convert"):
+        load_windows(root)
+
+
+def test_missing_data_file(dataset, tmp_path):
+    root = _broken(dataset, tmp_path)
+    (root / "data/chunk-000/file-000.parquet").unlink()
+    with pytest.raises(DatasetFormatError, match="missing data file .*file-000.parquet"):
+        load_windows(root)
+
+
+def test_missing_tasks_file(dataset, tmp_path):
+    root = _broken(dataset, tmp_path)
+    (root / "meta/tasks.parquet").unlink()
+    with pytest.raises(DatasetFormatError, match="tasks"):
+        load_windows(root)
+
+
+def test_missing_feature_column(dataset, tmp_path):
+    root = _broken(dataset, tmp_path)
+    path = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table.drop_columns([ACTION_KEY]), path)
+    with pytest.raises(DatasetFormatError, match="no column `action`"):
+        load_windows(root)
+    with pytest.raises(DatasetFormatError, match="no `joint_action` feature"):
+        load_windows(dataset[0], keys=FeatureKeys(action="joint_action"))
+
+
+def test_length_mismatch(dataset, tmp_path):
+    root = _broken(dataset, tmp_path)
+    path = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    pq.write_table(table.slice(0, len(table) - 1), path)  # drop the last frame of the last episode
+    with pytest.raises(DatasetFormatError, match="episode 2 has 9 frames but meta/episodes says length=10"):
+        load_windows(root)
+
+
+def test_total_episodes_mismatch(dataset, tmp_path):
+    root = _broken(dataset, tmp_path)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["total_episodes"] = 5
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(DatasetFormatError, match="total_episodes=5"):
+        read_meta(root)
+
+
+def test_not_a_folder(tmp_path):
+    with pytest.raises(DatasetFormatError, match="not a folder"):
+        load_windows(tmp_path / "nope")
+    assert isinstance(Path(tmp_path), Path)
