@@ -1,0 +1,406 @@
+"""`VerifiedPolicy`: CoVer-VLA's hierarchical test-time verification as an Agent (paper §3.3, Alg. 2).
+
+A verified policy is a policy that wraps a policy. At boot it builds the rephrase set {l'_1 = l', ..., l'_K}
+from o_0 and caches the verifier's text features; at every chunk boundary it makes ONE batched
+`sample_chunks` call for all K×M candidates, scores each against the user's ORIGINAL instruction l' with the
+history h_t of executed actions, and executes the selected chunk. The context embedding of (o_t, l') runs on
+a worker thread (a side CUDA stream on GPU) while the policy samples, so the critical path adds only the
+action encoder and K·M dot products (paper §4.5).
+
+Baselines share the same path: "flat" best-of-N, "gated" (the reference evaluation's confidence gate),
+"softmax" over rephrases, "random_rephrase" (π0 + Rand. Reph.: one fixed rephrase, no verifier),
+"gaussian" (RoboMonkey-style perturbation, appendix "Baselines") and "base" (the policy alone).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Literal, get_args
+
+import numpy as np
+import torch
+
+from cover.inference.monitor import ScoreMonitor
+from cover.inference.selection import gated, select_flat, select_hierarchical, select_softmax
+from cover.policies.base import IMAGE_KEY, ChunkPolicy, as_batch
+from cover.rephrase.boot import OfflineRephrases, RephraseSource, boot
+
+logger = logging.getLogger(__name__)
+
+Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian", "base"]
+MODES: tuple[str, ...] = get_args(Mode)
+VERIFIED_MODES = frozenset({"cover", "flat", "gated", "softmax", "gaussian"})  # modes that need a verifier
+NOISE_KEY = "noise"  # optional (T, A) flow noise in an observation, honoured by mode "base"
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Test-time verification settings (paper §3.3; defaults are the paper's K = 8 rephrases × M = 5 samples)."""
+
+    mode: Mode = "cover"  # selection rule / baseline, see the module docstring
+    num_rephrases: int = 8  # K, including the user's own instruction l'_1 = l'
+    num_samples: int = 5  # M action chunks sampled per rephrase
+    gate_threshold: float = 0.1  # τ of mode "gated": keep candidate (1, 1) when it scores >= τ
+    temperature: float = 0.05  # mode "softmax": temperature over the rephrase means S_k (cosine units)
+    gaussian_fit_samples: int = 5  # mode "gaussian": policy samples the per-step/dim Gaussian is fit to
+    gaussian_candidates: int = 40  # mode "gaussian": chunks drawn from the fitted Gaussian and verified
+    gaussian_min_std: float = 1e-4  # floor on the fitted std so a collapsed policy still yields N candidates
+    seed: int = 0  # seeds the candidate noise and the random-rephrase choice
+    concurrent_context: bool = True  # encode (o_t, l') on a worker thread while the policy samples
+    context_threads: int = 1  # torch intra-op threads of that worker on CPU (0 = torch's default)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
+        if self.num_rephrases < 1 or self.num_samples < 1:
+            raise ValueError(
+                f"need num_rephrases >= 1 and num_samples >= 1, got {self.num_rephrases}, {self.num_samples}"
+            )
+        if self.gaussian_fit_samples < 2 or self.gaussian_candidates < 1:
+            raise ValueError("gaussian mode needs gaussian_fit_samples >= 2 and gaussian_candidates >= 1")
+        if not self.temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if self.context_threads < 0:
+            raise ValueError(f"context_threads must be >= 0, got {self.context_threads}")
+
+    @property
+    def num_candidates(self) -> int:
+        """Chunks sampled from the policy per chunk boundary."""
+        if self.mode in ("base", "random_rephrase"):
+            return 1
+        if self.mode == "gaussian":
+            return self.gaussian_fit_samples
+        return self.num_rephrases * self.num_samples
+
+
+VERIFY_PRESETS: dict[str, VerifyConfig] = {
+    "paper": VerifyConfig(),  # K = 8, M = 5 (appendix "Baselines": π0 + CoVer)
+    "quick": VerifyConfig(num_rephrases=4, num_samples=4),  # 16 candidates, the paper's ~2.2 Hz setting
+    "debug": VerifyConfig(num_rephrases=2, num_samples=2),
+    "base": VerifyConfig(mode="base"),
+    "random_rephrase": VerifyConfig(mode="random_rephrase"),
+    "gaussian": VerifyConfig(mode="gaussian"),
+}
+
+
+class _History:
+    """The last C executed actions h_t, right-aligned like the training windows (mask False before the start)."""
+
+    def __init__(self, length: int, dim: int) -> None:
+        self.length, self.dim = length, dim
+        self._steps: deque[np.ndarray] = deque(maxlen=max(length, 1))
+
+    def clear(self) -> None:
+        self._steps.clear()
+
+    def push(self, chunk: np.ndarray) -> None:
+        for step in np.asarray(chunk, dtype=np.float32).reshape(-1, self.dim):
+            self._steps.append(step)
+
+    def batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(n, C, A) histories and (n, C) mask, identical across the n candidates."""
+        hist = torch.zeros(self.length, self.dim)
+        mask = torch.zeros(self.length, dtype=torch.bool)
+        real = list(self._steps)[-self.length :] if self.length else []
+        if real:
+            hist[self.length - len(real) :] = torch.from_numpy(np.stack(real))
+            mask[self.length - len(real) :] = True
+        return hist.expand(n, -1, -1).contiguous(), mask.expand(n, -1).contiguous()
+
+
+def _device_of(module: Any) -> torch.device:
+    dev = getattr(module, "device", None)
+    if dev is not None:
+        return torch.device(dev)
+    params = getattr(module, "parameters", None)
+    if callable(params):
+        first = next(iter(params()), None)
+        if first is not None:
+            return first.device
+    return torch.device("cpu")
+
+
+class VerifiedPolicy:
+    """Agent that wraps a ChunkPolicy with boot-time rephrasing and verifier-driven selection (Alg. 2)."""
+
+    def __init__(
+        self,
+        policy: ChunkPolicy,
+        verifier: Any | None,
+        config: VerifyConfig = VerifyConfig(),
+        rephrase_source: RephraseSource | None = None,
+        monitor: ScoreMonitor | None = None,
+    ) -> None:
+        if config.mode in VERIFIED_MODES and verifier is None:
+            raise ValueError(
+                f"mode {config.mode!r} needs a verifier; pass one or use mode 'base' / 'random_rephrase'"
+            )
+        self.policy = policy
+        self.verifier = verifier
+        self.config = config
+        self.monitor = monitor
+        self._source = rephrase_source
+        self._generator = torch.Generator().manual_seed(config.seed)
+        spec = getattr(getattr(verifier, "config", None), "actions", None)
+        if verifier is not None and spec is not None and spec.dim != policy.action_dim:
+            raise ValueError(
+                f"verifier scores {spec.dim}-D actions but the policy emits {policy.action_dim}-D ones"
+            )
+        self._v_history = spec.history if spec is not None else 0
+        self._v_chunk = spec.chunk if spec is not None else policy.chunk_size
+        self._history = _History(self._v_history, policy.action_dim)
+        self._instruction: str | None = None
+        self.rephrases: list[str] = []
+        self._random_k = 0
+        self.boot_latency_s = 0.0
+        needs_worker = verifier is not None and config.mode in VERIFIED_MODES and config.concurrent_context
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="cover-context") if needs_worker else None
+        self._worker_ready = threading.local()
+        dev = _device_of(verifier) if verifier is not None else torch.device("cpu")
+        self._stream = torch.cuda.Stream(dev) if (dev.type == "cuda" and needs_worker) else None
+
+    # ----------------------------------------------------------------------------------------------- Agent
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return {
+            "policy": "cover.VerifiedPolicy",
+            "mode": self.config.mode,
+            "num_rephrases": self.config.num_rephrases,
+            "num_samples": self.config.num_samples,
+            "action_dim": self.policy.action_dim,
+            "chunk_size": self.policy.chunk_size,
+            "accepts_noise": self.config.mode == "base",
+        }
+
+    def reset(self, instruction: str | None = None, first_obs: dict[str, Any] | None = None) -> None:
+        """Start an episode: clear h_t; boot now when the instruction is known, else at the first `infer`."""
+        self._history.clear()
+        self._instruction = None
+        self.rephrases = []
+        self.policy.reset()
+        if self.monitor is not None:
+            self.monitor.new_episode()
+        if instruction is not None:
+            image = (
+                np.asarray(first_obs[IMAGE_KEY]) if first_obs is not None and IMAGE_KEY in first_obs else None
+            )
+            self._boot(instruction, image)
+
+    def close(self) -> None:
+        """Stop the context worker thread."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    @torch.inference_mode()
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """One chunk boundary: obs {"observation/image", "observation/state", "prompt"} -> chosen chunk + trace."""
+        images, states, prompt = as_batch(obs)
+        if prompt != self._instruction:
+            if self._instruction is not None:
+                logger.info("instruction changed to %r: re-running boot (history kept)", prompt)
+            self._boot(prompt, np.asarray(obs[IMAGE_KEY]))
+        mode = self.config.mode
+        if mode == "base":
+            out = self._unverified(images, states, prompt, 0, obs.get(NOISE_KEY))
+        elif mode == "random_rephrase":
+            out = self._unverified(images, states, self.rephrases[self._random_k], self._random_k, None)
+        elif mode == "gaussian":
+            out = self._gaussian(images, states, prompt)
+        else:
+            out = self._search(images, states, prompt)
+        self._history.push(out["actions"])
+        if self.monitor is not None and out["score"] is not None:
+            self.monitor.record(out["scores"], out["k"], out["j"], out["rephrase"], out["score"])
+        return out
+
+    # ----------------------------------------------------------------------------------------------- boot
+
+    def _boot(self, instruction: str, image: np.ndarray | None) -> None:
+        needs_rephrases = self.config.mode not in ("base", "gaussian") and self.config.num_rephrases > 1
+        if needs_rephrases:
+            if self._source is None:
+                self._source = OfflineRephrases()
+            result = boot(instruction, self._source, self.config.num_rephrases, image, self.verifier)
+            self.rephrases, self.boot_latency_s = result.rephrases, result.latency_s
+        else:
+            self.rephrases, self.boot_latency_s = [instruction], 0.0
+            if self.verifier is not None and hasattr(self.verifier, "cache_texts"):
+                self.verifier.cache_texts([instruction])
+        self._instruction = instruction
+        # π0 + Rand. Reph.: one generated rephrase (never l'_1 itself when others exist), fixed for the episode.
+        k = len(self.rephrases)
+        self._random_k = int(torch.randint(1, k, (1,), generator=self._generator)) if k > 1 else 0
+
+    # ----------------------------------------------------------------------------------------------- steps
+
+    def _noise(self, n: int) -> torch.Tensor:
+        return torch.randn(n, self.policy.chunk_size, self.policy.action_dim, generator=self._generator)
+
+    def _context_job(self, images: torch.Tensor, instruction: str) -> tuple[torch.Tensor, float, float]:
+        """Runs on the worker: encode_context(o_t, l') with its own thread budget / CUDA stream."""
+        if self.config.context_threads and not getattr(self._worker_ready, "done", False):
+            torch.set_num_threads(self.config.context_threads)  # OpenMP setting: this thread only
+            self._worker_ready.done = True
+        start = time.perf_counter()
+        with torch.inference_mode():  # grad mode is thread-local
+            if self._stream is not None:
+                with torch.cuda.stream(self._stream):
+                    ctx = self.verifier.encode_context(images, [instruction])
+                self._stream.synchronize()
+            else:
+                ctx = self.verifier.encode_context(images, [instruction])
+        return ctx, start, time.perf_counter()
+
+    def _sample_and_context(
+        self, images: torch.Tensor, states: torch.Tensor, instructions: list[str], prompt: str
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
+        """ONE batched policy call for all candidates, with encode_context(o_t, l') overlapped on the worker."""
+        n = len(instructions)
+        noise = self._noise(n)
+        future: Future | None = None
+        start = time.perf_counter()
+        if self._pool is not None:
+            future = self._pool.submit(self._context_job, images, prompt)
+        chunks = self.policy.sample_chunks(
+            images.expand(n, -1, -1, -1), states.expand(n, -1), instructions, noise=noise
+        )
+        policy_end = time.perf_counter()
+        if future is not None:
+            ctx, c_start, c_end = future.result()
+            if self._stream is not None:
+                ctx.record_stream(torch.cuda.current_stream(ctx.device))
+        else:
+            ctx, c_start, c_end = self._context_job(images, prompt)
+        overlap = max(0.0, min(policy_end, c_end) - max(start, c_start))
+        context_s = c_end - c_start
+        timing = {
+            "policy_ms": 1e3 * (policy_end - start),
+            "context_ms": 1e3 * context_s,
+            "overlap_ms": 1e3 * overlap,
+            "overlap": overlap / context_s if context_s > 0 else 0.0,
+            "wait_ms": 1e3 * max(0.0, c_end - policy_end),  # context still running after the policy finished
+            "_start": start,
+        }
+        return torch.as_tensor(chunks).float(), ctx, timing
+
+    def _fit_chunks(self, chunks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Policy chunks (N, Tp, A) -> the verifier's (N, T, A) window + (N, T) mask (cut or zero-pad)."""
+        n, tp, a = chunks.shape
+        t = self._v_chunk
+        out = torch.zeros(n, t, a)
+        out[:, : min(t, tp)] = chunks[:, :t]
+        mask = torch.zeros(n, t, dtype=torch.bool)
+        mask[:, : min(t, tp)] = True
+        return out, mask
+
+    def _score(self, ctx: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:
+        """s_j = V(o_t, h_t, l', a_j) for chunks (N, Tp, A) -> (N,) float32 cosine scores."""
+        hist, hmask = self._history.batch(len(chunks))
+        vchunks, cmask = self._fit_chunks(chunks)
+        actions = self.verifier.encode_actions(hist, vchunks, hmask, cmask)  # (N, D)
+        context = ctx.reshape(1, -1).to(actions.device)
+        return torch.as_tensor(self.verifier.score(context, actions[None])).reshape(-1).float().cpu()
+
+    def _finish(
+        self,
+        chunk: torch.Tensor,
+        rephrase: str,
+        k: int,
+        j: int,
+        scores: torch.Tensor,
+        timing: dict[str, float],
+    ) -> dict[str, Any]:
+        end = time.perf_counter()
+        start = timing.pop("_start", end)
+        timing["total_ms"] = 1e3 * (end - start)
+        timing["verify_ms"] = timing["total_ms"] - timing.get(
+            "policy_ms", 0.0
+        )  # critical-path cost on top of π
+        grid = scores.numpy().astype(np.float32) if scores.numel() else np.zeros((0, 0), np.float32)
+        selected = float(grid[k, j]) if grid.size else None
+        return {
+            "actions": chunk.numpy().astype(np.float32),
+            "rephrase": rephrase,
+            "k": int(k),
+            "j": int(j),
+            "scores": grid,
+            "score": selected,
+            "timing": timing,
+        }
+
+    def _unverified(
+        self, images: torch.Tensor, states: torch.Tensor, instruction: str, k: int, noise: Any | None
+    ) -> dict[str, Any]:
+        """Modes "base" and "random_rephrase": one sample, no verifier."""
+        shape = (self.policy.chunk_size, self.policy.action_dim)
+        if noise is not None:
+            noise = torch.as_tensor(np.asarray(noise, dtype=np.float32))
+            if tuple(noise.shape) != shape or not torch.isfinite(noise).all():
+                raise ValueError(
+                    f"{NOISE_KEY!r} must be a finite (T, A) = {shape} array, got {tuple(noise.shape)}"
+                )
+            noise = noise[None]
+        else:
+            noise = self._noise(1)
+        start = time.perf_counter()
+        chunks = self.policy.sample_chunks(images, states, [instruction], noise=noise)
+        policy_ms = 1e3 * (time.perf_counter() - start)
+        timing = {
+            "policy_ms": policy_ms,
+            "context_ms": 0.0,
+            "actions_ms": 0.0,
+            "overlap_ms": 0.0,
+            "overlap": 0.0,
+            "wait_ms": 0.0,
+            "_start": start,
+        }
+        return self._finish(torch.as_tensor(chunks).float()[0], instruction, k, 0, torch.zeros(0), timing)
+
+    def _search(self, images: torch.Tensor, states: torch.Tensor, prompt: str) -> dict[str, Any]:
+        """Modes "cover", "flat", "gated", "softmax" over the K×M grid (paper Alg. 2 steps 1-4)."""
+        cfg, kk, m = self.config, len(self.rephrases), self.config.num_samples
+        instructions = [r for r in self.rephrases for _ in range(m)]  # rephrase k repeated M times
+        chunks, ctx, timing = self._sample_and_context(images, states, instructions, prompt)
+        t0 = time.perf_counter()
+        if cfg.mode == "gated":
+            first = self._score(ctx, chunks[:1])  # the reference gate: score (1, 1) alone first
+            if gated(float(first[0]), cfg.gate_threshold):
+                grid = torch.full((kk, m), float("nan"))
+                grid[0, 0] = first[0]
+                k, j = 0, 0
+            else:
+                grid = self._score(ctx, chunks).reshape(kk, m)
+                k, j = select_hierarchical(grid)
+        else:
+            grid = self._score(ctx, chunks).reshape(kk, m)  # every candidate vs the ORIGINAL l'
+            if cfg.mode == "cover":
+                k, j = select_hierarchical(grid)
+            elif cfg.mode == "flat":
+                k, j = select_flat(grid)
+            else:
+                k, j = select_softmax(grid, cfg.temperature, self._generator)
+        timing["actions_ms"] = 1e3 * (time.perf_counter() - t0)
+        return self._finish(chunks[k * m + j], self.rephrases[k], k, j, grid, timing)
+
+    def _gaussian(self, images: torch.Tensor, states: torch.Tensor, prompt: str) -> dict[str, Any]:
+        """RoboMonkey-style: fit N(μ, σ²) per step/dim to a few samples under l', verify N draws from it."""
+        cfg = self.config
+        samples, ctx, timing = self._sample_and_context(
+            images, states, [prompt] * cfg.gaussian_fit_samples, prompt
+        )
+        t0 = time.perf_counter()
+        mean = samples.mean(dim=0)
+        std = samples.std(dim=0, unbiased=False).clamp_min(cfg.gaussian_min_std)
+        eps = torch.randn((cfg.gaussian_candidates, *mean.shape), generator=self._generator)
+        candidates = mean + std * eps  # (N, T, A)
+        grid = self._score(ctx, candidates).reshape(1, -1)
+        k, j = select_flat(grid)
+        timing["actions_ms"] = 1e3 * (time.perf_counter() - t0)
+        return self._finish(candidates[j], prompt, k, j, grid, timing)

@@ -1,0 +1,347 @@
+"""VerifiedPolicy (paper Alg. 2) and its baselines against a counting fake policy and a recording fake verifier."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+
+from cover.inference.monitor import ScoreMonitor
+from cover.inference.selection import select_flat, select_hierarchical
+from cover.inference.verified import VerifiedPolicy, VerifyConfig
+from cover.policies.base import Agent
+from cover.rephrase.boot import FixedRephrases
+from cover.types import ActionSpec
+
+ORIGINAL = "put the carrot on the plate"
+REPHRASES = [
+    ORIGINAL,
+    "place the carrot on the dish",
+    "set the orange vegetable on the plate",
+    "move carrot to plate",
+]
+# Each rephrase shifts the policy's chunks to its own level; the fake verifier prefers chunks near TARGET.
+LEVELS = {r: float(i) for i, r in enumerate(REPHRASES)}
+TARGET = 2.0
+
+
+class FakePolicy:
+    """ChunkPolicy: chunk = level(instruction) + scale * noise; counts calls and batch sizes."""
+
+    action_dim = 2
+    chunk_size = 3
+
+    def __init__(self, scale: float = 0.5, delay_s: float = 0.0):
+        self.scale, self.delay_s = scale, delay_s
+        self.calls: list[dict] = []
+        self.resets = 0
+
+    def sample_chunks(self, images, states, instructions, noise=None, generator=None):
+        assert images.shape[0] == states.shape[0] == len(instructions)
+        assert noise is not None and noise.shape == (len(instructions), 3, 2)
+        self.calls.append(
+            {
+                "n": len(instructions),
+                "instructions": list(instructions),
+                "noise": noise.clone(),
+                "thread": threading.current_thread().name,
+            }
+        )
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        levels = torch.tensor([LEVELS.get(t, 0.0) for t in instructions])[:, None, None]
+        out = levels + self.scale * noise
+        self.calls[-1]["out"] = out.clone()
+        return out
+
+    def reset(self):
+        self.resets += 1
+
+
+@dataclass(frozen=True)
+class _Cfg:
+    actions: ActionSpec
+
+
+class FakeVerifier:
+    """Scores -|mean(chunk) - TARGET| (higher is better); records what it was asked."""
+
+    def __init__(self, history: int = 4, chunk: int = 3, delay_s: float = 0.0):
+        self.config = _Cfg(ActionSpec(dim=2, history=history, chunk=chunk))
+        self.delay_s = delay_s
+        self.context_calls: list[dict] = []
+        self.action_calls: list[dict] = []
+        self.cached: list[str] = []
+
+    def cache_texts(self, texts):
+        self.cached.extend(texts)
+
+    def encode_context(self, images, instructions):
+        self.context_calls.append(
+            {
+                "instructions": list(instructions),
+                "thread": threading.current_thread().name,
+                "shape": tuple(images.shape),
+            }
+        )
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        return torch.tensor([[TARGET, 0.0]])
+
+    def encode_actions(self, histories, chunks, history_mask, chunk_mask=None):
+        self.action_calls.append(
+            {
+                "hist": histories.clone(),
+                "hmask": history_mask.clone(),
+                "chunks": chunks.clone(),
+                "cmask": None if chunk_mask is None else chunk_mask.clone(),
+            }
+        )
+        real = chunk_mask.float() if chunk_mask is not None else torch.ones(chunks.shape[:2])
+        mean = (chunks.mean(-1) * real).sum(-1) / real.sum(-1)
+        return torch.stack([mean, torch.zeros_like(mean)], -1)  # (B, D=2)
+
+    def score(self, context, actions):
+        return -(actions[..., 0] - context[..., None, 0]).abs()
+
+
+def obs(prompt: str = ORIGINAL, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "observation/image": rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
+        "observation/state": rng.standard_normal(5).astype(np.float32),
+        "prompt": prompt,
+    }
+
+
+def make(
+    mode="cover", k=4, m=3, policy=None, verifier=None, **cfg
+) -> tuple[VerifiedPolicy, FakePolicy, FakeVerifier]:
+    policy = policy or FakePolicy()
+    verifier = verifier or FakeVerifier()
+    config = VerifyConfig(mode=mode, num_rephrases=k, num_samples=m, **cfg)
+    agent = VerifiedPolicy(policy, verifier, config, rephrase_source=FixedRephrases(REPHRASES[1:]))
+    return agent, policy, verifier
+
+
+def test_is_an_agent_and_boots_with_the_instruction_first():
+    agent, _, verifier = make()
+    assert isinstance(agent, Agent)
+    agent.reset(ORIGINAL, obs())
+    assert agent.rephrases == REPHRASES and verifier.cached == REPHRASES
+    assert agent.metadata["mode"] == "cover" and agent.metadata["chunk_size"] == 3
+
+
+def test_one_batched_call_of_k_times_m_per_chunk_boundary():
+    agent, policy, verifier = make(k=4, m=3)
+    agent.reset()
+    for step in range(3):
+        out = agent.infer(obs(seed=step))
+        assert len(policy.calls) == step + 1
+        call = policy.calls[-1]
+        assert call["n"] == 12
+        assert call["instructions"] == [r for r in REPHRASES for _ in range(3)]
+        assert out["scores"].shape == (4, 3) and out["actions"].shape == (3, 2)
+    # Explicit, distinct per-candidate noise from the seeded generator.
+    noises = torch.stack([c["noise"] for c in policy.calls])
+    assert (
+        not torch.equal(noises[0], noises[1]) and len({tuple(n.flatten().tolist()) for n in noises[0]}) == 12
+    )
+
+
+def test_scores_use_the_original_instruction_and_select_hierarchically():
+    agent, policy, verifier = make(k=4, m=3)
+    agent.reset()
+    out = agent.infer(obs())
+    assert [c["instructions"] for c in verifier.context_calls] == [[ORIGINAL]]
+    assert verifier.context_calls[0]["shape"] == (1, 8, 8, 3)
+    grid = out["scores"]
+    assert (out["k"], out["j"]) == select_hierarchical(torch.from_numpy(grid))
+    assert out["k"] == 2 and out["rephrase"] == REPHRASES[2]  # the rephrase whose chunks sit at TARGET
+    chosen = policy.calls[0]["out"][out["k"] * 3 + out["j"]]
+    assert np.array_equal(out["actions"], chosen.numpy()) and out["score"] == pytest.approx(grid[2, out["j"]])
+
+
+def test_history_holds_the_last_c_executed_actions_with_a_real_mask():
+    agent, _, verifier = make(k=2, m=2)  # verifier history C = 4, chunk T = 3
+    agent.reset()
+    first = agent.infer(obs(seed=0))
+    assert not verifier.action_calls[0]["hmask"].any() and not verifier.action_calls[0]["hist"].any()
+    second = agent.infer(obs(seed=1))
+    hist, hmask = verifier.action_calls[1]["hist"], verifier.action_calls[1]["hmask"]
+    assert hist.shape == (4, 4, 2) and hmask[0].tolist() == [False, True, True, True]
+    assert torch.allclose(hist[0, 1:], torch.from_numpy(first["actions"]))
+    agent.infer(obs(seed=2))
+    hist = verifier.action_calls[2]["hist"][0]
+    expected = np.concatenate([first["actions"], second["actions"]])[-4:]
+    assert verifier.action_calls[2]["hmask"].all() and torch.allclose(hist, torch.from_numpy(expected))
+    agent.reset()
+    agent.infer(obs(seed=3))
+    assert not verifier.action_calls[3]["hmask"].any()  # a new episode starts with an empty history
+
+
+def test_policy_chunk_is_fit_to_the_verifier_window():
+    agent, _, verifier = make(k=1, m=2, verifier=FakeVerifier(chunk=5))
+    agent.reset()
+    agent.infer(obs())
+    call = verifier.action_calls[0]
+    assert call["chunks"].shape == (2, 5, 2) and call["cmask"][0].tolist() == [True] * 3 + [False] * 2
+
+
+def test_context_is_encoded_on_a_worker_concurrently_with_sampling():
+    agent, _, verifier = make(k=2, m=2, policy=FakePolicy(delay_s=0.15), verifier=FakeVerifier(delay_s=0.1))
+    agent.reset()
+    out = agent.infer(obs())
+    assert verifier.context_calls[0]["thread"].startswith("cover-context")
+    t = out["timing"]
+    assert t["overlap"] > 0.8 and t["overlap_ms"] > 80
+    assert t["total_ms"] < 0.15e3 + 0.1e3 - 50  # strictly less than running the two one after the other
+    assert t["verify_ms"] == pytest.approx(t["total_ms"] - t["policy_ms"])
+    sequential, _, v2 = make(
+        k=2,
+        m=2,
+        policy=FakePolicy(delay_s=0.15),
+        verifier=FakeVerifier(delay_s=0.1),
+        concurrent_context=False,
+    )
+    sequential.reset()
+    seq = sequential.infer(obs())
+    assert seq["timing"]["overlap_ms"] == 0 and seq["timing"]["total_ms"] > 240
+    assert v2.context_calls[0]["thread"] == threading.current_thread().name
+    agent.close()
+
+
+def test_flat_mode_is_best_of_n():
+    agent, _, _ = make("flat", k=4, m=3, policy=FakePolicy(scale=2.0))
+    agent.reset()
+    for s in range(3):
+        out = agent.infer(obs(seed=s))
+        assert (out["k"], out["j"]) == select_flat(torch.from_numpy(out["scores"]))
+
+
+def test_gated_mode_keeps_the_first_candidate_when_confident():
+    agent, policy, verifier = make("gated", k=4, m=3, gate_threshold=-10.0)
+    agent.reset()
+    out = agent.infer(obs())
+    assert (out["k"], out["j"]) == (0, 0) and out["rephrase"] == ORIGINAL
+    assert len(verifier.action_calls) == 1 and verifier.action_calls[0]["chunks"].shape[0] == 1
+    assert np.isfinite(out["scores"][0, 0]) and np.isnan(out["scores"]).sum() == 11
+    assert len(policy.calls) == 1 and policy.calls[0]["n"] == 12  # still one batched call
+
+    strict, _, v2 = make("gated", k=4, m=3, gate_threshold=10.0)
+    strict.reset()
+    out = strict.infer(obs())
+    assert [c["chunks"].shape[0] for c in v2.action_calls] == [1, 12] and out["k"] == 2
+
+
+def test_softmax_mode_is_reproducible_and_picks_the_best_chunk_of_its_row():
+    runs = []
+    for _ in range(2):
+        agent, _, _ = make("softmax", k=4, m=3, temperature=0.5)
+        agent.reset()
+        runs.append([(o["k"], o["j"]) for o in (agent.infer(obs(seed=s)) for s in range(4))])
+        out = agent.infer(obs())
+        assert out["j"] == int(np.argmax(out["scores"][out["k"]]))
+    assert runs[0] == runs[1]
+
+
+def test_random_rephrase_is_fixed_per_episode_unverified_and_single_sample():
+    policy = FakePolicy()
+    agent = VerifiedPolicy(
+        policy,
+        None,
+        VerifyConfig(mode="random_rephrase", num_rephrases=4, seed=3),
+        rephrase_source=FixedRephrases(REPHRASES[1:]),
+    )
+    agent.reset()
+    outs = [agent.infer(obs(seed=s)) for s in range(4)]
+    chosen = {o["rephrase"] for o in outs}
+    assert len(chosen) == 1 and chosen != {ORIGINAL} and chosen <= set(REPHRASES)
+    assert [c["n"] for c in policy.calls] == [1] * 4 and all(
+        c["instructions"] == [outs[0]["rephrase"]] for c in policy.calls
+    )
+    assert outs[0]["score"] is None and outs[0]["scores"].shape == (0, 0)
+
+
+def test_base_mode_is_the_policy_alone_and_honours_request_noise():
+    policy = FakePolicy()
+    agent = VerifiedPolicy(policy, None, VerifyConfig(mode="base"))
+    agent.reset()
+    noise = np.full((3, 2), 0.5, np.float32)
+    out = agent.infer({**obs(), "noise": noise})
+    assert policy.calls[0]["instructions"] == [ORIGINAL] and policy.calls[0]["n"] == 1
+    assert np.allclose(out["actions"], 0.25)  # level 0 + 0.5 * noise
+    with pytest.raises(ValueError, match="noise"):
+        agent.infer({**obs(), "noise": np.zeros((2, 2), np.float32)})
+
+
+def test_gaussian_mode_fits_policy_samples_and_verifies_draws():
+    agent, policy, verifier = make("gaussian", gaussian_fit_samples=6, gaussian_candidates=20)
+    agent.reset()
+    out = agent.infer(obs())
+    assert policy.calls[0]["n"] == 6 and policy.calls[0]["instructions"] == [ORIGINAL] * 6
+    assert out["scores"].shape == (1, 20) and out["k"] == 0 and out["rephrase"] == ORIGINAL
+    assert out["j"] == int(np.argmax(out["scores"][0]))
+    samples = policy.calls[0]["out"]
+    drawn = verifier.action_calls[0]["chunks"]
+    # Draws follow the fitted per-step/dim Gaussian: same mean within sampling error, not the raw samples.
+    assert torch.allclose(drawn.mean(0), samples.mean(0), atol=3 * samples.std(0).max() / 20**0.5 + 1e-6)
+    assert not any(torch.equal(d, s) for d in drawn for s in samples)
+
+
+def test_modes_that_verify_need_a_verifier_and_bad_modes_are_named():
+    with pytest.raises(ValueError, match="needs a verifier"):
+        VerifiedPolicy(FakePolicy(), None, VerifyConfig(mode="cover"))
+    with pytest.raises(ValueError, match="unknown mode 'best'"):
+        VerifyConfig(mode="best")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="-D actions"):
+        v = FakeVerifier()
+        v.config = _Cfg(ActionSpec(dim=7))
+        VerifiedPolicy(FakePolicy(), v, VerifyConfig())
+    agent, _, _ = make()
+    with pytest.raises(KeyError, match="observation/image"):
+        agent.infer({"prompt": ORIGINAL})
+
+
+def test_monitor_traces_scores_flags_low_confidence_and_exports(tmp_path):
+    monitor = ScoreMonitor(threshold=-0.3)
+    agent = VerifiedPolicy(
+        FakePolicy(scale=1.0),
+        FakeVerifier(),
+        VerifyConfig(num_rephrases=2, num_samples=2),
+        rephrase_source=FixedRephrases(REPHRASES[1:]),
+        monitor=monitor,
+    )
+    agent.reset()
+    outs = [agent.infer(obs(seed=s)) for s in range(5)]
+    assert len(monitor.steps) == 5 and [s.step for s in monitor.steps] == list(range(5))
+    for out, step in zip(outs, monitor.steps):
+        assert step.selected == pytest.approx(out["score"]) and step.best == pytest.approx(
+            out["scores"].max()
+        )
+        assert step.low_confidence == (out["scores"].max() < -0.3) and step.k == out["k"]
+    agent.reset()
+    agent.infer(obs())
+    assert monitor.steps[-1].episode == 1 and monitor.steps[-1].step == 0
+    data = json.loads(monitor.save_json(tmp_path / "trace.json").read_text())
+    assert (
+        data["threshold"] == -0.3
+        and len(data["steps"]) == 6
+        and set(data["steps"][0]) >= {"best", "mean", "k"}
+    )
+
+
+def test_monitor_trend_and_nan_handling():
+    monitor = ScoreMonitor(threshold=0.5)
+    for s in [0.9, 0.8, 0.6, 0.4]:
+        monitor.record(np.array([[s, np.nan]]), 0, 0, "x")
+        assert monitor.steps[-1].mean == pytest.approx(s) and monitor.steps[-1].low_confidence == (s < 0.5)
+    assert monitor.trend(4) == pytest.approx(-0.17, abs=1e-9)
+    assert len(monitor.low_confidence_steps()) == 1
+    with pytest.raises(ValueError, match="finite"):
+        monitor.record(np.full((2, 2), np.nan), 0, 0, "x")
