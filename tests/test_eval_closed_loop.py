@@ -44,7 +44,7 @@ class _FakeAgent:
 
 
 class _Agents:
-    def build(self, row, task, instruction):
+    def build(self, row, task, instruction, seed):
         assert instruction.startswith(task)
         return _FakeAgent(0.45 * _STRENGTH[row])
 

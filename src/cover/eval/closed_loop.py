@@ -59,7 +59,7 @@ FULL = ClosedLoopConfig(episodes=8, seeds=(0, 1, 2))
 class AgentFactory(Protocol):
     """Builds the agent for one row; called inside the worker process (must be picklable)."""
 
-    def build(self, row: str, task: str, instruction: str) -> Agent: ...
+    def build(self, row: str, task: str, instruction: str, seed: int) -> Agent: ...
 
 
 class EnvFactory(Protocol):
@@ -168,10 +168,13 @@ def _init_worker(agent_factory: AgentFactory, env_factory: EnvFactory, video_dir
 
 def _run_unit(unit: _Unit, max_chunks: int) -> list[EpisodeResult]:
     cache, env_cache = _WORKER["cache"], _WORKER["env_cache"]
-    key = (unit.row, unit.task, unit.instruction)
+    key = (unit.row, unit.task, unit.instruction, unit.seed)
     if key not in cache:
-        cache.clear()  # one agent alive at a time keeps worker memory flat
-        cache[key] = _WORKER["agents"].build(unit.row, unit.task, unit.instruction)
+        for old in cache.values():  # one agent alive at a time keeps worker memory and threads flat
+            if hasattr(old, "close"):
+                old.close()
+        cache.clear()
+        cache[key] = _WORKER["agents"].build(unit.row, unit.task, unit.instruction, unit.seed)
     agent = cache[key]
     if unit.task not in env_cache:
         env_cache[unit.task] = _WORKER["envs"].make(unit.task)

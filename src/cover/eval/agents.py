@@ -1,0 +1,124 @@
+"""The paper's table rows as agents (appendix "Baselines"), built from the demo's checkpoints.
+
+  base                  the base policy alone, prompted with the (red-team) instruction
+  base+inst_aug         the policy trained with rephrase augmentation ("π0 (rephrase)"), alone
+  base+random_rephrase  the base policy prompted with ONE generated rephrase, fixed per rollout, no verifier
+  gaussian+verifier     RoboMonkey-style: Gaussian fitted to a few samples, draws verified
+  base+cover            hierarchical verification over K rephrases × M samples (Alg. 2)
+  base_rephrase+cover   the same on top of the instruction-augmented policy
+
+Rephrase sets: on the default red-team set, [the red-team instruction, then the paper's VLM rephrases] cut
+at K, and the paper's random rephrase for the random-rephrase row; for any other instruction the offline
+scene-grounded rephraser (the boot-time fallback).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest, VerifyConfig mode)
+    "base": ("base", "base"),
+    "base+inst_aug": ("inst_aug", "base"),
+    "base+random_rephrase": ("base", "random_rephrase"),
+    "gaussian+verifier": ("base", "gaussian"),
+    "base+cover": ("base", "cover"),
+    "base_rephrase+cover": ("inst_aug", "cover"),
+}
+
+
+def load_redteam_instructions() -> dict[str, dict[str, Any]]:
+    """{task: {"original", "red_team", "rephrases", "random_rephrase"}} from the packaged red-team set."""
+    try:
+        text = resources.files("cover").joinpath("resources/instructions/simpler_redteam.json").read_text()
+    except FileNotFoundError as e:
+        raise FileNotFoundError(
+            "the packaged red-team instruction set cover/resources/instructions/simpler_redteam.json is missing; "
+            "reinstall the package or pass --instructions FILE"
+        ) from e
+    table = json.loads(text)
+    return table.get("tasks", table) if isinstance(table, dict) else table
+
+
+def load_instruction_file(path: str | Path) -> dict[str, list[str]]:
+    """A JSON object {task id: [instruction, ...]} (each instruction is evaluated)."""
+    path = Path(path)
+    try:
+        table = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"instruction file {path} does not exist") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"instruction file {path} is not valid JSON ({e})") from e
+    if not isinstance(table, dict) or not all(
+        isinstance(v, list) and v and all(isinstance(s, str) and s.strip() for s in v) for v in table.values()
+    ):
+        raise ValueError(f"{path} must be a JSON object {{task id: [instruction, ...]}} of non-empty strings")
+    return {str(k): list(v) for k, v in table.items()}
+
+
+@dataclass(frozen=True)
+class CoverAgents:
+    """Picklable agent factory: loads the checkpoints inside each worker, once per (row, instruction, seed)."""
+
+    policies: dict[str, str]  # policy name ("base", "inst_aug") -> checkpoint folder
+    verifier: str  # verifier / ensemble checkpoint folder
+    num_rephrases: int = 8  # K
+    num_samples: int = 5  # M
+    fixed_rephrases: dict[str, list[str]] = field(default_factory=dict)  # instruction -> VLM rephrases (paper)
+    random_rephrase: dict[str, str] = field(default_factory=dict)  # instruction -> the paper's random rephrase
+
+    def build(self, row: str, task: str, instruction: str, seed: int = 0) -> Any:
+        from cover.inference.verified import VerifiedPolicy, VerifyConfig
+        from cover.rephrase.boot import FixedRephrases
+
+        if row not in ROW_SPECS:
+            raise ValueError(f"unknown row {row!r}; rows: {list(ROW_SPECS)}")
+        policy_name, mode = ROW_SPECS[row]
+        policy = _load_policy(self.policies[policy_name])
+        verifier = _load_verifier(self.verifier) if mode in ("cover", "gaussian") else None
+        source = None
+        k = self.num_rephrases
+        if mode == "random_rephrase" and instruction in self.random_rephrase:
+            source, k = FixedRephrases({instruction: [self.random_rephrase[instruction]]}), 2
+        elif mode == "cover" and instruction in self.fixed_rephrases:
+            source = FixedRephrases({instruction: self.fixed_rephrases[instruction]})
+        cfg = VerifyConfig(mode=mode, num_rephrases=k, num_samples=self.num_samples, seed=seed, context_threads=1)
+        return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
+
+
+# Per-process caches: a worker builds many agents over the same two policies and one verifier.
+_POLICIES: dict[str, Any] = {}
+_VERIFIERS: dict[str, Any] = {}
+
+
+def _load_policy(path: str) -> Any:
+    if path not in _POLICIES:
+        from cover.policies.flow import FlowPolicy
+
+        _POLICIES[path] = FlowPolicy.from_pretrained(path)
+    return _POLICIES[path]
+
+
+def _load_verifier(path: str) -> Any:
+    if path not in _VERIFIERS:
+        from cover.ensemble import load_verifier
+
+        v = load_verifier(path)
+        v.eval()
+        _VERIFIERS[path] = v
+    return _VERIFIERS[path]
+
+
+def redteam_plan(tasks: list[str]) -> tuple[dict[str, list[str]], dict[str, list[str]], dict[str, str]]:
+    """(task -> [red-team instruction], instruction -> paper rephrases, instruction -> paper random rephrase)."""
+    table = load_redteam_instructions()
+    missing = [t for t in tasks if t not in table]
+    if missing:
+        raise KeyError(f"the red-team set has no entry for tasks {missing}; it covers {sorted(table)}")
+    instructions = {t: [table[t]["red_team"]] for t in tasks}
+    rephrases = {table[t]["red_team"]: list(table[t]["rephrases"]) for t in tasks}
+    random = {table[t]["red_team"]: table[t]["random_rephrase"] for t in tasks}
+    return instructions, rephrases, random
