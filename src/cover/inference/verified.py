@@ -341,7 +341,7 @@ class VerifiedPolicy:
         """Modes "base" and "random_rephrase": one sample, no verifier."""
         shape = (self.policy.chunk_size, self.policy.action_dim)
         if noise is not None:
-            noise = torch.as_tensor(np.asarray(noise, dtype=np.float32))
+            noise = torch.tensor(np.asarray(noise, dtype=np.float32))
             if tuple(noise.shape) != shape or not torch.isfinite(noise).all():
                 raise ValueError(
                     f"{NOISE_KEY!r} must be a finite (T, A) = {shape} array, got {tuple(noise.shape)}"

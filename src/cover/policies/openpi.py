@@ -1,0 +1,124 @@
+"""A remote openpi policy as a ChunkPolicy, so CoVer can verify π0 / π0.5 served by `openpi` (or by `cover serve`).
+
+Requests go through the unmodified `openpi_client.websocket_client_policy.WebsocketClientPolicy`.
+
+Batching: openpi's stock server answers ONE observation per request, so by default B candidates cost B
+sequential round trips (the latency the paper avoids by batching in-process, §4.5). A server that accepts
+batched observations (leading batch dim on every array, "prompt" a list of B strings, "actions" (B, T, A)
+back) can be used with `batched=True`: then the K×M candidates are one request.
+
+Noise: the K×M candidates only differ when the server draws different flow noise per candidate. When
+`noise_key` is set (default: auto, i.e. "noise" if the server's metadata advertises `accepts_noise`, as
+`cover serve --mode base` does), each request carries its (T, A) noise, making candidates reproducible;
+otherwise the server's own sampler supplies the randomness and `noise` is ignored.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+
+from cover.policies.base import ACTIONS_KEY, IMAGE_KEY, PROMPT_KEY, STATE_KEY
+
+logger = logging.getLogger(__name__)
+
+AUTO = "auto"
+
+
+class OpenPIChunkPolicy:
+    """ChunkPolicy over a websocket openpi server: (B, H, W, 3) images + B prompts -> (B, T, A) chunks."""
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int | None = 8000,
+        api_key: str | None = None,
+        action_dim: int | None = None,
+        chunk_size: int | None = None,
+        batched: bool = False,
+        noise_key: str | None = AUTO,
+        image_key: str = IMAGE_KEY,
+        state_key: str = STATE_KEY,
+        prompt_key: str = PROMPT_KEY,
+        client: Any | None = None,
+    ) -> None:
+        if client is None:
+            try:
+                from openpi_client.websocket_client_policy import WebsocketClientPolicy
+            except ImportError as err:
+                raise ImportError(
+                    "OpenPIChunkPolicy needs the openpi client: pip install 'cover[openpi]'"
+                ) from err
+            client = WebsocketClientPolicy(host=host, port=port, api_key=api_key)
+        self._client = client
+        meta = dict(client.get_server_metadata() or {}) if hasattr(client, "get_server_metadata") else {}
+        self.metadata = meta
+        dim = action_dim if action_dim is not None else meta.get("action_dim")
+        size = chunk_size if chunk_size is not None else meta.get("chunk_size", meta.get("action_horizon"))
+        if dim is None or size is None:
+            raise ValueError(
+                "the server's metadata does not state action_dim / chunk_size; pass action_dim= and chunk_size="
+            )
+        self.action_dim, self.chunk_size = int(dim), int(size)
+        if noise_key == AUTO:
+            noise_key = "noise" if meta.get("accepts_noise") else None
+        self.noise_key = noise_key
+        self.batched = batched
+        self.keys = (image_key, state_key, prompt_key)
+        self.requests = 0  # round trips made
+
+    def reset(self) -> None:
+        self._client.reset()
+
+    def _chunk(self, actions: Any, batch: int | None) -> np.ndarray:
+        arr = np.asarray(actions, dtype=np.float32)
+        expected_ndim = 2 if batch is None else 3
+        if arr.ndim != expected_ndim or arr.shape[-1] != self.action_dim or arr.shape[-2] < self.chunk_size:
+            want = "(T, A)" if batch is None else f"(B={batch}, T, A)"
+            raise ValueError(
+                f"server returned actions of shape {arr.shape}; expected {want} with A={self.action_dim} "
+                f"and T >= {self.chunk_size}"
+            )
+        return arr[..., : self.chunk_size, :]  # openpi returns its full action horizon; keep our chunk
+
+    def sample_chunks(
+        self,
+        images: torch.Tensor,
+        states: torch.Tensor,
+        instructions: list[str],
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """(B, H, W, 3) uint8, (B, S), B prompts, noise (B, T, A) | None -> (B, T, A) float32."""
+        imgs = np.asarray(torch.as_tensor(images).cpu().numpy(), dtype=np.uint8)
+        sts = np.asarray(torch.as_tensor(states).cpu().numpy(), dtype=np.float32)
+        b = imgs.shape[0]
+        if sts.shape[0] != b or len(instructions) != b:
+            raise ValueError(
+                f"batch mismatch: {b} images, {sts.shape[0]} states, {len(instructions)} instructions"
+            )
+        if self.noise_key is not None and noise is None:
+            noise = torch.randn(b, self.chunk_size, self.action_dim, generator=generator)
+        nz = (
+            None
+            if noise is None or self.noise_key is None
+            else torch.as_tensor(noise).cpu().numpy().astype(np.float32)
+        )
+        image_key, state_key, prompt_key = self.keys
+        if self.batched:
+            obs: dict[str, Any] = {image_key: imgs, state_key: sts, prompt_key: list(instructions)}
+            if nz is not None:
+                obs[self.noise_key] = nz
+            self.requests += 1
+            return torch.from_numpy(self._chunk(self._client.infer(obs)[ACTIONS_KEY], b).copy())
+        out = []
+        for i in range(b):  # openpi's server takes one observation per request
+            obs = {image_key: imgs[i], state_key: sts[i], prompt_key: instructions[i]}
+            if nz is not None:
+                obs[self.noise_key] = nz[i]
+            self.requests += 1
+            out.append(self._chunk(self._client.infer(obs)[ACTIONS_KEY], None))
+        return torch.from_numpy(np.stack(out))
