@@ -1,0 +1,175 @@
+"""Test-time ensembling (paper §4.1): E verifiers with one architecture, differing only in their seeds, share
+ONE backbone pass; their context and action embeddings are averaged, re-normalised, then compared by cosine.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cover.backbones import Backbone
+from cover.backbones.base import check_images
+from cover.data.windows import ActionStats
+from cover.verifier import (
+    CheckpointError,
+    TextFeatureCache,
+    Verifier,
+    VerifierConfig,
+    VerifierHead,
+    check_batch,
+    check_head_fits,
+    checkpoint_meta,
+    checkpoint_tensors,
+    cosine_scores,
+    load_module_strict,
+    read_checkpoint,
+    read_checkpoint_meta,
+    resolve_backbone,
+    write_checkpoint,
+)
+
+
+def mean_embedding(embeddings: list[torch.Tensor]) -> torch.Tensor:
+    """E tensors (..., D), each L2-normalised -> their mean, re-normalised (..., D)."""
+    return F.normalize(torch.stack(embeddings).mean(0), dim=-1)
+
+
+class VerifierEnsemble(nn.Module):
+    """E verifier heads over one shared frozen backbone; the same methods as `Verifier`."""
+
+    def __init__(self, backbone: Backbone, heads: list[VerifierHead], config: VerifierConfig) -> None:
+        super().__init__()
+        if not heads:
+            raise ValueError("an ensemble needs at least one verifier head")
+        for i, head in enumerate(heads):
+            if head.config != config:
+                raise ValueError(f"ensemble member {i} has a different architecture than the ensemble config")
+            check_head_fits(head, backbone)
+        self.config = config
+        self.backbone = backbone
+        self.heads = nn.ModuleList(heads)
+        self.text_cache = TextFeatureCache()
+
+    @classmethod
+    def from_verifiers(cls, verifiers: list[Verifier]) -> VerifierEnsemble:
+        """Combine separately trained verifiers; the first one's backbone serves all members."""
+        if not verifiers:
+            raise ValueError("from_verifiers needs at least one verifier")
+        keys = {v.backbone.cache_key for v in verifiers}
+        if len(keys) != 1:
+            raise ValueError("ensemble members must share one backbone (same towers and preprocessing)")
+        if any(v.backbone.image_trainable for v in verifiers[1:]):
+            raise ValueError("members with end-to-end trained image towers cannot share one backbone pass")
+        return cls(verifiers[0].backbone, [v.head for v in verifiers], verifiers[0].config)
+
+    def __len__(self) -> int:
+        return len(self.heads)
+
+    # -- context -----------------------------------------------------------------------------------------------
+    def cache_texts(self, instructions: list[str]) -> None:
+        """Boot time: compute and keep the text-tower features of these instructions."""
+        self.text_cache.add(self.backbone, instructions)
+
+    def encode_context(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
+        """images (B, H, W, 3) uint8 + B instructions -> averaged f (B, D); one backbone pass for all members."""
+        check_images(images)
+        check_batch(images.shape[0], instructions)
+        image_tokens, image_mask = self.backbone.encode_images(images)
+        text_tokens, text_mask = self.text_cache.lookup(self.backbone, instructions)
+        return self.encode_context_features(image_tokens, image_mask, text_tokens, text_mask)
+
+    def encode_context_features(
+        self,
+        image_tokens: torch.Tensor,
+        image_mask: torch.Tensor,
+        text_tokens: torch.Tensor,
+        text_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """Precomputed tower features -> averaged, re-normalised f (B, D)."""
+        return mean_embedding([h.fuse(image_tokens, image_mask, text_tokens, text_mask) for h in self.heads])
+
+    # -- actions and scores ------------------------------------------------------------------------------------
+    def encode_actions(
+        self,
+        histories: torch.Tensor,
+        chunks: torch.Tensor,
+        history_mask: torch.Tensor | None = None,
+        chunk_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """histories (B,C,A), chunks (B,T,A) -> averaged, re-normalised a (B, D)."""
+        return mean_embedding(
+            [h.encode_actions(histories, chunks, history_mask, chunk_mask) for h in self.heads]
+        )
+
+    def score(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """context (B, D), actions (B, N, D) -> (B, N) cosine; also (D,), (N, D) -> (N,)."""
+        return cosine_scores(context, actions)
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        instructions: list[str],
+        histories: torch.Tensor,
+        chunks: torch.Tensor,
+        history_mask: torch.Tensor | None = None,
+        chunk_mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.encode_context(images, instructions), self.encode_actions(
+            histories, chunks, history_mask, chunk_mask
+        )
+
+    def set_action_stats(self, stats: ActionStats) -> None:
+        for head in self.heads:
+            head.set_action_stats(stats)
+
+    # -- checkpoints -------------------------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """config.json (type "ensemble", E members) + model.safetensors with keys members.<i>.*, atomically."""
+        meta = checkpoint_meta("ensemble", self.config, self.backbone, members=len(self.heads))
+        heads = {f"members.{i}.": h for i, h in enumerate(self.heads)}
+        return write_checkpoint(directory, meta, checkpoint_tensors(self.backbone, heads))
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | Path, backbone: Backbone | None = None, device: str | torch.device = "cpu"
+    ) -> VerifierEnsemble:
+        directory = Path(directory)
+        meta, tensors = read_checkpoint(directory, expected_type="ensemble")
+        members = meta.get("members")
+        if not isinstance(members, int) or members < 1:
+            raise read_error(directory, f"'members' must be a positive integer, got {members!r}")
+        backbone = resolve_backbone(meta, tensors, backbone, directory)
+        config: VerifierConfig = meta["config"]
+        extra = sorted(
+            {k.split(".")[1] for k in tensors if k.startswith("members.")} - {str(i) for i in range(members)}
+        )
+        if extra:
+            raise read_error(
+                directory, f"weights hold member {extra[0]} but config.json says members={members}"
+            )
+        heads = []
+        for i in range(members):
+            head = VerifierHead(config, backbone.image_dim, backbone.text_dim)
+            load_module_strict(head, tensors, f"members.{i}.", directory)
+            heads.append(head)
+        return cls(backbone, heads, config).to(device)
+
+
+def read_error(directory: Path, message: str) -> CheckpointError:
+    return CheckpointError(f"{directory}: {message}")
+
+
+def load_verifier(
+    directory: str | Path, backbone: Backbone | None = None, device: str | torch.device = "cpu"
+) -> Verifier | VerifierEnsemble:
+    """Load whichever was saved in `directory`: a single `Verifier` or a `VerifierEnsemble`."""
+    meta = read_checkpoint_meta(directory)
+    if meta["type"] == "ensemble":
+        return VerifierEnsemble.from_pretrained(directory, backbone=backbone, device=device)
+    return Verifier.from_pretrained(directory, backbone=backbone, device=device)
+
+
+__all__ = ["VerifierEnsemble", "load_verifier", "mean_embedding"]
