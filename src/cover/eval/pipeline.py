@@ -24,6 +24,7 @@ from cover.eval import offline as off
 from cover.eval import scaling as sc
 from cover.eval import sweeps as sw
 from cover.eval.artifacts import write_config, write_json_atomic
+from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +39,9 @@ class DemoConfig:
     preset: str = "quick"  # name recorded in the manifest
     out: str = str(DEFAULT_OUT)  # artifacts folder (fixed, so `cover eval` finds the last demo's checkpoints)
     data_source: str = "sim"  # "sim" (MuJoCo expert demos, LeRobot v3) or "synthetic" (cover.data.synthetic)
-    episodes_per_task: int = 6  # expert demos per training task (sim)
+    episodes: int = 120  # expert demonstrations generated (sim)
+    bank_size: int = 16  # training rephrases per template (the paper's 16x)
+    heldout_phrasings: int = 8  # extra rephrases per template kept out of training, for held-out evaluation
     synthetic_preset: str = "small"  # cover.data.synthetic preset when data_source = "synthetic"
     heldout_fraction: float = 0.2  # share of episodes (unseen layouts) held out from all training
     policy_preset: str = "tiny"  # cover.policies.training.TRAIN_PRESETS key
@@ -65,7 +68,7 @@ class DemoConfig:
 QUICK = DemoConfig()
 FULL = DemoConfig(
     preset="full",
-    episodes_per_task=30,
+    episodes=600,
     policy_preset="default",
     policy_time_limit_s=200.0,
     verifier_preset="small",
@@ -114,6 +117,20 @@ def load_manifest(out: str | Path = DEFAULT_OUT) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+def state_from_manifest(manifest: dict[str, Any], out: str | Path | None = None) -> DemoState:
+    """Reload the data a finished demo run trained and evaluated on."""
+    from cover.data.windows import WindowDataset
+
+    d = manifest.get("data")
+    if not d:
+        raise ValueError("the manifest records no data stage; rerun `cover demo`")
+    state = DemoState(out=Path(out) if out else Path(d["train"]).parent.parent, manifest=manifest)
+    state.train, state.heldout = WindowDataset.load(d["train"]), WindowDataset.load(d["heldout"])
+    state.bank = json.loads(Path(d["bank"]).read_text())
+    state.heldout_phrasings = json.loads(Path(d["heldout_phrasings"]).read_text())
+    return state
+
+
 # ---------------------------------------------------------------- stage 1: data
 def stage_data(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """Training and held-out windows plus the training rephrase bank and held-out phrasings."""
@@ -126,12 +143,22 @@ def stage_data(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         full_bank = synthetic.rephrase_bank()
         source = {"kind": "synthetic", "preset": cfg.synthetic_preset}
     else:
-        raise NotImplementedError("sim data source is wired in stage_data_sim")
-    # held-out phrasings: the last quarter of each template's rephrases is never trained on
+        from cover.data.generate import generate_dataset
+        from cover.data.lerobot import load_windows
+        from cover.rephrase.bank import build_bank
+
+        root = folder / "lerobot"
+        advance = hooks.stage("expert demonstrations", None)
+        generate_dataset(root, episodes=cfg.episodes, seed=cfg.seed)
+        advance(1)
+        data = load_windows(root, history=DEFAULT_HISTORY, chunk=DEFAULT_CHUNK)
+        full_bank = build_bank(data.tasks, n=cfg.bank_size + cfg.heldout_phrasings, seed=cfg.seed)
+        source = {"kind": "sim", "lerobot": str(root), "episodes": cfg.episodes}
+    # held-out phrasings: the tail of each template's rephrases is never trained on
     bank, held = {}, {}
     for template, reps in full_bank.items():
-        cut = max(1, len(reps) - max(1, len(reps) // 4))
-        bank[template], held[template] = reps[:cut], reps[cut:]
+        n_held = min(cfg.heldout_phrasings, max(1, len(reps) // 4))
+        bank[template], held[template] = reps[: len(reps) - n_held], reps[len(reps) - n_held :]
     train, heldout = data.split_by_episode(cfg.heldout_fraction, seed=cfg.seed)
     state.train, state.heldout, state.bank, state.heldout_phrasings = train, heldout, bank, held
     train.save(folder / "train.npz")
@@ -194,18 +221,19 @@ def heldout_instructions(data: Any, phrasings: dict[str, list[str]] | None, seed
     return out
 
 
-def stage_scaling(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
+def scaling_run(state: DemoState, cfg: sc.ScalingConfig, folder: Path, hooks: Hooks | None = None) -> sc.ScalingResult:
     """Oracle NRMSE vs k and FLOPs for the four strategies on held-out tuples (paper §3)."""
+    import torch
+
     from cover.eval.compute import count_flops
     from cover.eval.metrics import action_range
 
+    hooks = hooks or Hooks()
     policy = load_policy(state, "base")
-    data, idx = off.subsample(state.heldout, cfg.scaling.num_tuples, cfg.seed + 7)
+    data, _ = off.subsample(state.heldout, cfg.num_tuples, cfg.seed + 7)
     instructions = [data.instruction(i) for i in range(len(data))]
-    rephrases = _rephrases_for(instructions, state, max(cfg.scaling.ks))
+    rephrases = _rephrases_for(instructions, state, max(cfg.ks))
     scale = action_range(state.train.chunks, state.train.chunk_mask)
-    import torch
-
     _, flops = count_flops(
         policy.sample_chunks,
         torch.from_numpy(data.images[:1]),
@@ -217,12 +245,21 @@ def stage_scaling(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     advance = hooks.stage("scaling analysis", len(data))
     result = sc.run_scaling(
         policy, data.images, data.states, data.chunks, data.chunk_mask, instructions, rephrases, scale,
-        float(flops), cfg.scaling, progress=advance,
+        float(flops), cfg, progress=advance,
     )
-    folder = state.out / "scaling"
     write_json_atomic(folder / "scaling.json", result.to_dict())
-    write_config(folder, cfg.scaling)
+    write_config(folder, cfg)
     sc.plot_scaling(result, folder / "scaling.png")
+    return result
+
+
+def scaling_from_manifest(manifest: dict[str, Any], cfg: sc.ScalingConfig, out: str | Path) -> sc.ScalingResult:
+    return scaling_run(state_from_manifest(manifest), cfg, Path(out))
+
+
+def stage_scaling(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
+    folder = state.out / "scaling"
+    result = scaling_run(state, cfg.scaling, folder, hooks)
     state.manifest["scaling"] = {"json": str(folder / "scaling.json"), "plot": str(folder / "scaling.png")}
     _save_manifest(state)
     hooks.done("scaling", ", ".join(f"{s}: b={b:.3f}" for s, (_, b) in result.fits_k.items()))
@@ -237,6 +274,301 @@ def _rephrases_for(instructions: list[str], state: DemoState, n: int) -> list[li
             pool = [ins]
         out.append([pool[i % len(pool)] for i in range(n)])
     return out
+
+
+# ---------------------------------------------------------------- stage 4: offline metrics
+def load_verifier_from(manifest: dict[str, Any]) -> Any:
+    from cover.ensemble import load_verifier
+
+    v = load_verifier(manifest["verifier"]["dir"])
+    v.eval()
+    return v
+
+
+def offline_run(state: DemoState, cfg: off.OfflineConfig, folder: Path, with_policy: bool = True, hooks: Hooks | None = None,
+                seed: int = 0) -> dict[str, Any]:
+    """Offline metrics for the state's verifier on its held-out windows; writes folder/offline.json."""
+    hooks = hooks or Hooks()
+    verifier = load_verifier_from(state.manifest)
+    policy = load_policy(state, "base") if with_policy else None
+    instructions = heldout_instructions(state.heldout, state.heldout_phrasings, seed + 3)
+    advance = hooks.stage("offline metrics", 3 if with_policy else 2)
+    result = off.evaluate_offline(verifier, state.heldout, cfg, instructions, policy, lambda _: advance(1))
+    # the same windows under their template instructions, to show what the phrasing shift costs
+    result["template_top1_retrieval"] = off.evaluate_offline(verifier, state.heldout, cfg)["top1_retrieval"]
+    write_json_atomic(folder / "offline.json", result)
+    write_config(folder, cfg)
+    return result
+
+
+def offline_from_manifest(manifest: dict[str, Any], cfg: off.OfflineConfig, out: str | Path, with_policy: bool = True):
+    return offline_run(state_from_manifest(manifest), cfg, Path(out), with_policy)
+
+
+def stage_offline(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
+    """Retrieval@64, P/R/F1 and selected RMSE vs candidates on unseen layouts under held-out phrasings."""
+    folder = state.out / "offline"
+    result = offline_run(state, cfg.offline, folder, True, hooks, cfg.seed)
+    state.manifest["offline"] = {"json": str(folder / "offline.json"), "summary": _offline_summary(result)}
+    _save_manifest(state)
+    hooks.done("offline", state.manifest["offline"]["summary"])
+
+
+def _offline_summary(r: dict[str, Any]) -> str:
+    b = r["binary"]
+    return (
+        f"top-1 retrieval {100 * r['top1_retrieval']:.1f}% (pool {r['pool_size']}, chance {100 * r['top1_chance']:.1f}%), "
+        f"P/R/F1 {b['precision']:.3f}/{b['recall']:.3f}/{b['f1']:.3f}"
+    )
+
+
+# ---------------------------------------------------------------- stage 6: closed loop
+def closed_loop_from_manifest(
+    manifest: dict[str, Any],
+    cfg: cl.ClosedLoopConfig,
+    out_dir: str | Path,
+    instructions_file: str | None = None,
+    num_rephrases: int = 8,
+    num_samples: int = 5,
+    progress: Callable[[int], None] | None = None,
+    env_factory: Any = None,
+) -> dict[str, Any]:
+    """The closed-loop table over the manifest's checkpoints (paper appendix table; K = 8, M = 5 by default).
+
+    Default instructions: the red-team set with the paper's rephrases; `instructions_file` ({task: [...]})
+    switches to those instructions with offline scene-grounded rephrases.
+    """
+    from cover.eval.agents import CoverAgents, load_instruction_file, redteam_plan
+
+    if instructions_file:
+        instructions = load_instruction_file(instructions_file)
+        fixed, random = {}, {}
+    else:
+        instructions, fixed, random = redteam_plan(list(cfg.tasks))
+    agents = CoverAgents(
+        policies={k: v["dir"] for k, v in manifest["policies"].items()},
+        verifier=manifest["verifier"]["dir"],
+        num_rephrases=num_rephrases,
+        num_samples=num_samples,
+        fixed_rephrases=fixed,
+        random_rephrase=random,
+    )
+    out = Path(out_dir)
+    results = cl.run_closed_loop(cfg, agents, instructions, out, env_factory=env_factory, progress=progress)
+    episodes = cl.load_episodes(out / "episodes.jsonl")
+    results["scores_plot"] = None
+    row = "base+cover" if "base+cover" in cfg.rows else None
+    if cl.plot_scores_over_time(episodes, out / "scores_over_time.png", row=row):
+        results["scores_plot"] = str(out / "scores_over_time.png")
+    write_config(out, {"closed_loop": cfg, "num_rephrases": num_rephrases, "num_samples": num_samples,
+                       "instructions_file": instructions_file, "checkpoints": agents})
+    return results
+
+
+def stage_closed_loop(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
+    if cfg.data_source != "sim":
+        state.manifest["closed_loop"] = {
+            "skipped": "Skipped: the synthetic data source has no simulator to roll out in (use data_source=sim)."
+        }
+        _save_manifest(state)
+        return
+    c = cfg.closed_loop
+    total = len(c.rows) * len(c.tasks) * len(c.seeds) * c.episodes
+    advance = hooks.stage("closed loop", total)
+    folder = state.out / "closed_loop"
+    results = closed_loop_from_manifest(state.manifest, c, folder, progress=advance)
+    state.manifest["closed_loop"] = {
+        "json": str(folder / "results.json"),
+        "scores_plot": results.get("scores_plot"),
+        "diagnosis": diagnose(results, state.manifest),
+    }
+    _save_manifest(state)
+    rows = results["rows"]
+    hooks.done(
+        "closed loop",
+        ", ".join(f"{r}: ID {v['id_avg']:.0f} / OOD {v['ood_avg']:.0f}" for r, v in rows.items() if v["id_avg"] is not None),
+    )
+
+
+def diagnose(results: dict[str, Any], manifest: dict[str, Any]) -> str:
+    """When base + CoVer does not beat base by >= 15 points, the numbers that say why."""
+    rows = results["rows"]
+    if "base" not in rows or "base+cover" not in rows or rows["base"]["id_avg"] is None:
+        return ""
+    avg = lambda r: np.nanmean([v for v in (rows[r]["id_avg"], rows[r]["ood_avg"]) if v is not None])  # noqa: E731
+    gain = float(avg("base+cover") - avg("base"))
+    lines = [f"base + CoVer vs base: {gain:+.1f} points (mean of ID and OOD averages)."]
+    if gain >= 15:
+        return lines[0]
+    lines.append("It is below the paper's >= 15-point gap; the evidence on the three usual causes:")
+    offline = _read(manifest.get("offline", {}).get("json"))
+    if offline:
+        lines.append(
+            f"- verifier accuracy: held-out top-1 retrieval {100 * offline['top1_retrieval']:.1f}% "
+            f"(chance {100 * offline['top1_chance']:.1f}%), F1 {offline['binary']['f1']:.3f}"
+            + (
+                f"; selected-chunk RMSE {offline['candidates']['selected'].get('1', float('nan')):.4f} (n=1) -> "
+                f"{offline['candidates']['selected'].get(str(max(int(k) for k in offline['candidates']['selected'])), float('nan')):.4f} "
+                f"(n=max), oracle {offline['candidates']['oracle'].get(str(max(int(k) for k in offline['candidates']['oracle'])), float('nan')):.4f}"
+                if offline.get("candidates") else ""
+            )
+            + "."
+        )
+    scaling = _read(manifest.get("scaling", {}).get("json"))
+    if scaling:
+        e = scaling["errors"]
+        lines.append(
+            "- policy diversity: oracle NRMSE from k=1 to k=max falls "
+            + ", ".join(f"{s} {v[0]:.4f} -> {v[-1]:.4f}" for s, v in e.items())
+            + " (little drop = little to choose from)."
+        )
+    base_ok = rows["base"]["id_avg"], rows["base"]["ood_avg"]
+    rnd = rows.get("base+random_rephrase", {})
+    lines.append(
+        f"- rephrase quality: base {base_ok[0]:.1f} / {base_ok[1]:.1f} vs one random paper rephrase "
+        f"{rnd.get('id_avg') or float('nan'):.1f} / {rnd.get('ood_avg') or float('nan'):.1f} (ID / OOD); "
+        "rephrases that do not move the policy toward the task cannot be selected into success."
+    )
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- stage 8: report
+def _read(path: str | None) -> Any:
+    return json.loads(Path(path).read_text()) if path and Path(path).is_file() else None
+
+
+def _rel(path: str, out: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(out.resolve()))
+    except ValueError:
+        return str(path)
+
+
+def stage_report(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
+    """report.md with every table beside the paper's numbers and the plots next to it."""
+    from cover.eval import report as rp
+
+    m, out = state.manifest, state.out
+    sections: list[tuple[str, str]] = []
+    d = m.get("data", {})
+    timing = ", ".join(f"{k} {v:.0f} s" for k, v in m.get("timings_s", {}).items())
+    sections.append(
+        (
+            "Run",
+            f"Preset `{cfg.preset}`, data source `{d.get('source', {}).get('kind', '?')}`: "
+            f"{d.get('train_windows', '?')} training windows ({d.get('train_episodes', '?')} episodes), "
+            f"{d.get('heldout_windows', '?')} held-out windows ({d.get('heldout_episodes', '?')} unseen-layout episodes). "
+            f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`).",
+        )
+    )
+    closed = _read(m.get("closed_loop", {}).get("json"))
+    if closed:
+        rates = closed.get("decisions_per_second", {})
+        rate_txt = ", ".join(f"{r}: {v:.2f}/s" for r, v in rates.items())
+        body = [
+            "Success rate (%) under red-team instructions, mean ± std over seeds; paper columns are the "
+            "paper's SIMPLER numbers (π0 base policy) for the matching row.",
+            "",
+            rp.closed_loop_markdown(closed),
+            "",
+            f"{closed.get('episodes', '?')} episodes in {closed.get('wall_time_s', 0):.0f} s. "
+            f"Chunk decisions per second (one torch thread per worker): {rate_txt}.",
+        ]
+        if m["closed_loop"].get("scores_plot"):
+            body += ["", f"![verifier scores]({_rel(m['closed_loop']['scores_plot'], out)})"]
+        if m["closed_loop"].get("diagnosis"):
+            body += ["", m["closed_loop"]["diagnosis"]]
+        sections.append(("Closed loop", "\n".join(body)))
+    elif m.get("closed_loop", {}).get("skipped"):
+        sections.append(("Closed loop", m["closed_loop"]["skipped"]))
+    offline = _read(m.get("offline", {}).get("json"))
+    if offline:
+        b = offline["binary"]
+        rows = [
+            ["top-1 retrieval (held-out phrasing)", f"{100 * offline['top1_retrieval']:.1f}%", "–"],
+            ["top-1 retrieval (template instruction)", f"{100 * offline.get('template_top1_retrieval', float('nan')):.1f}%", "–"],
+            ["chance (1 / pool)", f"{100 * offline['top1_chance']:.1f}%", "1.6%"],
+            ["precision", f"{b['precision']:.3f}", f"{rp.PAPER_PRF['precision']:.3f}"],
+            ["recall", f"{b['recall']:.3f}", f"{rp.PAPER_PRF['recall']:.3f}"],
+            ["F1", f"{b['f1']:.3f}", f"{rp.PAPER_PRF['f1']:.3f}"],
+        ]
+        body = [
+            f"{offline['num_queries']} held-out windows from unseen layouts, instructions replaced by phrasings never "
+            f"trained on; pool of {offline['pool_size']} (ground truth + distractors from other episodes). "
+            f"P/R/F1: ground truth vs a random other-episode action window, threshold {b['threshold']:.3f} chosen on "
+            f"{b['val_windows']} validation windows and applied to {b['test_windows']} others.",
+            "",
+            rp.markdown_table(["metric", "ours", "paper"], rows),
+        ]
+        cand = offline.get("candidates")
+        if cand:
+            ns = sorted(int(n) for n in cand["selected"])
+            body += [
+                "",
+                f"RMSE of the verifier-selected chunk among n base-policy candidates ({cand['num_queries']} windows; "
+                "env units, ours) vs the paper's table (Bridge, its units); oracle = best of n by ground truth.",
+                "",
+                rp.markdown_table(
+                    ["# actions", "selected RMSE", "oracle RMSE", "paper RMSE"],
+                    [
+                        [n, cand["selected"][str(n)] if str(n) in cand["selected"] else cand["selected"][n],
+                         cand["oracle"][str(n)] if str(n) in cand["oracle"] else cand["oracle"][n],
+                         rp.PAPER_SELECTED_RMSE.get(n, "–")]
+                        for n in ns
+                    ],
+                ),
+            ]
+        sections.append(("Offline verifier metrics", "\n".join(body)))
+    scaling = _read(m.get("scaling", {}).get("json"))
+    if scaling:
+        rows = []
+        for s_name, errs in scaling["errors"].items():
+            fk = scaling["fits_k"][s_name]
+            ff = scaling["fits_flops"].get(s_name)
+            rows.append([s_name, f"{errs[0]:.4f}", f"{errs[-1]:.4f}", f"{fk['b']:.3f}", f"{fk['a']:.4f}",
+                         "–" if ff is None else f"{ff['b']:.3f}"])
+        body = [
+            f"Oracle NRMSE (best of k, each dimension divided by its range) over {scaling['num_tuples']} held-out "
+            f"tuples; k = {scaling['ks']}. Power law log e = log a + b log k. Policy forward: "
+            f"{scaling['policy_flops_per_sample']:.3g} FLOPs per sample.",
+            "",
+            rp.markdown_table(
+                ["strategy", f"e(k={scaling['ks'][0]})", f"e(k={scaling['ks'][-1]})", "b (vs k)", "a", "b (vs FLOPs)"], rows
+            ),
+            "",
+            f"![scaling]({_rel(m['scaling']['plot'], out)})",
+        ]
+        sections.append(("Test-time scaling (paper §3)", "\n".join(body)))
+    sweeps = _read(m.get("sweeps", {}).get("json"))
+    if sweeps:
+        rows = [[axis, ", ".join(f"{v}: {100 * acc:.1f}%" for v, acc in vals)] for axis, vals in sweeps.items()]
+        body = [
+            "Top-1 retrieval (held-out phrasing, pool of 64) as one knob changes, the rest at the base verifier config.",
+            "",
+            rp.markdown_table(["axis", "value: top-1"], rows),
+            "",
+            f"![sweeps]({_rel(m['sweeps']['plot'], out)})",
+        ]
+        sections.append(("Verifier scaling sweeps (paper §4.1)", "\n".join(body)))
+    compute = _read(m.get("compute", {}).get("json"))
+    if compute:
+        rows = [[c["name"], f"{c['total_flops']:.3g}", f"{c['relative']:.2f}x", c["note"]] for c in compute]
+        paper_rows = [[k, f"{v[0]:.2g}", f"{v[1]:.1f}x"] for k, v in rp.PAPER_COMPUTE.items()]
+        body = [
+            "Training FLOPs of the runs made (measured with torch's FLOP counter per sample × samples seen, plus "
+            "one-time frozen-tower forwards):",
+            "",
+            rp.markdown_table(["run", "total FLOPs", "relative", "how"], rows),
+            "",
+            "Paper (6ND estimate for π0, per-sample passes for CoVer):",
+            "",
+            rp.markdown_table(["run", "total FLOPs", "relative"], paper_rows),
+        ]
+        sections.append(("Training compute", "\n".join(body)))
+    path = rp.write_report(out, sections)
+    m["report"] = str(path)
+    _save_manifest(state)
+    hooks.done("report", str(path))
 
 
 # ---------------------------------------------------------------- the whole run

@@ -1,0 +1,123 @@
+"""`cover eval offline | scaling | closed-loop | sweeps`: thin verbs over the demo's checkpoints (manifest.json)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from cover.eval import closed_loop as cl
+from cover.eval import pipeline as pl
+from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, closed_loop_markdown
+
+
+def _setup_logging() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+
+@dataclass(frozen=True)
+class ClosedLoopArgs:
+    """Closed-loop success table (paper appendix table) over the last demo's checkpoints."""
+
+    out: str = "artifacts/eval/closed_loop"  # results.json, episodes.jsonl, videos/, scores_over_time.png
+    artifacts: str = str(pl.DEFAULT_OUT)  # folder of the demo run whose manifest.json names the checkpoints
+    instructions: str = ""  # JSON {task id: [instruction, ...]}; "" = the packaged red-team set
+    rows: tuple[str, ...] = ROWS  # which table rows to run
+    tasks: tuple[str, ...] = ID_TASKS + OOD_TASKS  # which tasks
+    episodes: int = 10  # rollouts per (row, task, instruction, seed)
+    seeds: tuple[int, ...] = (0, 1, 2)  # mean ± std over these
+    num_rephrases: int = 8  # K
+    num_samples: int = 5  # M
+    workers: int = 2  # processes, one torch thread each
+    videos_per_cell: int = 1  # videos saved per (row, task)
+    max_chunks: int = 0  # cap on chunk decisions per episode; 0 = the environment's time limit
+
+
+def closed_loop(argv: list[str]) -> None:
+    args = tyro.cli(ClosedLoopArgs, args=argv)
+    _setup_logging()
+    cfg = cl.ClosedLoopConfig(
+        rows=args.rows, tasks=args.tasks, episodes=args.episodes, seeds=args.seeds, workers=args.workers,
+        videos_per_cell=args.videos_per_cell, max_chunks=args.max_chunks,
+    )
+    from tqdm import tqdm
+
+    total = len(cfg.rows) * len(cfg.tasks) * len(cfg.seeds) * cfg.episodes
+    if args.instructions:
+        from cover.eval.agents import load_instruction_file
+
+        total *= max(len(v) for v in load_instruction_file(args.instructions).values())
+    with tqdm(total=total, desc="closed loop", unit="episode") as bar:
+        results = pl.closed_loop_from_manifest(
+            pl.load_manifest(args.artifacts), cfg, args.out, args.instructions or None,
+            args.num_rephrases, args.num_samples, progress=bar.update,
+        )
+    print(closed_loop_markdown(results))
+    print("chunk decisions per second:", json.dumps({k: round(v, 3) for k, v in results["decisions_per_second"].items()}))
+    print(f"results: {Path(args.out) / 'results.json'}")
+
+
+@dataclass(frozen=True)
+class OfflineArgs:
+    """Offline verifier metrics on the demo's held-out windows."""
+
+    artifacts: str = str(pl.DEFAULT_OUT)  # demo run folder (manifest.json)
+    out: str = "artifacts/eval/offline"  # offline.json
+    max_queries: int = 1000  # held-out windows evaluated
+    pool_size: int = 64  # retrieval pool
+    with_policy: bool = True  # also the selected-RMSE-vs-candidates table (needs the base policy)
+    seed: int = 0
+
+
+def offline(argv: list[str]) -> None:
+    args = tyro.cli(OfflineArgs, args=argv)
+    _setup_logging()
+    cfg = dataclasses.replace(pl.off.FULL, max_queries=args.max_queries, pool_size=args.pool_size, seed=args.seed)
+    result = pl.offline_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, args.with_policy)
+    print(pl._offline_summary(result))
+    print(f"results: {Path(args.out) / 'offline.json'}")
+
+
+@dataclass(frozen=True)
+class ScalingArgs:
+    """Test-time scaling analysis (oracle NRMSE vs k and FLOPs) with the demo's base policy."""
+
+    artifacts: str = str(pl.DEFAULT_OUT)  # demo run folder (manifest.json)
+    out: str = "artifacts/eval/scaling"  # scaling.json + scaling.png
+    num_tuples: int = 1000  # held-out (s, a*, I) tuples (paper: 1,000)
+    ks: tuple[int, ...] = (1, 2, 4, 8, 16, 32)  # candidate counts
+    seed: int = 0
+
+
+def scaling(argv: list[str]) -> None:
+    args = tyro.cli(ScalingArgs, args=argv)
+    _setup_logging()
+    cfg = dataclasses.replace(pl.sc.FULL, num_tuples=args.num_tuples, ks=args.ks, seed=args.seed)
+    result = pl.scaling_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out)
+    for s, (a, b) in result.fits_k.items():
+        print(f"{s:>10}: e(k) = {a:.4f} * k^{b:.3f}   e(k=1) {result.errors[s][0]:.4f}  e(k={result.ks[-1]}) {result.errors[s][-1]:.4f}")
+    print(f"results: {Path(args.out) / 'scaling.json'}")
+
+
+@dataclass(frozen=True)
+class SweepArgs:
+    """Verifier scaling sweeps (paper Fig. 4) on the demo's data."""
+
+    artifacts: str = str(pl.DEFAULT_OUT)  # demo run folder (manifest.json)
+    out: str = "artifacts/eval/sweeps"  # sweeps.json + sweeps.png
+    preset: str = "quick"  # sweep sizes: quick | full
+    seed: int = 0
+
+
+def sweeps(argv: list[str]) -> None:
+    args = tyro.cli(SweepArgs, args=argv)
+    _setup_logging()
+    cfg = pl.sw.QUICK if args.preset == "quick" else pl.sw.FULL
+    result = pl.sweeps_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, seed=args.seed)
+    for axis, vals in result.items():
+        print(f"{axis:>14}: " + ", ".join(f"{v}: {100 * acc:.1f}%" for v, acc in vals))
+    print(f"results: {Path(args.out) / 'sweeps.json'}")
