@@ -155,7 +155,7 @@ class VerifierEnsemble(nn.Module):
             head = VerifierHead(config, backbone.image_dim, backbone.text_dim)
             load_module_strict(head, tensors, f"members.{i}.", directory)
             heads.append(head)
-        return cls(backbone, heads, config).to(device)
+        return cls(backbone, heads, config).to(device).eval()
 
 
 def read_error(directory: Path, message: str) -> CheckpointError:

@@ -1,0 +1,123 @@
+"""Test-time ensembles (paper §4.1): one backbone pass, embeddings averaged then re-normalised."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cover.backbones import Backbone, build_backbone
+from cover.ensemble import VerifierEnsemble, load_verifier, mean_embedding
+from cover.types import ActionSpec
+from cover.verifier import Verifier, VerifierConfig, VerifierHead
+
+SPEC = ActionSpec(dim=7, history=6, chunk=4)
+CFG = VerifierConfig.preset("debug", actions=SPEC)
+TASKS = ["pick up the red can", "open the top drawer", "wipe the table"]
+
+
+@pytest.fixture(scope="module")
+def backbone() -> Backbone:
+    return build_backbone(CFG.backbone)
+
+
+def heads(backbone: Backbone, n: int) -> list[VerifierHead]:
+    out = []
+    for seed in range(n):
+        torch.manual_seed(seed)  # members differ only in their seed (paper §4.1)
+        out.append(VerifierHead(CFG, backbone.image_dim, backbone.text_dim).eval())
+    return out
+
+
+def batch(b: int = 3, n: int = 5) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    images = torch.randint(0, 256, (b, 40, 40, 3), dtype=torch.uint8, generator=g)
+    return images, torch.randn(b * n, 6, 7, generator=g), torch.randn(b * n, 4, 7, generator=g)
+
+
+def test_ensemble_of_one_equals_the_single_verifier(backbone: Backbone) -> None:
+    (head,) = heads(backbone, 1)
+    single, ens = Verifier(CFG, backbone, head).eval(), VerifierEnsemble(backbone, [head], CFG).eval()
+    images, h, c = batch()
+    with torch.no_grad():
+        fs, fe = single.encode_context(images, TASKS), ens.encode_context(images, TASKS)
+        as_, ae = single.encode_actions(h, c), ens.encode_actions(h, c)
+        torch.testing.assert_close(fe, fs)
+        torch.testing.assert_close(ae, as_)
+        torch.testing.assert_close(
+            ens.score(fe, ae.reshape(3, 5, -1)), single.score(fs, as_.reshape(3, 5, -1))
+        )
+
+
+def test_averaging_matches_a_manual_computation(backbone: Backbone) -> None:
+    members = heads(backbone, 3)
+    ens = VerifierEnsemble(backbone, members, CFG).eval()
+    images, h, c = batch()
+    with torch.no_grad():
+        it, im = backbone.encode_images(images)
+        tt, tm = backbone.encode_texts(TASKS)
+        f_manual = sum(m.fuse(it, im, tt, tm) for m in members) / 3
+        f_manual = f_manual / f_manual.norm(dim=-1, keepdim=True)
+        a_manual = sum(m.encode_actions(h, c) for m in members) / 3
+        a_manual = a_manual / a_manual.norm(dim=-1, keepdim=True)
+        s_manual = torch.einsum("bd,bnd->bn", f_manual, a_manual.reshape(3, 5, -1))
+        f, a = ens.encode_context(images, TASKS), ens.encode_actions(h, c)
+        s = ens.score(f, a.reshape(3, 5, -1))
+        # members disagree, so the ensemble is not any one of them
+        assert (members[0].fuse(it, im, tt, tm) - f).abs().max() > 1e-3
+    torch.testing.assert_close(f, f_manual, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(a, a_manual, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(s, s_manual, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(mean_embedding([F.normalize(torch.ones(4), dim=0)] * 2), torch.full((4,), 0.5))
+
+
+def test_one_backbone_pass_for_all_members(backbone: Backbone, monkeypatch: pytest.MonkeyPatch) -> None:
+    ens = VerifierEnsemble(backbone, heads(backbone, 4), CFG).eval()
+    calls = {"images": 0, "texts": 0}
+    real_images, real_texts = backbone.encode_images, backbone.encode_texts
+
+    def count_images(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        calls["images"] += 1
+        return real_images(x)
+
+    def count_texts(x: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        calls["texts"] += 1
+        return real_texts(x)
+
+    monkeypatch.setattr(backbone, "encode_images", count_images)
+    monkeypatch.setattr(backbone, "encode_texts", count_texts)
+    images, _, _ = batch()
+    ens.cache_texts(TASKS)
+    with torch.no_grad():
+        ens.encode_context(images, TASKS)
+        ens.encode_context(images, TASKS)
+    assert calls == {"images": 2, "texts": 1}  # texts came from the boot-time cache
+
+
+def test_checkpoint_round_trip_and_detection(tmp_path: Path, backbone: Backbone) -> None:
+    ens = VerifierEnsemble(backbone, heads(backbone, 3), CFG).eval()
+    ens.save_pretrained(tmp_path / "ens")
+    Verifier(CFG, backbone, heads(backbone, 1)[0]).save_pretrained(tmp_path / "one")
+    loaded = load_verifier(tmp_path / "ens", backbone=backbone)
+    assert isinstance(loaded, VerifierEnsemble) and len(loaded) == 3
+    assert isinstance(load_verifier(tmp_path / "one", backbone=backbone), Verifier)
+    images, h, c = batch()
+    with torch.no_grad():
+        s0 = ens.score(ens.encode_context(images, TASKS), ens.encode_actions(h, c).reshape(3, 5, -1))
+        s1 = loaded.score(loaded.encode_context(images, TASKS), loaded.encode_actions(h, c).reshape(3, 5, -1))
+    torch.testing.assert_close(s1, s0, rtol=0, atol=0)
+
+
+def test_from_verifiers_and_bad_members(backbone: Backbone) -> None:
+    vs = [Verifier(CFG, backbone, h) for h in heads(backbone, 2)]
+    ens = VerifierEnsemble.from_verifiers(vs)
+    assert ens.backbone is backbone and len(ens) == 2
+    with pytest.raises(ValueError, match="at least one"):
+        VerifierEnsemble(backbone, [], CFG)
+    other = VerifierConfig.preset("debug", actions=ActionSpec(dim=7, history=2, chunk=4))
+    with pytest.raises(ValueError, match="member 1 has a different architecture"):
+        VerifierEnsemble(
+            backbone, [vs[0].head, VerifierHead(other, backbone.image_dim, backbone.text_dim)], CFG
+        )
