@@ -1,0 +1,224 @@
+"""FlowPolicy: batched explicit-noise sampling, the text cache, checkpoints and their errors."""
+
+from __future__ import annotations
+
+import json
+import zlib
+
+import numpy as np
+import pytest
+import torch
+
+from cover.data.windows import ActionStats, WindowDataset
+from cover.policies.base import ChunkPolicy
+from cover.policies.flow import POLICY_PRESETS, FlowPolicy, PolicyConfig, flow_interpolate
+
+TASKS = ["put the red block on the left", "put the blue block on the right"]
+
+
+class FakeText:
+    """Deterministic stand-in for the frozen MiniLM tower: a few seeded tokens per string; counts calls."""
+
+    dim = 384
+
+    def __init__(self) -> None:
+        self.seen: list[str] = []
+
+    def encode_texts(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        self.seen.extend(texts)
+        lengths = [2 + len(t.split()) % 3 for t in texts]
+        out = torch.zeros(len(texts), max(lengths), self.dim)
+        mask = torch.zeros(len(texts), max(lengths), dtype=torch.bool)
+        for i, (t, n) in enumerate(zip(texts, lengths)):
+            g = torch.Generator().manual_seed(zlib.crc32(t.encode()))
+            out[i, :n] = torch.randn(n, self.dim, generator=g)
+            mask[i, :n] = True
+        return out, mask
+
+
+def make_dataset(n_episodes: int = 12, length: int = 8, size: int = 32, seed: int = 0) -> WindowDataset:
+    """Two coloured squares; the chunk moves toward the square the instruction names (task = episode % 2)."""
+    rng = np.random.default_rng(seed)
+    rows: dict[str, list] = {
+        k: [] for k in ("images", "states", "chunks", "task_index", "episode", "timestep")
+    }
+    for ep in range(n_episodes):
+        pos = rng.integers(4, size - 4, size=(2, 2))
+        img = np.zeros((size, size, 3), np.uint8)
+        for k, channel in ((0, 0), (1, 2)):
+            img[pos[k, 0] - 2 : pos[k, 0] + 2, pos[k, 1] - 2 : pos[k, 1] + 2, channel] = 255
+        task = ep % 2
+        chunk = np.zeros((4, 7), np.float32)
+        chunk[:, :2] = (pos[task] - size / 2) / size
+        chunk[:, 6] = task
+        for t in range(length):
+            rows["images"].append(img)
+            rows["states"].append(rng.normal(size=3).astype(np.float32))
+            rows["chunks"].append(chunk)
+            rows["task_index"].append(task)
+            rows["episode"].append(ep)
+            rows["timestep"].append(t)
+    n = len(rows["images"])
+    return WindowDataset(
+        images=np.stack(rows["images"]),
+        states=np.stack(rows["states"]),
+        histories=np.zeros((n, 6, 7), np.float32),
+        history_mask=np.zeros((n, 6), bool),
+        chunks=np.stack(rows["chunks"]),
+        chunk_mask=np.ones((n, 4), bool),
+        task_index=np.asarray(rows["task_index"]),
+        episode=np.asarray(rows["episode"]),
+        timestep=np.asarray(rows["timestep"]),
+        tasks=list(TASKS),
+    )
+
+
+def make_policy(seed: int = 0, text: FakeText | None = None) -> FlowPolicy:
+    torch.manual_seed(seed)
+    cfg = POLICY_PRESETS["tiny"].replace(state_dim=3)
+    stats = ActionStats(np.linspace(-0.1, 0.1, 7).astype(np.float32), np.full(7, 0.5, np.float32))
+    state_stats = ActionStats(np.zeros(3, np.float32), np.ones(3, np.float32))
+    return FlowPolicy(cfg, stats, state_stats, text_encoder=text or FakeText())
+
+
+def _obs(b: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, 32, 32, 3), generator=g, dtype=torch.uint8), torch.randn(
+        b, 3, generator=g
+    )
+
+
+def _noise(b: int, seed: int) -> torch.Tensor:
+    return torch.randn(b, 4, 7, generator=torch.Generator().manual_seed(seed))
+
+
+def _train_a_little(policy: FlowPolicy) -> None:
+    """Move the zero-initialised output layers off zero so the velocity depends on its inputs."""
+    for p in policy.net.parameters():
+        p.data.add_(0.05 * torch.randn_like(p))
+
+
+def test_is_a_chunk_policy_and_config_validates() -> None:
+    assert isinstance(make_policy(), ChunkPolicy)
+    with pytest.raises(ValueError, match="divisible by heads"):
+        PolicyConfig(width=30, heads=4)
+    with pytest.raises(ValueError, match="image_size"):
+        PolicyConfig(image_size=60, cnn_channels=(8, 8, 8))
+
+
+def test_same_noise_same_chunk_different_noise_different_chunks() -> None:
+    policy = make_policy()
+    _train_a_little(policy)
+    images, states = _obs(3)
+    a = policy.sample_chunks(images, states, [TASKS[0]] * 3, noise=_noise(3, 1))
+    b = policy.sample_chunks(images, states, [TASKS[0]] * 3, noise=_noise(3, 1))
+    c = policy.sample_chunks(images, states, [TASKS[0]] * 3, noise=_noise(3, 2))
+    assert a.shape == (3, 4, 7) and a.dtype == torch.float32
+    assert torch.equal(a, b)
+    assert (a - c).abs().mean() > 1e-3
+    # the generator path is reproducible too
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    assert torch.equal(
+        policy.sample_chunks(images, states, [TASKS[0]] * 3, generator=g1),
+        policy.sample_chunks(images, states, [TASKS[0]] * 3, generator=g2),
+    )
+
+
+def test_one_batched_call_gives_k_times_m_candidates_matching_single_calls() -> None:
+    text = FakeText()
+    policy = make_policy(text=text)
+    _train_a_little(policy)
+    k, m = 3, 4
+    rephrases = ["put the red block on the left", "place the red cube at left", "move red to the left side"]
+    image, state = _obs(1)
+    instructions = [r for r in rephrases for _ in range(m)]  # rephrase k repeated M times
+    noise = _noise(k * m, 7)
+    out = policy.sample_chunks(
+        image.expand(k * m, -1, -1, -1), state.expand(k * m, -1), instructions, noise=noise
+    )
+    assert out.shape == (k * m, 4, 7)
+    # the shared-observation fast path (K contexts, not K·M) equals computing each candidate alone
+    for i in (0, 5, 11):
+        single = policy.sample_chunks(image, state, [instructions[i]], noise=noise[i : i + 1])
+        torch.testing.assert_close(out[i], single[0], atol=1e-5, rtol=1e-5)
+    # different rephrases of one observation give different chunks for the same noise
+    same_noise = noise[:1].expand(k, -1, -1)
+    per_rephrase = policy.sample_chunks(
+        image.expand(k, -1, -1, -1), state.expand(k, -1), rephrases, noise=same_noise
+    )
+    assert (per_rephrase[0] - per_rephrase[1]).abs().mean() > 1e-4
+    # each distinct string went through the frozen tower once, however many calls used it
+    assert sorted(text.seen) == sorted(set(rephrases))
+
+
+def test_bad_inputs_name_the_problem() -> None:
+    policy = make_policy()
+    images, states = _obs(2)
+    with pytest.raises(ValueError, match="uint8"):
+        policy.sample_chunks(images.float(), states, TASKS)
+    with pytest.raises(ValueError, match="states must be"):
+        policy.sample_chunks(images, states[:, :2], TASKS)
+    with pytest.raises(ValueError, match="list of B=2"):
+        policy.sample_chunks(images, states, TASKS[:1])
+    with pytest.raises(ValueError, match=r"noise must be \(B, T, A\)"):
+        policy.sample_chunks(images, states, TASKS, noise=torch.zeros(2, 3, 7))
+    with pytest.raises(ValueError, match="non-empty"):
+        policy.sample_chunks(images, states, ["ok", "  "])
+
+
+def test_flow_interpolation_endpoints() -> None:
+    a, eps = torch.ones(2, 4, 7), torch.zeros(2, 4, 7)
+    x0, v = flow_interpolate(a, eps, torch.zeros(2))
+    x1, _ = flow_interpolate(a, eps, torch.ones(2))
+    assert torch.equal(x0, eps) and torch.equal(x1, a) and torch.equal(v, a - eps)
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(tmp_path) -> None:
+    policy = make_policy()
+    _train_a_little(policy)
+    policy.save_pretrained(tmp_path / "ckpt", extra={"training": {"steps": 3}})
+    loaded = FlowPolicy.from_pretrained(tmp_path / "ckpt", text_encoder=FakeText())
+    assert loaded.config == policy.config
+    np.testing.assert_array_equal(loaded.action_stats.std, policy.action_stats.std)
+    images, states = _obs(4)
+    noise = _noise(4, 3)
+    torch.testing.assert_close(
+        loaded.sample_chunks(images, states, [TASKS[1]] * 4, noise=noise),
+        policy.sample_chunks(images, states, [TASKS[1]] * 4, noise=noise),
+        atol=0.0,
+        rtol=0.0,
+    )
+    assert FlowPolicy.read_metadata(tmp_path / "ckpt")["training"] == {"steps": 3}
+    assert not list((tmp_path / "ckpt").glob("*.tmp")), "atomic writes leave no temp files"
+
+
+def test_missing_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        FlowPolicy.from_pretrained(tmp_path / "nope")
+    policy = make_policy()
+    ckpt = policy.save_pretrained(tmp_path / "ckpt")
+
+    weights = ckpt / "model.safetensors"
+    good = weights.read_bytes()
+    weights.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match="corrupt"):
+        FlowPolicy.from_pretrained(ckpt, text_encoder=FakeText())
+    weights.unlink()
+    with pytest.raises(FileNotFoundError, match="model.safetensors is missing"):
+        FlowPolicy.from_pretrained(ckpt, text_encoder=FakeText())
+    weights.write_bytes(good)
+
+    config = ckpt / "config.json"
+    meta = json.loads(config.read_text())
+    config.write_text(config.read_text()[:40])
+    with pytest.raises(ValueError, match="not valid JSON"):
+        FlowPolicy.from_pretrained(ckpt, text_encoder=FakeText())
+    config.write_text(json.dumps({**meta, "policy_config": {**meta["policy_config"], "width": 64}}))
+    with pytest.raises(ValueError, match="does not match its config.json"):
+        FlowPolicy.from_pretrained(ckpt, text_encoder=FakeText())
+    config.write_text(json.dumps({**meta, "format": "cover.verifier"}))
+    with pytest.raises(ValueError, match="not a 'cover.flow_policy'"):
+        FlowPolicy.from_pretrained(ckpt, text_encoder=FakeText())
+    config.unlink()
+    with pytest.raises(FileNotFoundError, match="config.json is missing"):
+        FlowPolicy.from_pretrained(ckpt, text_encoder=FakeText())
