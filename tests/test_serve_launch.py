@@ -1,0 +1,74 @@
+"""`cover serve`: argument parsing, checkpoint loading and an end-to-end verified round trip."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import tyro
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+from cover.data.windows import ActionStats
+from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+from cover.serving.launch import LaunchConfig, build_agent
+from cover.serving.server import ServeConfig, start_server
+from cover.verifier import Verifier, VerifierConfig
+
+
+def test_cli_arguments_parse_into_the_launch_config():
+    cfg = tyro.cli(
+        LaunchConfig, args=["--policy", "ckpt/p", "--verifier", "ckpt/v", "--mode", "flat", "--port", "9001"]
+    )
+    assert (cfg.policy, cfg.verifier, cfg.mode, cfg.port, cfg.host) == (
+        "ckpt/p",
+        "ckpt/v",
+        "flat",
+        9001,
+        "127.0.0.1",
+    )
+    with pytest.raises(SystemExit):
+        tyro.cli(LaunchConfig, args=["--policy", "p", "--mode", "best"])
+
+
+def test_verifying_modes_need_a_verifier():
+    with pytest.raises(ValueError, match="needs --verifier"):
+        build_agent(LaunchConfig(policy="unused", mode="cover"))
+
+
+def test_served_verified_checkpoints_answer_the_stock_openpi_client(tmp_path):
+    pcfg = POLICY_PRESETS["tiny"]
+    FlowPolicy(
+        pcfg,
+        ActionStats(np.zeros(pcfg.action_dim, np.float32), np.ones(pcfg.action_dim, np.float32)),
+        ActionStats(np.zeros(pcfg.state_dim, np.float32), np.ones(pcfg.state_dim, np.float32)),
+    ).save_pretrained(tmp_path / "policy")
+    Verifier(VerifierConfig.preset("debug")).save_pretrained(tmp_path / "verifier")
+    cfg = LaunchConfig(
+        policy=str(tmp_path / "policy"),
+        verifier=str(tmp_path / "verifier"),
+        num_rephrases=1,
+        num_samples=3,
+        rephrase_cache=str(tmp_path / "cache"),
+    )
+    agent = build_agent(cfg)
+    with start_server(agent, ServeConfig(port=0)) as handle:
+        client = WebsocketClientPolicy(host="127.0.0.1", port=handle.port)
+        meta = client.get_server_metadata()
+        assert meta["mode"] == "cover" and meta["action_dim"] == pcfg.action_dim
+        obs = {
+            "observation/image": np.zeros((32, 32, 3), np.uint8),
+            "observation/state": np.zeros(pcfg.state_dim, np.float32),
+            "prompt": "put the cup on the plate",
+        }
+        first = client.infer(obs)
+        second = client.infer(obs)
+    agent.close()
+    assert (
+        first["actions"].shape == (pcfg.chunk_size, pcfg.action_dim) and np.isfinite(first["actions"]).all()
+    )
+    assert first["scores"].shape == (1, 3) and np.isfinite(first["scores"]).all()
+    assert np.all(np.abs(first["scores"]) <= 1.0 + 1e-5)  # cosine scores
+    assert first["rephrase"] == "put the cup on the plate" and first["j"] == int(
+        np.argmax(first["scores"][0])
+    )
+    assert set(first["timing"]) >= {"policy_ms", "context_ms", "actions_ms", "total_ms", "overlap"}
+    assert "server_timing" in second and not np.array_equal(first["actions"], second["actions"])
