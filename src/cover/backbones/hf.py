@@ -27,7 +27,7 @@ def _unavailable(model: str, err: Exception) -> BackboneUnavailableError:
         "If this machine has no model-hub access: on a machine that has it, run "
         f"`AutoModel.from_pretrained({model!r}).save_pretrained(DIR)` and "
         f"`AutoProcessor.from_pretrained({model!r}).save_pretrained(DIR)`, copy DIR here and pass "
-        "its path as the backbone `model`"
+        "that local folder as the backbone `model`"
     )
 
 
