@@ -1,0 +1,83 @@
+"""VerifiedPolicy over the real embedded FlowPolicy ("tiny") and Verifier ("debug"): the concurrent context
+encoding must give exactly the results of the sequential path, and every mode must run end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cover.data.windows import ActionStats
+from cover.inference.selection import select_hierarchical
+from cover.inference.verified import MODES, VerifiedPolicy, VerifyConfig
+from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+from cover.rephrase.boot import FixedRephrases
+from cover.verifier import Verifier, VerifierConfig
+
+REPHRASES = [
+    "place the carrot on the dish",
+    "set the orange vegetable on the plate",
+    "move the carrot to the plate",
+]
+
+
+@pytest.fixture(scope="module")
+def models():
+    torch.manual_seed(0)
+    cfg = POLICY_PRESETS["tiny"]
+    policy = FlowPolicy(
+        cfg,
+        ActionStats(np.zeros(cfg.action_dim, np.float32), np.ones(cfg.action_dim, np.float32)),
+        ActionStats(np.zeros(cfg.state_dim, np.float32), np.ones(cfg.state_dim, np.float32)),
+    )
+    verifier = Verifier(VerifierConfig.preset("debug")).eval()
+    return policy, verifier
+
+
+def observation(policy: FlowPolicy, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "observation/image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+        "observation/state": rng.standard_normal(policy.config.state_dim).astype(np.float32),
+        "prompt": "put the carrot on the plate",
+    }
+
+
+def rollout(policy, verifier, **cfg) -> list[dict]:
+    agent = VerifiedPolicy(
+        policy,
+        verifier,
+        VerifyConfig(num_rephrases=4, num_samples=3, **cfg),
+        rephrase_source=FixedRephrases(REPHRASES),
+    )
+    agent.reset()
+    outs = [agent.infer(observation(policy, s)) for s in range(3)]
+    agent.close()
+    return outs
+
+
+def test_concurrent_context_matches_sequential_exactly(models):
+    policy, verifier = models
+    concurrent = rollout(policy, verifier, concurrent_context=True)
+    sequential = rollout(policy, verifier, concurrent_context=False)
+    for a, b in zip(concurrent, sequential):
+        assert np.array_equal(a["actions"], b["actions"]) and (a["k"], a["j"]) == (b["k"], b["j"])
+        np.testing.assert_allclose(a["scores"], b["scores"], rtol=0, atol=1e-6)
+        assert (a["k"], a["j"]) == select_hierarchical(torch.from_numpy(a["scores"]))
+        assert a["scores"].shape == (4, 3) and np.all(np.abs(a["scores"]) <= 1 + 1e-5)
+    # Scores change along the episode because h_t fills with the executed chunks.
+    assert not np.allclose(concurrent[0]["scores"], concurrent[1]["scores"])
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_every_mode_runs_on_the_real_models(models, mode):
+    policy, verifier = models
+    outs = rollout(
+        policy, None if mode in ("base", "random_rephrase") else verifier, mode=mode, gaussian_candidates=8
+    )
+    for out in outs:
+        assert (
+            out["actions"].shape == (policy.chunk_size, policy.action_dim)
+            and np.isfinite(out["actions"]).all()
+        )
+        assert out["timing"]["total_ms"] >= out["timing"]["policy_ms"] > 0
