@@ -4,8 +4,8 @@ Phases: approach (hover above the target's grasp point, turning the gripper acro
 close, lift to a carry height that clears every object in the scene, carry over the receiver (aligning a
 stacked block with the one below), lower to just above the support surface, open, retreat. Every action is
 the clipped difference between the phase's goal pose and the current TCP pose, so the expert is closed-loop:
-optional seeded Gaussian noise on the translation (data diversity) is corrected on the following steps, and a
-grasp that misses sends it back to the approach. Typical episodes take 15-30 steps at 5 Hz.
+optional seeded Gaussian noise on the translation (data diversity; it fades within 10 cm of each goal) is
+corrected on the following steps, and a grasp that misses sends it back to the approach. Typical episodes take 15-30 steps at 5 Hz.
 """
 
 from __future__ import annotations
@@ -56,11 +56,13 @@ def _nearest_equivalent(goal: float, current: float, period: float) -> float:
 class ScriptedExpert:
     """Privileged-state pick-and-place controller; `act(env)` returns one (7,) float32 Bridge action."""
 
-    def __init__(self, noise: float = 0.0, seed: int | None = None) -> None:
-        """`noise`: std (m) of Gaussian noise added to Δxyz of every action; `seed` seeds that noise."""
+    def __init__(self, noise: float = 0.0, seed: int | None = None, task: TaskSpec | None = None) -> None:
+        """`noise`: std (m) of Gaussian noise added to Δxyz; `seed` seeds it; `task`: pursue this task instead
+        of the environment's (e.g. a distractor onto the receiver: scripted wrong behaviour, failure data)."""
         if noise < 0:
             raise ValueError(f"noise must be >= 0, got {noise}")
         self.noise = noise
+        self.task = task
         self._rng = np.random.default_rng(seed)
         self.phase = Phase.APPROACH
         self._carry_z = MIN_CARRY
@@ -71,7 +73,10 @@ class ScriptedExpert:
 
     def act(self, env: Any) -> np.ndarray:
         e: TabletopEnv = env.unwrapped
-        task, cfg = e.task, e.config
+        task, cfg = self.task or e.task, e.config
+        missing = [n for n in (task.target, task.receptacle) if n not in e.task.objects]
+        if missing:
+            raise ValueError(f"the expert's task needs {missing}, which are not in the scene {e.task.objects}")
         sc = e.scene
         pos, yaw = e.ee_pos, float(e.ee_rpy[2])
         target = OBJECTS[task.target]
@@ -132,7 +137,7 @@ class ScriptedExpert:
 
     def _carry_height(self, e: TabletopEnv, task: TaskSpec) -> float:
         hang = OBJECTS[task.target].grasp_height
-        tallest = max(OBJECTS[n].height for n in task.objects if n != task.target)
+        tallest = max(OBJECTS[n].height for n in e.task.objects if n != task.target)
         return float(min(max(MIN_CARRY, tallest + hang + CLEARANCE), 0.28))
 
     def _place_point(self, e: TabletopEnv, task: TaskSpec) -> np.ndarray:
@@ -156,7 +161,9 @@ class ScriptedExpert:
         a[0:3] = np.clip(goal - pos, -cfg.max_delta_pos, cfg.max_delta_pos)
         a[5] = float(np.clip(wrap_angle(goal_yaw - yaw), -cfg.max_delta_rot, cfg.max_delta_rot))
         if noisy and self.noise > 0:
-            a[0:3] = np.clip(a[0:3] + self._rng.normal(0.0, self.noise, 3), -cfg.max_delta_pos, cfg.max_delta_pos)
+            # noise fades near the goal so that it varies the path without stalling the final approach
+            scale = min(1.0, float(np.linalg.norm(goal - pos)) / (2 * cfg.max_delta_pos))
+            a[0:3] = np.clip(a[0:3] + self._rng.normal(0.0, self.noise * scale, 3), -cfg.max_delta_pos, cfg.max_delta_pos)
         a[6] = gripper
         return a.astype(np.float32)
 

@@ -359,9 +359,10 @@ def _catalogue() -> dict[str, ObjectSpec]:
         ),
         _object(
             "strawberry", "strawberry", "fruit", "red", "small ellipsoid", ("berry", "green leafy top", "small"),
-            (Part("ellipsoid", (0.02, 0.02, 0.024), RED, pos=(0.0, 0.0, 0.024)),
-             Part("cylinder", (0.014, 0.003), LEAF_GREEN, pos=(0.0, 0.0, 0.049))),
-            radius=0.02, height=0.052, grasp_height=0.024,
+            # slightly oblate: a prolate ellipsoid standing on its tip is unstable and tips over by itself
+            (Part("ellipsoid", (0.022, 0.022, 0.02), RED, pos=(0.0, 0.0, 0.02)),
+             Part("cylinder", (0.014, 0.003), LEAF_GREEN, pos=(0.0, 0.0, 0.041))),
+            radius=0.022, height=0.044, grasp_height=0.02,
         ),
         _object(
             "apple", "apple", "fruit", "red", "sphere", ("round", "brown stem"),

@@ -49,11 +49,28 @@ def _geom_xml(part: Part, name: str, movable: bool, mass: float) -> str:
     return f"<geom {' '.join(attrs)}/>"
 
 
+def part_volume(part: Part) -> float:
+    """Volume (m^3) of one primitive."""
+    s = part.size
+    if part.geom == "box":
+        return 8.0 * s[0] * s[1] * s[2]
+    if part.geom == "sphere":
+        return 4.0 / 3.0 * math.pi * s[0] ** 3
+    if part.geom == "capsule":
+        return math.pi * s[0] ** 2 * 2.0 * s[1] + 4.0 / 3.0 * math.pi * s[0] ** 3
+    if part.geom == "cylinder":
+        return math.pi * s[0] ** 2 * 2.0 * s[1]
+    return 4.0 / 3.0 * math.pi * s[0] * s[1] * s[2]  # ellipsoid
+
+
 def _body_xml(spec: ObjectSpec, index: int) -> str:
     movable = spec.kind == "object"
     park = _PARK + np.array([0.5 * index, 0.0, 0.0])
+    # mass follows volume: an equal split would put half of a pepper's mass in its stem and tip it over
+    volumes = [part_volume(p) for p in spec.parts]
     geoms = "\n".join(
-        _geom_xml(p, f"{spec.name}/{i}", movable, spec.mass / len(spec.parts)) for i, p in enumerate(spec.parts)
+        _geom_xml(p, f"{spec.name}/{i}", movable, spec.mass * v / sum(volumes))
+        for i, (p, v) in enumerate(zip(spec.parts, volumes))
     )
     joint = f'<freejoint name="{spec.name}"/>' if movable else ""
     return f'<body name="{spec.name}" pos="{_fmt(park)}">{joint}\n{geoms}\n</body>'

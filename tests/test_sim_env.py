@@ -1,0 +1,123 @@
+"""The Bridge-convention tabletop environment: observations, determinism, action handling, physics at rest."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cover.sim.env import STATE_DIM, EnvConfig, TabletopEnv, validate_action
+from cover.sim.objects import MOVABLE, OBJECTS
+from cover.sim.tasks import TaskSpec
+
+HOLD_OPEN = np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = TabletopEnv("redbull_on_plate")
+    yield e
+    e.close()
+
+
+def test_observation_and_info_contract(env):
+    obs, info = env.reset(seed=3)
+    assert obs["image"].shape == (128, 128, 3) and obs["image"].dtype == np.uint8
+    assert obs["state"].shape == (STATE_DIM,) and obs["state"].dtype == np.float32
+    assert obs["image"].std() > 10  # a real rendered scene, not a blank frame
+    assert env.observation_space.contains(obs)
+    assert set(info) >= {"success", "task", "instruction", "objects"}
+    assert info["success"] is False and info["objects"] == ("redbull_can", "plate", "coke_can")
+    np.testing.assert_allclose(obs["state"][:3], env.ee_pos, atol=1e-6)
+    assert obs["state"][6] == 1.0  # the gripper starts open (Bridge: 1 = open)
+
+
+def test_same_seed_gives_bitwise_identical_episodes(env):
+    other = TabletopEnv("redbull_on_plate")
+    try:
+        rng = np.random.default_rng(0)
+        actions = rng.uniform(env.action_space.low, env.action_space.high, size=(6, 7)).astype(np.float32)
+        runs = []
+        for e in (env, other, env):
+            obs, _ = e.reset(seed=11)
+            frames, states = [obs["image"]], [obs["state"]]
+            for a in actions:
+                obs, *_ = e.step(a)
+                frames.append(obs["image"])
+                states.append(obs["state"])
+            runs.append((np.stack(frames), np.stack(states)))
+        for frames, states in runs[1:]:
+            assert np.array_equal(frames, runs[0][0]) and np.array_equal(states, runs[0][1])
+        obs_a, _ = env.reset(seed=11)
+        obs_b, _ = env.reset(seed=12)
+        assert not np.array_equal(obs_a["image"], obs_b["image"])  # another seed, another layout
+    finally:
+        other.close()
+
+
+def test_actions_follow_the_bridge_convention_and_are_clipped(env):
+    obs, _ = env.reset(seed=0)
+    p0 = obs["state"][:3].copy()
+    obs, *_ = env.step(np.array([0.02, -0.01, -0.03, 0, 0, 0.1, 1.0]))
+    np.testing.assert_allclose(obs["state"][:3] - p0, [0.02, -0.01, -0.03], atol=1e-6)
+    np.testing.assert_allclose(obs["state"][5], 0.1, atol=1e-6)
+    p1 = obs["state"][:3].copy()
+    obs, *_ = env.step(np.array([1.0, -1.0, 0.0, 0, 0, 3.0, 7.0]))  # out of range: clipped, not rejected
+    np.testing.assert_allclose(obs["state"][:3] - p1, [0.05, -0.05, 0.0], atol=1e-6)
+    np.testing.assert_allclose(obs["state"][5], 0.35, atol=1e-6)
+    assert obs["state"][6] == 1.0
+    for _ in range(20):  # the workspace box holds the TCP above the table
+        obs, *_ = env.step(np.array([0, 0, -0.05, 0, 0, 0, 1.0]))
+    assert obs["state"][2] >= 0.0
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [(np.zeros(6), r"shape \(7,\)"), (np.zeros((1, 7)), r"shape \(7,\)"), ([0, 0, np.nan, 0, 0, 0, 1], "non-finite"),
+     ([0, 0, 0, 0, np.inf, 0, 1], r"indices \[4\]")],
+)
+def test_invalid_actions_raise_clear_errors(env, bad, match):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(bad)
+    with pytest.raises(ValueError, match=match):
+        validate_action(bad)
+
+
+def test_closing_away_from_objects_grasps_nothing(env):
+    env.reset(seed=0)
+    obs, _, _, _, info = env.step(np.array([0, 0, 0, 0, 0, 0, 0.0]))
+    assert info["grasped"] is None and obs["state"][6] == 0.0
+
+
+def test_episode_truncates_at_the_horizon():
+    e = TabletopEnv("carrot_on_plate", config=EnvConfig(max_episode_steps=3, render_observations=False))
+    e.reset(seed=0)
+    flags = [e.step(HOLD_OPEN)[3] for _ in range(3)]
+    assert flags == [False, False, True]
+
+
+def test_every_object_rests_still_on_the_table():
+    """Layouts start at rest: no object tips, rolls or sinks by itself (mass distribution, contacts)."""
+    e = TabletopEnv("carrot_on_plate", render_observations=False)
+    try:
+        for name in MOVABLE:
+            e.reset(seed=0, options={"task": TaskSpec("probe", name, "plate", "on")})
+            start = e.scene.object_pos(name)
+            for _ in range(8):
+                e.step(HOLD_OPEN)
+            drift = np.linalg.norm(e.scene.object_pos(name) - start)
+            assert drift < 0.003, f"{name} drifted {drift:.4f} m while left alone"
+    finally:
+        e.close()
+
+
+def test_training_env_samples_tasks_per_episode():
+    e = TabletopEnv("train", render_observations=False)
+    try:
+        tasks = {e.reset(seed=s)[1]["task"] for s in range(6)}
+        assert len(tasks) >= 4 and all(t.startswith("train/") for t in tasks)
+        _, info = e.reset(seed=0, options={"task": "carrot_on_plate"})
+        assert info["task"] == "carrot_on_plate"
+        assert all(n in OBJECTS for n in info["objects"])
+    finally:
+        e.close()
