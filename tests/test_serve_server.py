@@ -26,11 +26,14 @@ class EchoAgent:
     def __init__(self, delay_s: float = 0.0):
         self.delay_s = delay_s
         self.calls = 0
+        self.resets = 0
+        self.keys: list[set] = []
         self.lock = threading.Lock()
 
     def infer(self, obs):
         with self.lock:
             self.calls += 1
+            self.keys.append(set(obs))
         if self.delay_s:
             time.sleep(self.delay_s)
         state = np.asarray(obs["observation/state"], np.float32)
@@ -42,7 +45,7 @@ class EchoAgent:
         }
 
     def reset(self):
-        pass
+        self.resets += 1
 
     @property
     def metadata(self):
@@ -70,7 +73,12 @@ def server():
 def test_stock_openpi_client_round_trip(server):
     handle, _ = server
     client = WebsocketClientPolicy(host="127.0.0.1", port=handle.port)
-    assert client.get_server_metadata() == {"agent": "echo", "action_dim": 2, "chunk_size": 4}
+    assert client.get_server_metadata() == {
+        "agent": "echo",
+        "action_dim": 2,
+        "chunk_size": 4,
+        "accepts_reset": True,
+    }
     out = client.infer(good_obs(2.0))
     assert out["actions"].shape == (4, 2) and out["actions"].dtype == np.float32
     assert np.allclose(out["actions"], 2.0 + len("put the cup on the plate"))
@@ -169,13 +177,14 @@ class NoisePolicy:
 
     def __init__(self):
         self.calls = 0
+        self.resets = 0
 
     def sample_chunks(self, images, states, instructions, noise=None, generator=None):
         self.calls += 1
         return noise + torch.tensor([float(len(t)) for t in instructions])[:, None, None]
 
     def reset(self):
-        pass
+        self.resets += 1
 
 
 class MeanVerifier:
@@ -210,6 +219,7 @@ def test_openpi_adapter_over_a_served_base_policy_is_a_chunk_policy():
         assert torch.allclose(chunks, noise + torch.tensor([2.0, 2.0, 3.0, 3.0])[:, None, None])
         # A local verifier over the remote policy: CoVer on top of a served base model.
         verified = VerifiedPolicy(policy, MeanVerifier(), VerifyConfig(num_rephrases=1, num_samples=6))
+        assert remote.resets == 1  # the connection opened an episode
         verified.reset()
         out = verified.infer(
             {
@@ -219,6 +229,7 @@ def test_openpi_adapter_over_a_served_base_policy_is_a_chunk_policy():
             }
         )
         assert policy.requests == 10 and out["scores"].shape == (1, 6)
+        assert remote.resets == 2  # verified.reset() reached the server as a "reset" flag
         assert out["j"] == int(np.argmax(out["scores"][0]))
         verified.close()
 
@@ -254,3 +265,16 @@ def test_openpi_adapter_batched_requests_and_shape_errors():
         )
     with pytest.raises(ValueError, match="action_dim"):
         OpenPIChunkPolicy(client=type("C", (BatchedClient,), {"get_server_metadata": lambda self: {}})())
+
+
+def test_connections_and_reset_requests_start_new_episodes(server):
+    handle, agent = server
+    client = WebsocketClientPolicy(host="127.0.0.1", port=handle.port)
+    client.infer(good_obs())
+    assert agent.resets == 1  # reset when the connection opened
+    client.infer({**good_obs(), "reset": True})
+    assert agent.resets == 2 and "reset" not in agent.keys[-1]
+    client.infer(good_obs())
+    assert agent.resets == 2
+    WebsocketClientPolicy(host="127.0.0.1", port=handle.port).infer(good_obs())
+    assert agent.resets == 3

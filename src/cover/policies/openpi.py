@@ -11,6 +11,9 @@ Noise: the K×M candidates only differ when the server draws different flow nois
 `noise_key` is set (default: auto, i.e. "noise" if the server's metadata advertises `accepts_noise`, as
 `cover serve --mode base` does), each request carries its (T, A) noise, making candidates reproducible;
 otherwise the server's own sampler supplies the randomness and `noise` is ignored.
+
+Episodes: `reset()` is forwarded as a "reset" flag on the next request only to servers whose metadata says
+`accepts_reset` (cover's server); a stock openpi server never sees unknown keys.
 """
 
 from __future__ import annotations
@@ -69,9 +72,19 @@ class OpenPIChunkPolicy:
         self.batched = batched
         self.keys = (image_key, state_key, prompt_key)
         self.requests = 0  # round trips made
+        self._pending_reset = False
 
     def reset(self) -> None:
+        """New episode: forwarded as a "reset" flag on the next request when the server understands it."""
         self._client.reset()
+        self._pending_reset = bool(self.metadata.get("accepts_reset"))
+
+    def _send(self, obs: dict[str, Any]) -> dict[str, Any]:
+        if self._pending_reset:
+            obs["reset"] = True
+            self._pending_reset = False
+        self.requests += 1
+        return self._client.infer(obs)
 
     def _chunk(self, actions: Any, batch: int | None) -> np.ndarray:
         arr = np.asarray(actions, dtype=np.float32)
@@ -112,13 +125,11 @@ class OpenPIChunkPolicy:
             obs: dict[str, Any] = {image_key: imgs, state_key: sts, prompt_key: list(instructions)}
             if nz is not None:
                 obs[self.noise_key] = nz
-            self.requests += 1
-            return torch.from_numpy(self._chunk(self._client.infer(obs)[ACTIONS_KEY], b).copy())
+            return torch.from_numpy(self._chunk(self._send(obs)[ACTIONS_KEY], b).copy())
         out = []
         for i in range(b):  # openpi's server takes one observation per request
             obs = {image_key: imgs[i], state_key: sts[i], prompt_key: instructions[i]}
             if nz is not None:
                 obs[self.noise_key] = nz[i]
-            self.requests += 1
-            out.append(self._chunk(self._client.infer(obs)[ACTIONS_KEY], None))
+            out.append(self._chunk(self._send(obs)[ACTIONS_KEY], None))
         return torch.from_numpy(np.stack(out))

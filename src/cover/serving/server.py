@@ -8,6 +8,8 @@ Wire protocol, as spoken by the unmodified `openpi_client.websocket_client_polic
      holding the traceback, openpi's error convention (its client raises it as RuntimeError). Unlike
      openpi's server, which then closes the connection, this one keeps the connection open: one bad
      request from a robot should not drop its session.
+  Episodes: openpi's client resets nothing server-side, so the agent is reset when a connection opens
+  (`reset_on_connect`) and before any request carrying `"reset": True` (the key is removed before infer).
   HTTP GET /healthz answers 200 "OK" without a websocket upgrade; frames above `max_size` bytes are refused
   by the websocket layer (close code 1009, "message too big") before they are buffered.
 
@@ -35,6 +37,7 @@ from cover.policies.base import ACTIONS_KEY, Agent, as_batch
 logger = logging.getLogger(__name__)
 
 HEALTH_PATH = "/healthz"
+RESET_KEY = "reset"  # request flag: start a new episode before this observation
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,9 @@ class ServeConfig:
     port: int = 8000  # 0 picks a free port (see ServerHandle.port)
     max_size: int = 32 * 2**20  # largest accepted request frame in bytes (a 224² RGB frame is ~150 KB)
     ping_interval_s: float | None = 20.0  # websocket keep-alive pings; None disables
+    reset_on_connect: bool = (
+        True  # a new connection starts a new episode: agent.reset() before its first request
+    )
 
 
 def _import_protocol() -> tuple[Any, Any]:
@@ -90,13 +96,19 @@ class PolicyServer:
         self.agent = agent
         self.config = config
         base = dict(getattr(agent, "metadata", {}) or {})
-        self.metadata = _packable({**base, **(metadata or {})})
+        # "accepts_reset" tells cover's own clients (OpenPIChunkPolicy) that a "reset" flag is understood.
+        self.metadata = _packable({**base, "accepts_reset": True, **(metadata or {})})
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="cover-infer")
         self.requests = 0  # answered requests (errors included)
         self.errors = 0
 
+    def _reset(self) -> None:
+        self.agent.reset()
+
     def _infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         start = time.perf_counter()
+        if obs.pop(RESET_KEY, False):
+            self.agent.reset()
         result = self.agent.infer(obs)
         if not isinstance(result, dict) or ACTIONS_KEY not in result:
             raise TypeError(
@@ -115,6 +127,10 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         prev_total_ms: float | None = None
         try:
+            if (
+                self.config.reset_on_connect
+            ):  # on the infer worker, so it is ordered with other sessions' requests
+                await loop.run_in_executor(self._executor, self._reset)
             async for message in websocket:
                 start = time.perf_counter()
                 self.requests += 1
