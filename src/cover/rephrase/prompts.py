@@ -104,4 +104,6 @@ def user_prompt(instruction: str, batch_number: int) -> str:
     if batch_number < 1:
         raise ValueError(f"batch_number must be >= 1, got {batch_number}")
     # str.replace, not str.format: the instruction itself may contain braces.
-    return USER_PROMPT_TEMPLATE.replace("{batch_number}", str(batch_number)).replace("{instruction}", instruction)
+    return USER_PROMPT_TEMPLATE.replace("{batch_number}", str(batch_number)).replace(
+        "{instruction}", instruction
+    )
