@@ -123,6 +123,7 @@ def test_instruction_changes_the_context(verifier: Verifier) -> None:
 def test_backbone_frozen_and_only_head_gets_gradients(verifier: Verifier) -> None:
     assert all(not p.requires_grad for p in verifier.backbone.parameters())
     assert all(p.requires_grad for p in verifier.head.parameters())
+    assert {id(p) for p in verifier.trainable_parameters()} == {id(p) for p in verifier.head.parameters()}
     verifier.train()
     assert not verifier.backbone.text_tower.training and not verifier.backbone.image_tower.training
     try:
@@ -145,6 +146,9 @@ def test_end_to_end_mode_trains_the_image_tower() -> None:
     v = Verifier(cfg)
     assert v.backbone.image_trainable and all(p.requires_grad for p in v.backbone.image_tower.parameters())
     assert all(not p.requires_grad for p in v.backbone.text_tower.parameters())
+    assert len(v.trainable_parameters()) == len(list(v.head.parameters())) + len(
+        list(v.backbone.image_tower.parameters())
+    )
     v.encode_context(images(2), TASKS[:2]).sum().backward()
     assert all(p.grad is not None for p in v.backbone.image_tower.parameters())
 

@@ -125,6 +125,9 @@ class VerifierEnsemble(nn.Module):
         for head in self.heads:
             head.set_action_stats(stats)
 
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
     # -- checkpoints -------------------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:
         """config.json (type "ensemble", E members) + model.safetensors with keys members.<i>.*, atomically."""

@@ -663,6 +663,10 @@ class Verifier(nn.Module):
     def set_action_stats(self, stats: ActionStats) -> None:
         self.head.set_action_stats(stats)
 
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """What an optimizer should see: the head, plus the image tower in end-to-end mode."""
+        return [p for p in self.parameters() if p.requires_grad]
+
     def logit_scale(self) -> torch.Tensor:
         return self.head.logit_scale()
 
