@@ -114,7 +114,7 @@ def generate_dataset(
     expert_noise: float = 0.0,
     video: bool = False,
     overwrite: bool = False,
-    max_attempts_factor: int = 3,
+    max_attempts_factor: int = 10,
     progress: Callable[[int], None] | None = None,
 ) -> GenerateSummary:
     """Write `episodes` successful expert episodes to a LeRobot v3.0 dataset at `out`.
