@@ -144,6 +144,7 @@ class VerifierEnsemble(nn.Module):
         members = meta.get("members")
         if not isinstance(members, int) or members < 1:
             raise read_error(directory, f"'members' must be a positive integer, got {members!r}")
+        shared = backbone is not None
         backbone = resolve_backbone(meta, tensors, backbone, directory)
         config: VerifierConfig = meta["config"]
         extra = sorted(
@@ -158,7 +159,9 @@ class VerifierEnsemble(nn.Module):
             head = VerifierHead(config, backbone.image_dim, backbone.text_dim)
             load_module_strict(head, tensors, f"members.{i}.", directory)
             heads.append(head)
-        return cls(backbone, heads, config).to(device).eval()
+        model = cls(backbone, heads, config).to(device)
+        (model.heads if shared else model).eval()  # a shared backbone keeps its owner's mode
+        return model
 
 
 def read_error(directory: Path, message: str) -> CheckpointError:

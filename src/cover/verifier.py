@@ -680,13 +680,17 @@ class Verifier(nn.Module):
     def from_pretrained(
         cls, directory: str | Path, backbone: Backbone | None = None, device: str | torch.device = "cpu"
     ) -> Verifier:
-        """Load a `save_pretrained` folder (in eval mode); pass `backbone` to share already-built towers."""
+        """Load a `save_pretrained` folder (head in eval mode); pass `backbone` to share already-built towers."""
         directory = Path(directory)
         meta, tensors = read_checkpoint(directory, expected_type="verifier")
+        shared = backbone is not None
         backbone = resolve_backbone(meta, tensors, backbone, directory)
         head = VerifierHead(meta["config"], backbone.image_dim, backbone.text_dim)
         load_module_strict(head, tensors, "head.", directory)
-        return cls(meta["config"], backbone, head).to(device).eval()
+        model = cls(meta["config"], backbone, head).to(device)
+        # a shared backbone keeps the mode its owner set; everything loaded here starts in eval mode
+        (model.head if shared else model).eval()
+        return model
 
 
 def check_head_fits(head: VerifierHead, backbone: Backbone) -> None:

@@ -122,7 +122,7 @@ class HFBackbone(Backbone):
         device = self.device
         mask = enc["attention_mask"].to(device)
         kwargs = {"input_ids": enc["input_ids"].to(device)}
-        if "attention_mask" in self.tokenizer.model_input_names:
+        if self.model_type not in _MAX_LENGTH_PADDING_TYPES:  # SigLIP runs unmasked, as it was trained
             kwargs["attention_mask"] = mask
         out = self.text_tower.module(**kwargs).last_hidden_state
         return out, mask.bool()
