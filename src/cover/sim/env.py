@@ -148,6 +148,7 @@ class TabletopEnv(gym.Env):
             dtype=np.float32,
         )
         self._renderer: mujoco.Renderer | None = None
+        self._render_options = self.scene.render_options()
         self.task: TaskSpec = self._fixed_task or get_task("carrot_on_plate")
         self.grasped: str | None = None
         self.ee_pos = HOME.copy()
@@ -171,9 +172,7 @@ class TabletopEnv(gym.Env):
         jitter = rng.uniform(-self.config.home_jitter, self.config.home_jitter, size=3)
 
         sc = self.scene
-        sc.reset()
-        for name, (x, y, yaw) in layout.items():
-            sc.place(name, x, y, yaw)
+        sc.reset(layout)
         self.grasped = None
         self.opening = 1.0
         self.ee_pos = np.clip(HOME + jitter, WORKSPACE_LOW, WORKSPACE_HIGH)
@@ -269,7 +268,7 @@ class TabletopEnv(gym.Env):
         s = self.config.image_size
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.scene.model, s, s)
-        self._renderer.update_scene(self.scene.data, camera=CAMERA)
+        self._renderer.update_scene(self.scene.data, camera=CAMERA, scene_option=self._render_options)
         return self._renderer.render()
 
     def _observation(self) -> dict[str, np.ndarray]:

@@ -2,16 +2,18 @@
 
 Compiling a model is cheap (~2 ms) but an offscreen renderer costs ~0.2 s, so each environment compiles ONE
 model with all of `OBJECTS` and keeps it for its lifetime; an episode "uses" some of them by moving them
-onto the table. Unused free bodies wait far outside the camera's view with gravity compensation on (they
-float still and never touch anything, so they cost no contacts); unused receptacles (static bodies) are
-moved there too by editing `model.body_pos`.
+onto the table. Unused free bodies wait far outside the camera's view with gravity compensation on, put to
+sleep by MuJoCo's sleep policy (they are not integrated at all, which makes a physics step ~5x cheaper),
+and hidden from rendering by a geom group; unused receptacles (static bodies) are moved there too by editing
+`model.body_pos`. Bodies in use never sleep, so their dynamics are exactly those of a model without the rest.
 
 The end effector is a mocap body at the tool-centre point (TCP) between the fingertips, with a palm, a wrist
 and two fingers drawn but not collided: the simplified grasp welds an object to the TCP instead of
 squeezing it (see `cover.sim.env`). The weld of each object is an equality constraint, inactive until a
 grasp; on attach its relative pose is set to the current one so the object does not jump.
 
-Rendering is kept cheap: shadows off, no multisampling, one directional light, 32-px textures.
+Rendering is kept cheap: shadows off, no multisampling, one directional light, 32-px textures, coarse
+tessellation of round primitives, and parked bodies left out of the drawn scene.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ CAMERA = "front"  # the fixed observation camera, front-above the table like Bri
 TABLE_HALF = (0.36, 0.30)  # table top half extents (m); its surface is z = 0
 FINGER_SPAN = (0.009, 0.036)  # finger centre offset from the TCP (m) when closed / fully open
 _PARK = np.array([20.0, 20.0, 0.5])  # where unused bodies wait, far outside the camera's view
+HIDDEN_GROUP = 4  # geom group of parked bodies; `render_options()` leaves it out of the drawn scene
 
 
 def _fmt(values: tuple[float, ...] | np.ndarray) -> str:
@@ -76,6 +79,10 @@ def _body_xml(spec: ObjectSpec, index: int) -> str:
     return f'<body name="{spec.name}" pos="{_fmt(park)}">{joint}\n{geoms}\n</body>'
 
 
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
 def _camera_xyaxes(pos: np.ndarray, target: np.ndarray) -> str:
     back = pos - target  # a MuJoCo camera looks along its -z axis
     back = back / np.linalg.norm(back)
@@ -97,7 +104,7 @@ def build_scene_xml() -> str:
   <compiler angle="degree" autolimits="true"/>
   <option timestep="0.01" integrator="implicitfast" cone="elliptic" impratio="2"/>
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="16" numstacks="8"/>
     <global offwidth="1024" offheight="1024" fovy="45"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
   </visual>
@@ -150,35 +157,57 @@ class Scene:
             mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ee/finger_right"),
         )
         self.park_pos = {n: m.body_pos[self.body_id[n]].copy() for n in OBJECTS}
-        self.table_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
+        self.geoms = {n: np.flatnonzero(m.geom_bodyid == self.body_id[n]) for n in OBJECTS}
+        self.tree_id = {n: int(m.body_treeid[self.body_id[n]]) for n in MOVABLE}
+        m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+        self.active: tuple[str, ...] = ()
+
+    def render_options(self) -> mujoco.MjvOption:
+        """Scene options for `Renderer.update_scene` that leave parked bodies out."""
+        opt = mujoco.MjvOption()
+        opt.geomgroup[HIDDEN_GROUP] = 0
+        return opt
 
     # ---- layout ----
-    def reset(self) -> None:
-        """Every body parked, every weld off, gripper open at its home pose."""
+    def reset(self, layout: dict[str, tuple[float, float, float]]) -> None:
+        """Lay out `layout` ({name: (x, y, yaw)}) on the table, park every other body, welds off, gripper open.
+
+        Static receptacles are moved before `mj_resetData`: with sleeping enabled MuJoCo computes the poses of
+        static bodies there, not on every forward pass.
+        """
         m, d = self.model, self.data
-        mujoco.mj_resetData(m, d)
+        unknown = [n for n in layout if n not in OBJECTS]
+        if unknown:
+            raise KeyError(f"unknown objects {unknown}")
+        self.active = tuple(layout)
+        for n in MOVABLE:  # the policy must be set before mj_resetData, which puts INIT trees to sleep
+            policy = mujoco.mjtSleepPolicy.mjSLEEP_NEVER if n in layout else mujoco.mjtSleepPolicy.mjSLEEP_INIT
+            m.tree_sleep_policy[self.tree_id[n]] = int(policy)
+        for n in OBJECTS:
+            m.geom_group[self.geoms[n]] = 0 if n in layout else HIDDEN_GROUP
         for n in RECEPTACLES:
-            m.body_pos[self.body_id[n]] = self.park_pos[n]
-            m.body_quat[self.body_id[n]] = (1.0, 0.0, 0.0, 0.0)
+            b = self.body_id[n]
+            if n in layout:
+                x, y, yaw = layout[n]
+                m.body_pos[b] = (x, y, 0.0)
+                m.body_quat[b] = _yaw_quat(yaw)
+            else:
+                m.body_pos[b] = self.park_pos[n]
+                m.body_quat[b] = (1.0, 0.0, 0.0, 0.0)
+        for n in MOVABLE:
+            m.body_gravcomp[self.body_id[n]] = 0.0 if n in layout else 1.0
+        mujoco.mj_resetData(m, d)
         for n in MOVABLE:
             a = self.qpos_adr[n]
-            d.qpos[a : a + 3] = self.park_pos[n]
-            d.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
-            m.body_gravcomp[self.body_id[n]] = 1.0
             d.eq_active[self.weld_id[n]] = 0
+            if n in layout:
+                x, y, yaw = layout[n]
+                d.qpos[a : a + 3] = (x, y, 0.0)
+                d.qpos[a + 3 : a + 7] = _yaw_quat(yaw)
+            else:
+                d.qpos[a : a + 3] = self.park_pos[n]
+                d.qpos[a + 3 : a + 7] = (1.0, 0.0, 0.0, 0.0)
         self.set_fingers(1.0)
-
-    def place(self, name: str, x: float, y: float, yaw: float) -> None:
-        """Put `name` on the table at (x, y) with heading `yaw` (rad), resting on its base."""
-        quat = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-        if name in self.qpos_adr:
-            a = self.qpos_adr[name]
-            self.data.qpos[a : a + 3] = (x, y, 0.0)
-            self.data.qpos[a + 3 : a + 7] = quat
-            self.model.body_gravcomp[self.body_id[name]] = 0.0
-        else:
-            self.model.body_pos[self.body_id[name]] = (x, y, 0.0)
-            self.model.body_quat[self.body_id[name]] = quat
 
     def set_object_pose(self, name: str, pos: np.ndarray, quat: np.ndarray | None = None) -> None:
         """Teleport a free object (body origin `pos` (3,), `quat` (4,) wxyz) and zero its velocity."""
