@@ -14,6 +14,7 @@ Prints medians over repeats and the ratio critical-path verification cost / poli
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import time
@@ -129,6 +130,8 @@ def main() -> None:
     )
     if device.type == "cuda":
         print(f"cuda: {torch.cuda.get_device_name(device)}")
+    if hasattr(os, "getloadavg"):  # shared CPUs: medians are only comparable at similar load
+        print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} logical CPUs")
 
     pcfg = POLICY_PRESETS["default"]
     policy = FlowPolicy(
@@ -180,6 +183,8 @@ def main() -> None:
             f"{f'{k}×{m}':>7} {p:9.1f} {c:9.1f} {a:10.2f} | {med['policy_ms']:9.1f} {med['total_ms']:9.1f} "
             f"{med['verify_ms']:9.2f} {med['wait_ms']:7.2f} {med['overlap']:8.0%} {ratio:14.1%}"
         )
+    if hasattr(os, "getloadavg"):
+        print(f"load average at end: {os.getloadavg()[0]:.2f}")
     k, m, p, c, a, med = rows[-1]
     ratio = med["verify_ms"] / med["policy_ms"]
     print()
