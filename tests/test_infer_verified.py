@@ -194,6 +194,7 @@ def test_policy_chunk_is_fit_to_the_verifier_window():
 
 
 def test_context_is_encoded_on_a_worker_concurrently_with_sampling():
+    threads_before = torch.get_num_threads()
     agent, _, verifier = make(k=2, m=2, policy=FakePolicy(delay_s=0.15), verifier=FakeVerifier(delay_s=0.1))
     agent.reset()
     out = agent.infer(obs())
@@ -213,6 +214,7 @@ def test_context_is_encoded_on_a_worker_concurrently_with_sampling():
     seq = sequential.infer(obs())
     assert seq["timing"]["overlap_ms"] == 0 and seq["timing"]["total_ms"] > 240
     assert v2.context_calls[0]["thread"] == threading.current_thread().name
+    assert torch.get_num_threads() == threads_before  # the worker's thread budget never leaks into the caller
     agent.close()
 
 

@@ -243,10 +243,13 @@ class VerifiedPolicy:
     def _noise(self, n: int) -> torch.Tensor:
         return torch.randn(n, self.policy.chunk_size, self.policy.action_dim, generator=self._generator)
 
-    def _context_job(self, images: torch.Tensor, instruction: str) -> tuple[torch.Tensor, float, float]:
-        """Runs on the worker: encode_context(o_t, l') with its own thread budget / CUDA stream."""
-        if self.config.context_threads and not getattr(self._worker_ready, "done", False):
-            torch.set_num_threads(self.config.context_threads)  # OpenMP setting: this thread only
+    def _context_job(
+        self, images: torch.Tensor, instruction: str, on_worker: bool = True
+    ) -> tuple[torch.Tensor, float, float]:
+        """encode_context(o_t, l'); on the worker with its own thread budget and CUDA stream."""
+        if on_worker and self.config.context_threads and not getattr(self._worker_ready, "done", False):
+            # An OpenMP setting of the calling thread only; never applied to the caller's (policy's) thread.
+            torch.set_num_threads(self.config.context_threads)
             self._worker_ready.done = True
         start = time.perf_counter()
         with torch.inference_mode():  # grad mode is thread-local
@@ -277,7 +280,7 @@ class VerifiedPolicy:
             if self._stream is not None:
                 ctx.record_stream(torch.cuda.current_stream(ctx.device))
         else:
-            ctx, c_start, c_end = self._context_job(images, prompt)
+            ctx, c_start, c_end = self._context_job(images, prompt, on_worker=False)
         overlap = max(0.0, min(policy_end, c_end) - max(start, c_start))
         context_s = c_end - c_start
         timing = {
