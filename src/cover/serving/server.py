@@ -59,7 +59,7 @@ def _import_protocol() -> tuple[Any, Any]:
         from openpi_client import msgpack_numpy
     except ImportError as err:
         raise ImportError(
-            "the policy server needs websockets and openpi-client: pip install 'cover[serve,openpi]'"
+            "the policy server needs websockets and openpi-client: pip install 'cover[serve]'"
         ) from err
     return ws_server, msgpack_numpy
 
