@@ -121,3 +121,14 @@ def test_training_env_samples_tasks_per_episode():
         assert all(n in OBJECTS for n in info["objects"])
     finally:
         e.close()
+
+
+def test_layout_poses_are_current_after_every_reset(env):
+    """Static receptacles must be where the layout put them on every reset, not where the last one did."""
+    from cover.sim.layout import sample_layout
+
+    for seed in (1, 2, 3):
+        env.reset(seed=seed)
+        layout = sample_layout(env.task, np.random.default_rng(seed))  # gymnasium seeds np_random like default_rng
+        for name, (x, y, _) in layout.items():
+            np.testing.assert_allclose(env.scene.object_pos(name)[:2], (x, y), atol=2e-3, err_msg=name)

@@ -68,3 +68,5 @@ def render(argv: list[str]) -> None:
     for task, path in media.videos.items():
         print(f"{task}: {path} (success={media.success[task]})")
     print(f"grid: {media.grid}")
+    if media.strip is not None:
+        print(f"rollout strip: {media.strip}")

@@ -94,8 +94,8 @@ def _camera_xyaxes(pos: np.ndarray, target: np.ndarray) -> str:
 
 def build_scene_xml() -> str:
     """MJCF of the table, the camera, the gripper and every catalogue object (parked)."""
-    cam_pos = np.array([0.0, -0.66, 0.62])
-    cam_target = np.array([0.0, 0.03, 0.03])
+    cam_pos = np.array([0.0, -0.62, 0.80])
+    cam_target = np.array([0.0, 0.0, 0.06])
     bodies = "\n".join(_body_xml(OBJECTS[n], i) for i, n in enumerate(MOVABLE + RECEPTACLES))
     welds = "\n".join(f'<weld name="grasp/{n}" body1="ee" body2="{n}" active="false" solref="0.02 1"/>' for n in MOVABLE)
     vis = 'contype="0" conaffinity="0" group="1"'
@@ -121,7 +121,7 @@ def build_scene_xml() -> str:
     <light name="sun" directional="true" pos="0 0 2" dir="0.2 0.4 -1" castshadow="false" diffuse="0.6 0.6 0.6"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" rgba="0.35 0.36 0.38 1"/>
     <geom name="table" type="box" size="{TABLE_HALF[0]} {TABLE_HALF[1]} 0.02" pos="0 0 -0.02" material="table"/>
-    <camera name="{CAMERA}" pos="{_fmt(cam_pos)}" xyaxes="{_camera_xyaxes(cam_pos, cam_target)}" fovy="34"/>
+    <camera name="{CAMERA}" pos="{_fmt(cam_pos)}" xyaxes="{_camera_xyaxes(cam_pos, cam_target)}" fovy="33"/>
     <body name="ee" mocap="true" pos="0 0 0.2">
       <geom name="ee/palm" type="box" size="0.012 0.048 0.008" pos="0 0 0.058" rgba="0.2 0.2 0.22 1" {vis}/>
       <geom name="ee/wrist" type="cylinder" size="0.02 0.03" pos="0 0 0.096" rgba="0.25 0.25 0.28 1" {vis}/>

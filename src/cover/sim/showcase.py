@@ -23,6 +23,7 @@ class SuiteMedia:
 
     videos: dict[str, Path] = field(default_factory=dict)  # task id -> mp4
     grid: Path | None = None  # the task-suite PNG
+    strip: Path | None = None  # a filmstrip PNG of one rollout
     success: dict[str, bool] = field(default_factory=dict)  # task id -> did the recorded rollout succeed
 
 
@@ -33,9 +34,12 @@ def render_suite(
     fps: float = 5.0,
     grid_name: str = "task_suite.png",
     include_training_example: bool = True,
+    strip_task: str | None = "redbull_on_plate",
+    strip_frames: int = 6,
     on_task: Callable[[str, ExpertEpisode], None] | None = None,
 ) -> SuiteMedia:
-    """Record an expert rollout of every evaluation task (mp4) and tile their first frames into a captioned grid."""
+    """Record an expert rollout of every evaluation task (mp4), tile their first frames into a captioned grid,
+    and lay `strip_frames` evenly spaced frames of the `strip_task` rollout side by side (rollout_strip.png)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config = EnvConfig(image_size=image_size)
@@ -56,6 +60,10 @@ def render_suite(
         tiles.append(ep.images[0])
         captions.append(f"{task_id if task_id != 'train' else 'train (example)'}  [{tag}]\n\"{ep.instruction}\"")
         log.info("rendered %s: success=%s in %d steps", task_id, ep.success, ep.steps)
+        if task_id == strip_task:
+            idx = np.linspace(0, len(ep.images) - 1, strip_frames).round().astype(int)
+            labels = [f"step {i}" + (f"  \"{ep.instruction}\"" if k == 0 else "") for k, i in enumerate(idx)]
+            media.strip = save_png(image_grid([ep.images[i] for i in idx], labels, columns=strip_frames), out / "rollout_strip.png")
         if on_task is not None:
             on_task(task_id, ep)
     media.grid = save_png(image_grid(tiles, captions, columns=4), out / grid_name)
