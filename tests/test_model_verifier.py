@@ -245,3 +245,35 @@ def test_head_learns_instruction_dependent_actions(verifier: Verifier) -> None:
             head.fuse(it, im, tt, tm), head.encode_actions(hist, chunks)[None].expand(4, -1, -1)
         )
     assert (s.argmax(1) == torch.arange(4)).all(), s
+
+
+@pytest.mark.slow
+def test_head_learns_image_dependent_actions() -> None:
+    """Same instruction, the block on the left or the right: the chunk moving toward it must win."""
+    torch.manual_seed(0)
+    v = Verifier(VerifierConfig.preset("tiny", actions=SPEC)).eval()
+    scenes = torch.full((2, 64, 64, 3), 40, dtype=torch.uint8)
+    scenes[0, 24:40, 4:20] = torch.tensor([220, 30, 30], dtype=torch.uint8)  # block on the left
+    scenes[1, 24:40, 44:60] = torch.tensor([220, 30, 30], dtype=torch.uint8)  # block on the right
+    with torch.no_grad():
+        it, im = v.backbone.encode_images(scenes)
+        tt, tm = v.backbone.encode_texts(["move toward the red block"] * 2)
+    candidates = torch.zeros(2, SPEC.chunk, SPEC.dim)
+    candidates[0, :, 0], candidates[1, :, 0] = -1.0, 1.0
+    hist = torch.zeros(2, SPEC.history, SPEC.dim)
+    head = VerifierHead(v.config, v.backbone.image_dim, v.backbone.text_dim)
+    opt = torch.optim.AdamW(head.parameters(), lr=1e-3)
+    for _ in range(150):
+        f = head.fuse(it, im, tt, tm)
+        a = head.encode_actions(hist, candidates + 0.05 * torch.randn_like(candidates))
+        loss = F.cross_entropy(head.logit_scale() * f @ a.T, torch.arange(2))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        s = cosine_scores(
+            head.fuse(it, im, tt, tm), head.encode_actions(hist, candidates)[None].expand(2, -1, -1)
+        )
+    assert (
+        (s.argmax(1) == torch.arange(2)).all() and (s[0, 0] - s[0, 1]) > 0.05 and (s[1, 1] - s[1, 0]) > 0.05
+    ), s
