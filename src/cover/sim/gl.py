@@ -38,12 +38,11 @@ def _egl_usable() -> bool:
         if not query(8, devices, ctypes.byref(count)) or count.value < 1:
             return False
         egl.eglInitialize.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-        egl.eglTerminate.argtypes = [ctypes.c_void_p]
         platform_device = 0x313F  # EGL_PLATFORM_DEVICE_EXT
         for i in range(count.value):
             display = get_display(platform_device, devices[i], None)
+            # no eglTerminate: the display is shared per device, terminating it would kill live contexts
             if display and egl.eglInitialize(display, None, None):
-                egl.eglTerminate(display)
                 return True
         return False
     except (OSError, AttributeError):

@@ -382,7 +382,7 @@ def _catalogue() -> dict[str, ObjectSpec]:
             radius=0.032, height=0.082, grasp_height=0.04,
         ),
         _object(
-            "sponge", "sponge", "cleaning", "yellow", "flat box", ("green scrub side", "soft", "rectangular"),
+            "sponge", "sponge", "cleaning", "green", "flat box", ("green scrub top", "yellow base", "soft", "rectangular"),
             (Part("box", (0.04, 0.027, 0.011), YELLOW, pos=(0.0, 0.0, 0.011)),
              Part("box", (0.04, 0.027, 0.004), GREEN, pos=(0.0, 0.0, 0.026))),
             radius=0.049, height=0.03, grasp_height=0.015, yaw_symmetry=pi,
