@@ -68,6 +68,10 @@ class MiniLMConvNetBackbone(Backbone):
 
     def __init__(self, config: BackboneConfig) -> None:
         super().__init__(config)
+        if config.image_size % GRID_STRIDE:  # checked before the text tower is loaded
+            raise ValueError(
+                f"convnet image_size must be a multiple of {GRID_STRIDE}, got {config.image_size}"
+            )
         self.text_path = config.text_model or default_minilm_path()
         self.text_tower = MiniLMText(self.text_path, max_tokens=config.max_text_tokens)
         # the seed fixes the random init, so frozen features (and their cache) are reproducible
