@@ -44,3 +44,12 @@ def test_rejects_non_list(minilm: MiniLMText) -> None:
         minilm.encode_texts("a string")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="empty list"):
         minilm.encode_texts([])
+
+
+def test_instances_hold_private_weights(minilm: MiniLMText) -> None:
+    other = MiniLMText(max_tokens=16)
+    with torch.no_grad():
+        other.model.embeddings.word_embeddings.weight.add_(1.0)  # e.g. fine-tuning one copy
+        a, _ = minilm.encode_texts(["pick it up"])
+        b, _ = MiniLMText(max_tokens=16).eval().encode_texts(["pick it up"])
+    torch.testing.assert_close(a, b)
