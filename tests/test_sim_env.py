@@ -132,3 +132,19 @@ def test_layout_poses_are_current_after_every_reset(env):
         layout = sample_layout(env.task, np.random.default_rng(seed))  # gymnasium seeds np_random like default_rng
         for name, (x, y, _) in layout.items():
             np.testing.assert_allclose(env.scene.object_pos(name)[:2], (x, y), atol=2e-3, err_msg=name)
+
+
+def test_training_resets_always_find_a_layout_and_impossible_scenes_fail_clearly():
+    from cover.sim.layout import LayoutError, sample_layout
+    from cover.sim.objects import RECEPTACLES
+
+    e = TabletopEnv("train", render_observations=False)
+    try:
+        for seed in range(150):
+            _, info = e.reset(seed=seed)
+            assert 3 <= len(info["objects"]) <= 6
+    finally:
+        e.close()
+    crowded = TaskSpec("crowded", "carrot", "plate", "on", distractors=tuple(r for r in RECEPTACLES if r != "plate"))
+    with pytest.raises(LayoutError, match="without overlap"):
+        sample_layout(crowded, np.random.default_rng(0), tries=5)

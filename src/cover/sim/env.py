@@ -33,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from cover.sim.layout import sample_layout
+from cover.sim.layout import LayoutError, sample_layout
 from cover.sim.objects import OBJECTS
 from cover.sim.scene import CAMERA, Scene
 from cover.sim.success import task_success
@@ -49,6 +49,7 @@ WORKSPACE_HIGH = np.array([0.28, 0.24, 0.30])
 TILT_LIMIT = 0.6  # |roll|, |pitch| limit (rad)
 HOME = np.array([0.0, 0.06, 0.20])  # TCP start position before jitter (m)
 GRIPPER_CLOSED_BELOW = 0.5  # an opening below this counts as closed
+TRAIN_LAYOUT_TRIES = 20  # training scenes drawn before giving up on fitting one on the table
 
 
 @dataclass(frozen=True)
@@ -161,14 +162,21 @@ class TabletopEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         rng = self.np_random
-        task = (options or {}).get("task")
-        if task is not None:
-            self.task = sample_training_task(rng) if task == TRAIN else get_task(task)
-        elif self._fixed_task is not None:
-            self.task = self._fixed_task
+        task = (options or {}).get("task", TRAIN if self._fixed_task is None else self._fixed_task)
+        if task == TRAIN:
+            # a sampled scene with several long objects may not fit the table: draw another (still seeded)
+            for _ in range(TRAIN_LAYOUT_TRIES):
+                self.task = sample_training_task(rng)
+                try:
+                    layout = sample_layout(self.task, rng)
+                    break
+                except LayoutError:
+                    continue
+            else:
+                raise LayoutError(f"no training scene fit the table in {TRAIN_LAYOUT_TRIES} draws")
         else:
-            self.task = sample_training_task(rng)
-        layout = sample_layout(self.task, rng)
+            self.task = get_task(task)
+            layout = sample_layout(self.task, rng)
         jitter = rng.uniform(-self.config.home_jitter, self.config.home_jitter, size=3)
 
         sc = self.scene

@@ -9,12 +9,16 @@ import numpy as np
 from cover.sim.objects import OBJECTS
 from cover.sim.tasks import TaskSpec
 
-PLACE_X = (-0.22, 0.22)  # range of body centres on the table (m), inside the camera's view and the reach
-PLACE_Y = (-0.16, 0.16)
+PLACE_X = (-0.23, 0.23)  # range of body centres on the table (m), inside the camera's view and the reach
+PLACE_Y = (-0.17, 0.17)
 CLEARANCE = 0.015  # free gap kept between the bounding circles of any two items (m)
 
 
-def sample_layout(task: TaskSpec, rng: np.random.Generator, tries: int = 400) -> dict[str, tuple[float, float, float]]:
+class LayoutError(RuntimeError):
+    """The task's objects do not fit on the table without overlap."""
+
+
+def sample_layout(task: TaskSpec, rng: np.random.Generator, tries: int = 100) -> dict[str, tuple[float, float, float]]:
     """{name: (x, y, yaw)} for every object of `task`; receivers are axis-aligned (yaw 0), objects get a random yaw.
 
     Big items are placed first; a layout that cannot be completed is restarted, so a fixed rng always gives the
@@ -40,4 +44,4 @@ def sample_layout(task: TaskSpec, rng: np.random.Generator, tries: int = 400) ->
                 break
         if len(placed) == len(order):
             return {n: placed[n] for n in task.objects}
-    raise RuntimeError(f"could not lay out {task.objects} without overlap; use fewer or smaller distractors")
+    raise LayoutError(f"could not lay out {task.objects} without overlap; use fewer or smaller distractors")
