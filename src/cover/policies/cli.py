@@ -26,6 +26,7 @@ class TrainPolicyArgs:
     time_limit_s: float | None = None  # override the preset's wall-clock cap
     seed: int | None = None  # override the preset's seed
     device: str | None = None  # override the preset's torch device
+    num_threads: int | None = None  # torch CPU threads while training (1 avoids stalls on a shared CPU)
     history: int = DEFAULT_HISTORY  # action-history steps C when reading windows
     chunk: int = DEFAULT_CHUNK  # chunk steps T (the policy predicts T actions)
 
@@ -41,7 +42,7 @@ def train_policy(argv: list[str]) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     overrides = {
         k: getattr(args, k)
-        for k in ("steps", "time_limit_s", "seed", "device")
+        for k in ("steps", "time_limit_s", "seed", "device", "num_threads")
         if getattr(args, k) is not None
     }
     cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], **overrides)

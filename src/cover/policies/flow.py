@@ -48,7 +48,10 @@ class PolicyConfig:
     chunk_size: int = 4  # T, matches the verifier's future window
     state_dim: int = 8  # S, proprio size (set from the dataset at training time)
     image_size: int = 64  # frames are area-resized to image_size² before the conv net
-    cnn_channels: tuple[int, ...] = (32, 64, 96)  # one stride-2 stage per entry: 64 px -> 8×8 tokens
+    cnn_channels: tuple[int, ...] = (16, 32, 64)  # one stride-2 stage per entry: 64 px -> 8×8 tokens
+    cnn_refine_from: int = (
+        1  # stages from this index on add a residual 3×3 conv (the first, widest map skips it)
+    )
     width: int = 128  # D, token width of the context and the action expert
     depth: int = 3  # action-expert blocks
     heads: int = 4  # attention heads (width must divide)
@@ -100,7 +103,14 @@ class PolicyConfig:
 POLICY_PRESETS: dict[str, PolicyConfig] = {
     # tests: a few thousand parameters, 32 px frames
     "tiny": PolicyConfig(
-        image_size=32, cnn_channels=(8, 16), width=32, depth=1, heads=2, mlp_ratio=2, num_steps=4
+        cnn_refine_from=0,
+        image_size=32,
+        cnn_channels=(8, 16),
+        width=32,
+        depth=1,
+        heads=2,
+        mlp_ratio=2,
+        num_steps=4,
     ),
     # the demo: fits the CPU budget of two trainings on ~5-10k frames (see benchmarks/policy_train_speed.py)
     "default": PolicyConfig(),
@@ -209,11 +219,12 @@ class TextPool(nn.Module):
 class FiLMStage(nn.Module):
     """Stride-2 conv stage whose features are scaled and shifted by the instruction (FiLM, Perez et al.)."""
 
-    def __init__(self, cin: int, cout: int, width: int) -> None:
+    def __init__(self, cin: int, cout: int, width: int, refine: bool) -> None:
         super().__init__()
         self.down = nn.Conv2d(cin, cout, 3, stride=2, padding=1)
         self.norm1 = nn.GroupNorm(min(8, cout), cout)
-        self.conv = nn.Conv2d(cout, cout, 3, padding=1)
+        # the refining conv costs most at the widest map; CPU budgets skip it there (PolicyConfig.cnn_refine_from)
+        self.conv = nn.Conv2d(cout, cout, 3, padding=1) if refine else None
         self.norm2 = nn.GroupNorm(min(8, cout), cout)
         self.film = nn.Linear(width, 2 * cout)
         nn.init.zeros_(self.film.weight)  # starts as the identity modulation
@@ -224,7 +235,8 @@ class FiLMStage(nn.Module):
         x = F.silu(self.norm1(self.down(x)))
         scale, shift = self.film(cond)[:, :, None, None].chunk(2, dim=1)
         # the instruction decides which object matters, so it modulates the features before they are pooled
-        return x + F.silu(self.norm2(self.conv(x)) * (1 + scale) + shift)
+        h = self.conv(x) if self.conv is not None else x
+        return x + F.silu(self.norm2(h) * (1 + scale) + shift)
 
 
 class ExpertBlock(nn.Module):
@@ -292,7 +304,10 @@ class FlowNet(nn.Module):
         self.text_pool = TextPool(c.text_dim, d)
         self.text_token = nn.Linear(d, d)
         chans = (3, *c.cnn_channels)
-        self.stages = nn.ModuleList(FiLMStage(a, b, d) for a, b in zip(chans[:-1], chans[1:]))
+        self.stages = nn.ModuleList(
+            FiLMStage(a, b, d, refine=i >= c.cnn_refine_from)
+            for i, (a, b) in enumerate(zip(chans[:-1], chans[1:]))
+        )
         self.image_proj = nn.Linear(chans[-1], d)
         # learned positions: a conv net is nearly translation-equivariant, and *where* the target is decides
         # the direction of the right action

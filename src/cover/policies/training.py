@@ -64,6 +64,7 @@ class PolicyTrainConfig:
     time_limit_s: float | None = None  # wall-clock cap; the schedule then anneals on elapsed time
     seed: int = 0  # data order, noise, augmentation and initialisation
     device: str = "cpu"  # torch device of the trainable net
+    num_threads: int = 0  # torch CPU threads while training (restored after); 0 = leave torch's setting
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.noise_per_sample < 1:
@@ -244,6 +245,24 @@ def train_policy(
         raise ValueError("cannot train a policy on an empty WindowDataset")
     if data.states.ndim != 2:
         raise ValueError(f"WindowDataset.states must be (N, S), got {data.states.shape}")
+    threads = torch.get_num_threads()
+    if cfg.num_threads > 0:
+        # on a shared CPU, fewer intra-op threads than cores avoids oversubscription stalls
+        torch.set_num_threads(cfg.num_threads)
+    try:
+        return _train(cfg, data, Path(out_dir), rephrase_bank, text_encoder, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(
+    cfg: PolicyTrainConfig,
+    data: WindowDataset,
+    out_dir: Path,
+    rephrase_bank: dict[str, list[str]] | None,
+    text_encoder: TextEncoder | None,
+    progress: ProgressFn | None,
+) -> PolicyTrainResult:
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
