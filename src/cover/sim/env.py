@@ -26,6 +26,7 @@ observations. `env.unwrapped` exposes privileged state (object poses, grasp) for
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -237,7 +238,7 @@ class TabletopEnv(gym.Env):
 
     def close(self) -> None:
         if self._renderer is not None:
-            self._renderer.close()
+            self._renderer_finalizer()
             self._renderer = None
 
     # ---- privileged state (for the scripted expert, tests and evaluation) ----
@@ -276,6 +277,8 @@ class TabletopEnv(gym.Env):
         s = self.config.image_size
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.scene.model, s, s)
+            # closed at garbage collection or interpreter exit at the latest, while OpenGL is still importable
+            self._renderer_finalizer = weakref.finalize(self, self._renderer.close)
         self._renderer.update_scene(self.scene.data, camera=CAMERA, scene_option=self._render_options)
         return self._renderer.render()
 
