@@ -246,6 +246,11 @@ class TabletopEnv(gym.Env):
     def success(self) -> bool:
         return self._success
 
+    @property
+    def elapsed_steps(self) -> int:
+        """Steps taken since the last reset."""
+        return self._steps
+
     def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(position (3,), quaternion wxyz (4,)) of the object's body origin."""
         return self.scene.object_pos(name), self.scene.object_quat(name)

@@ -20,6 +20,7 @@ import numpy as np
 
 from cover.sim.env import EnvConfig, TabletopEnv, wrap_angle
 from cover.sim.objects import OBJECTS
+from cover.sim.success import task_success
 from cover.sim.tasks import TaskSpec
 
 HOVER = 0.06  # height above the grasp point the approach aims at (m)
@@ -77,6 +78,8 @@ class ScriptedExpert:
         missing = [n for n in (task.target, task.receptacle) if n not in e.task.objects]
         if missing:
             raise ValueError(f"the expert's task needs {missing}, which are not in the scene {e.task.objects}")
+        if e.elapsed_steps == 0:  # a fresh episode: start from the top even if reset() was not called
+            self.reset()
         sc = e.scene
         pos, yaw = e.ee_pos, float(e.ee_rpy[2])
         target = OBJECTS[task.target]
@@ -123,6 +126,8 @@ class ScriptedExpert:
             return self._action(pos, pos, yaw, yaw, 1.0, cfg, noisy=False)
         if self.phase == Phase.RETREAT:
             goal, gripper = np.array([pos[0], pos[1], self._retreat_z]), 1.0
+            if self._reached(pos, goal, yaw, yaw) and not task_success(task, sc, e.grasped):  # it did not stay: retry
+                self.phase = Phase.APPROACH
         return self._action(pos, goal, yaw, goal_yaw, gripper, cfg, noisy=True)
 
     # ---- goals ----
