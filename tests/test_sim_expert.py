@@ -89,3 +89,27 @@ def test_cli_render_writes_videos_and_grid(tmp_path):
     main(["sim", "render", "--out", str(tmp_path), "--image-size", "96"])
     assert len(list(tmp_path.glob("*.mp4"))) == len(EVAL_TASKS)
     assert (tmp_path / "task_suite.png").stat().st_size > 1000
+
+
+def test_expert_retries_when_the_placed_object_is_moved_away():
+    from cover.sim.expert import Phase
+
+    env = TabletopEnv("carrot_on_plate", config=EnvConfig(render_observations=False, terminate_on_success=False))
+    try:
+        env.reset(seed=2)
+        expert = ScriptedExpert()
+        for _ in range(40):
+            env.step(expert.act(env))
+            if expert.phase == Phase.RETREAT:
+                break
+        assert expert.phase == Phase.RETREAT
+        plate = env.scene.object_pos("plate")
+        env.set_object_pose("carrot", plate + np.array([0.0, 0.15 if plate[1] < 0 else -0.15, 0.0]))  # knocked off
+        assert not env.success
+        for _ in range(40):
+            env.step(expert.act(env))
+            if env.success:
+                break
+        assert env.success and expert.phase == Phase.RETREAT
+    finally:
+        env.close()
