@@ -56,3 +56,57 @@ def cost_table(costs: list[TrainingCost]) -> list[dict[str, Any]]:
         }
         for c in costs
     ]
+
+
+def verifier_train_cost(
+    verifier: Any, images: Any, histories: Any, chunks: Any, history_mask: Any, chunk_mask: Any,
+    instructions: list[str], num_images: int, num_texts: int, pairs_seen: int, members: int, name: str = "CoVer verifier",
+) -> TrainingCost:
+    """Measured training FLOPs of a cached-feature verifier run (paper appendix "Training Computational Cost").
+
+    A probe batch (B windows: images (B,H,W,3) uint8, histories (B,C,A), chunks (B,T,A), masks, B instructions)
+    gives: the frozen image / text towers' forward per item (run once over `num_images` frames and `num_texts`
+    strings to fill the cache) and one head's forward + InfoNCE + backward per pair, times `pairs_seen` pairs
+    per member, times `members`.
+    """
+    import torch
+
+    from cover.loss import info_nce
+
+    backbone = verifier.backbone
+    heads = list(getattr(verifier, "heads", [getattr(verifier, "head", None)]))
+    if heads[0] is None:
+        raise ValueError("verifier_train_cost needs a Verifier (with .head) or a VerifierEnsemble (with .heads)")
+    head = heads[0]
+    b = int(images.shape[0])
+    with torch.no_grad():
+        (img_tokens, img_mask), img_flops = count_flops(backbone.encode_images, images)
+        (txt_tokens, txt_mask), txt_flops = count_flops(backbone.encode_texts, list(instructions))
+    was = [p.requires_grad for p in head.parameters()]
+    mode = head.training
+    head.train()
+    for p in head.parameters():
+        p.requires_grad_(True)
+    try:
+        def step() -> None:
+            f = head.fuse(img_tokens, img_mask, txt_tokens, txt_mask)
+            a = head.encode_actions(histories, chunks, history_mask, chunk_mask)
+            info_nce(f, a, head.logit_scale()).backward()
+
+        _, head_flops = count_flops(step)
+    finally:
+        head.zero_grad(set_to_none=True)
+        for p, r in zip(head.parameters(), was):
+            p.requires_grad_(r)
+        head.train(mode)
+    one_time = img_flops / b * num_images + txt_flops / b * num_texts
+    return TrainingCost(
+        name=name,
+        flops_per_sample=head_flops / b,
+        samples_seen=int(pairs_seen) * int(members),
+        one_time_flops=float(one_time),
+        note=(
+            f"measured: head forward+backward per pair × {pairs_seen} pairs × {members} member(s); plus frozen towers "
+            f"once over {num_images} frames and {num_texts} strings (cache)"
+        ),
+    )

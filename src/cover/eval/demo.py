@@ -18,10 +18,11 @@ from cover.eval.pipeline import PRESETS, Hooks, run_demo
 class DemoArgs:
     """Options of `cover demo`."""
 
-    preset: Literal["quick", "full"] = "quick"  # quick: a few minutes (CI); full: ~30 min on 2 CPU cores
+    preset: Literal["quick", "full", "smoke"] = "quick"  # quick: a few minutes; full: ~30 min on 2 CPU cores; smoke: CI
     out: str = ""  # artifacts folder; "" = the preset's (artifacts/demo)
     data_source: Literal["", "sim", "synthetic"] = ""  # "" = the preset's
     seed: int = -1  # -1 = the preset's
+    resume: bool = False  # skip stages already recorded in the output folder's manifest
 
 
 class _RichHooks(Hooks):
@@ -59,7 +60,7 @@ def main(argv: list[str]) -> None:
         changes["data_source"] = args.data_source
     if args.seed >= 0:
         changes["seed"] = args.seed
-    cfg = dataclasses.replace(cfg, **changes)
+    cfg = dataclasses.replace(cfg, resume=args.resume, **changes)
     hooks = _RichHooks()
     t0 = time.perf_counter()
     try:

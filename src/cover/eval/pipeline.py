@@ -39,7 +39,9 @@ class DemoConfig:
     preset: str = "quick"  # name recorded in the manifest
     out: str = str(DEFAULT_OUT)  # artifacts folder (fixed, so `cover eval` finds the last demo's checkpoints)
     data_source: str = "sim"  # "sim" (MuJoCo expert demos, LeRobot v3) or "synthetic" (cover.data.synthetic)
-    episodes: int = 120  # expert demonstrations generated (sim)
+    episodes: int = 48  # expert demonstrations of the training mix (sim)
+    heldout_episodes: int = 14  # expert demonstrations of the 7 evaluation tasks, unseen layouts (sim)
+    testtime_rephrases: int = 40  # offline rephrases per held-out template for the scaling analysis
     bank_size: int = 16  # training rephrases per template (the paper's 16x)
     heldout_phrasings: int = 8  # extra rephrases per template kept out of training, for held-out evaluation
     synthetic_preset: str = "small"  # cover.data.synthetic preset when data_source = "synthetic"
@@ -47,14 +49,16 @@ class DemoConfig:
     policy_preset: str = "tiny"  # cover.policies.training.TRAIN_PRESETS key
     policy_time_limit_s: float = 40.0  # wall-clock cap per policy training run
     policy_steps: int = 0  # optimizer steps; 0 = the preset's
-    verifier_preset: str = "tiny"  # verifier training preset
-    verifier_time_limit_s: float = 40.0  # wall-clock cap per verifier member
+    verifier_preset: str = "quick"  # cover.training.config.TrainConfig preset
+    verifier_steps: int = 80  # optimizer steps per ensemble member
+    verifier_batch_size: int = 64  # (window, rephrase) pairs per step = in-batch negatives + 1
     ensemble: int = 2  # verifier ensemble members (paper deploys 3)
     offline: off.OfflineConfig = off.QUICK  # offline metric sizes
     scaling: sc.ScalingConfig = sc.QUICK  # scaling-analysis sizes
     closed_loop: cl.ClosedLoopConfig = cl.QUICK  # closed-loop table sizes
     sweeps: sw.SweepConfig | None = None  # verifier scaling sweeps (None: skipped)
     seed: int = 0  # data, training and evaluation seed
+    resume: bool = False  # skip stages the manifest in `out` already records
 
     def __post_init__(self) -> None:
         if self.data_source not in ("sim", "synthetic"):
@@ -68,17 +72,35 @@ class DemoConfig:
 QUICK = DemoConfig()
 FULL = DemoConfig(
     preset="full",
-    episodes=600,
+    episodes=360,
+    heldout_episodes=42,
     policy_preset="default",
     policy_time_limit_s=200.0,
-    verifier_preset="small",
-    verifier_time_limit_s=80.0,
+    verifier_steps=400,
+    verifier_batch_size=128,
     ensemble=3,
     offline=off.FULL,
     scaling=sc.FULL,
     closed_loop=cl.FULL,
 )
-PRESETS = {"quick": QUICK, "full": FULL}
+# CI smoke test: every stage and every table row / task, with the smallest sizes that still mean something.
+SMOKE = dataclasses.replace(
+    QUICK,
+    preset="smoke",
+    episodes=10,
+    heldout_episodes=7,
+    bank_size=4,
+    heldout_phrasings=2,
+    testtime_rephrases=8,
+    policy_time_limit_s=10.0,
+    policy_steps=8,
+    verifier_steps=6,
+    verifier_batch_size=16,
+    offline=dataclasses.replace(off.QUICK, max_queries=96, max_policy_queries=8, pool_size=16),
+    scaling=dataclasses.replace(sc.QUICK, num_tuples=8, ks=(1, 2, 4)),
+    closed_loop=dataclasses.replace(cl.QUICK, episodes=1, seeds=(0, 1), max_chunks=2, videos_per_cell=1),
+)
+PRESETS = {"quick": QUICK, "full": FULL, "smoke": SMOKE}
 
 
 class Hooks:
@@ -102,6 +124,7 @@ class DemoState:
     heldout: Any = None  # WindowDataset of unseen layouts
     bank: dict[str, list[str]] | None = None  # training rephrase bank {template: [rephrases]}
     heldout_phrasings: dict[str, list[str]] | None = None  # rephrases never trained on, per template
+    testtime_bank: dict[str, list[str]] | None = None  # test-time rephrases per held-out template
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -128,10 +151,57 @@ def state_from_manifest(manifest: dict[str, Any], out: str | Path | None = None)
     state.train, state.heldout = WindowDataset.load(d["train"]), WindowDataset.load(d["heldout"])
     state.bank = json.loads(Path(d["bank"]).read_text())
     state.heldout_phrasings = json.loads(Path(d["heldout_phrasings"]).read_text())
+    state.testtime_bank = json.loads(Path(d["testtime_rephrases"]).read_text())
     return state
 
 
 # ---------------------------------------------------------------- stage 1: data
+def _split_bank(full_bank: dict[str, list[str]], n_held: int) -> tuple[dict[str, list[str]], dict[str, list[str]]]:
+    """Training bank and held-out phrasings: the tail of each template's rephrases is never trained on."""
+    bank, held = {}, {}
+    for template, reps in full_bank.items():
+        k = min(n_held, max(1, len(reps) // 4))
+        bank[template], held[template] = reps[: len(reps) - k], reps[len(reps) - k :]
+    return bank, held
+
+
+def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, dict, dict, dict, dict]:
+    """Expert demos of the training mix (policy / verifier data) and of the 7 evaluation tasks (held out)."""
+    from cover.data.generate import generate_dataset
+    from cover.data.lerobot import load_windows
+    from cover.eval.agents import load_redteam_instructions
+    from cover.rephrase.bank import build_bank
+    from cover.sim.tasks import TASKS
+
+    roots = {"train": folder / "lerobot_train", "heldout": folder / "lerobot_heldout"}
+    for name, episodes, split, seed in (
+        ("train", cfg.episodes, "train", cfg.seed),
+        ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000),  # unseen layouts, the 7 eval tasks
+    ):
+        advance = hooks.stage(f"expert demos ({name})", episodes)
+        last = [0]
+
+        def tick(n: int, last=last, advance=advance) -> None:
+            advance(n - last[0])
+            last[0] = n
+
+        generate_dataset(roots[name], episodes, seed=seed, split=split, workers=2, overwrite=True, progress=tick)
+    train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
+    heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
+    bank = build_bank(train.tasks, n=cfg.bank_size, seed=cfg.seed)
+    # test-time rephrases of the held-out templates (scaling analysis), from the same offline rephraser
+    testtime = build_bank(heldout.tasks, n=cfg.testtime_rephrases, seed=cfg.seed + 1)
+    trained = {r for reps in bank.values() for r in reps} | set(train.tasks)
+    redteam = load_redteam_instructions()
+    by_template = {TASKS[t].instruction: redteam[t]["red_team"] for t in TASKS if t in redteam}
+    held = {}
+    for template in heldout.tasks:
+        unseen = [r for r in testtime.get(template, []) if r not in trained][: cfg.heldout_phrasings]
+        held[template] = ([by_template[template]] if template in by_template else []) + unseen
+    source = {"kind": "sim", "train_root": str(roots["train"]), "heldout_root": str(roots["heldout"])}
+    return train, heldout, bank, held, testtime, source
+
+
 def stage_data(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """Training and held-out windows plus the training rephrase bank and held-out phrasings."""
     folder = state.out / "data"
@@ -141,30 +211,19 @@ def stage_data(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         base = synthetic.preset(cfg.synthetic_preset)
         data = synthetic.make_synthetic(dataclasses.replace(base, seed=cfg.seed))
         full_bank = synthetic.rephrase_bank()
+        bank, held = _split_bank(full_bank, cfg.heldout_phrasings)
+        train, heldout = data.split_by_episode(cfg.heldout_fraction, seed=cfg.seed)
+        testtime = full_bank
         source = {"kind": "synthetic", "preset": cfg.synthetic_preset}
     else:
-        from cover.data.generate import generate_dataset
-        from cover.data.lerobot import load_windows
-        from cover.rephrase.bank import build_bank
-
-        root = folder / "lerobot"
-        advance = hooks.stage("expert demonstrations", None)
-        generate_dataset(root, episodes=cfg.episodes, seed=cfg.seed)
-        advance(1)
-        data = load_windows(root, history=DEFAULT_HISTORY, chunk=DEFAULT_CHUNK)
-        full_bank = build_bank(data.tasks, n=cfg.bank_size + cfg.heldout_phrasings, seed=cfg.seed)
-        source = {"kind": "sim", "lerobot": str(root), "episodes": cfg.episodes}
-    # held-out phrasings: the tail of each template's rephrases is never trained on
-    bank, held = {}, {}
-    for template, reps in full_bank.items():
-        n_held = min(cfg.heldout_phrasings, max(1, len(reps) // 4))
-        bank[template], held[template] = reps[: len(reps) - n_held], reps[len(reps) - n_held :]
-    train, heldout = data.split_by_episode(cfg.heldout_fraction, seed=cfg.seed)
+        train, heldout, bank, held, testtime, source = _sim_data(cfg, folder, hooks)
     state.train, state.heldout, state.bank, state.heldout_phrasings = train, heldout, bank, held
+    state.testtime_bank = testtime
     train.save(folder / "train.npz")
     heldout.save(folder / "heldout.npz")
     write_json_atomic(folder / "rephrase_bank.json", bank)
     write_json_atomic(folder / "heldout_phrasings.json", held)
+    write_json_atomic(folder / "testtime_rephrases.json", testtime)
     write_config(folder, {"demo": cfg, "source": source})
     state.manifest["data"] = {
         "source": source,
@@ -172,13 +231,16 @@ def stage_data(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "heldout": str(folder / "heldout.npz"),
         "bank": str(folder / "rephrase_bank.json"),
         "heldout_phrasings": str(folder / "heldout_phrasings.json"),
+        "testtime_rephrases": str(folder / "testtime_rephrases.json"),
         "train_windows": len(train),
         "heldout_windows": len(heldout),
         "train_episodes": int(len(np.unique(train.episode))),
         "heldout_episodes": int(len(np.unique(heldout.episode))),
+        "train_templates": len(train.tasks),
+        "bank_rephrases_per_template": float(np.mean([len(v) for v in bank.values()])) if bank else 0.0,
     }
     _save_manifest(state)
-    hooks.done("data", f"{len(train)} training / {len(heldout)} held-out windows")
+    hooks.done("data", f"{len(train)} training / {len(heldout)} held-out windows, {len(train.tasks)} templates")
 
 
 # ---------------------------------------------------------------- stage 2: policies
@@ -207,6 +269,60 @@ def load_policy(state_or_manifest: Any, name: str) -> Any:
 
     manifest = state_or_manifest.manifest if isinstance(state_or_manifest, DemoState) else state_or_manifest
     return FlowPolicy.from_pretrained(manifest["policies"][name]["dir"])
+
+
+# ---------------------------------------------------------------- stage 3: verifier
+def verifier_train_config(cfg: DemoConfig, **overrides: Any) -> Any:
+    """The demo's verifier TrainConfig: the named preset, with the demo's sizes, cache and seed."""
+    from cover.data.features import FeatureCacheConfig
+    from cover.training.config import TrainConfig
+
+    base = TrainConfig.preset(cfg.verifier_preset)
+    fields = dict(
+        steps=cfg.verifier_steps,
+        batch_size=cfg.verifier_batch_size,
+        warmup_steps=min(base.warmup_steps, max(1, cfg.verifier_steps // 10)),
+        ensemble=cfg.ensemble,
+        seed=cfg.seed,
+        tensorboard=False,
+        checkpoint_every=0,
+        resume=False,
+        device="cpu",
+        cache=FeatureCacheConfig(root=str(Path(cfg.out) / "feature_cache")),
+    )
+    fields.update(overrides)
+    if "verifier_size" in fields:
+        from cover.verifier import VerifierConfig
+
+        size = fields.pop("verifier_size")
+        v = VerifierConfig.preset(size)
+        v = dataclasses.replace(v, backbone=dataclasses.replace(v.backbone, image_size=base.verifier.backbone.image_size))
+        fields["verifier"] = v
+    return dataclasses.replace(base, **fields)
+
+
+def stage_verifier(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
+    """The CoVer verifier ensemble, trained with rephrase augmentation (paper §3.2, Alg. 1)."""
+    from cover.training.trainer import train_verifier
+
+    tcfg = verifier_train_config(cfg)
+    n_eps = len(np.unique(state.train.episode))
+    train, val = state.train.split_by_episode(max(0.1, 2.5 / n_eps), seed=cfg.seed)  # >= 2 val episodes
+    folder = state.out / "verifier"
+    advance = hooks.stage("verifier ensemble", tcfg.steps * tcfg.ensemble)
+    result = train_verifier(tcfg, train, val, state.bank, folder, on_step=lambda info: advance(1))
+    state.manifest["verifier"] = {
+        "dir": result.verifier_dir,
+        "training": result.to_dict(),
+        "train_config": str(folder / "train_config.json"),
+        "steps": tcfg.steps,
+        "batch_size": tcfg.batch_size,
+        "ensemble": tcfg.ensemble,
+        "preset": cfg.verifier_preset,
+    }
+    _save_manifest(state)
+    top1 = "n/a" if result.val_top1 is None else f"{100 * result.val_top1:.1f}%"
+    hooks.done("verifier", f"{tcfg.ensemble} member(s), {result.train_pairs} pairs, val top-1 {top1} (pool {result.val_pool})")
 
 
 # ---------------------------------------------------------------- stage 5: scaling
@@ -266,12 +382,10 @@ def stage_scaling(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
 
 
 def _rephrases_for(instructions: list[str], state: DemoState, n: int) -> list[list[str]]:
-    """n rephrases of each instruction for test-time sampling: its bank entries, then held-out phrasings."""
+    """n test-time rephrases of each instruction (cycled when the rephraser has fewer)."""
     out = []
     for ins in instructions:
-        pool = list((state.bank or {}).get(ins, [])) + list((state.heldout_phrasings or {}).get(ins, []))
-        if not pool:
-            pool = [ins]
+        pool = list((state.testtime_bank or {}).get(ins, [])) or list((state.bank or {}).get(ins, [])) or [ins]
         out.append([pool[i % len(pool)] for i in range(n)])
     return out
 
@@ -390,6 +504,10 @@ def stage_closed_loop(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     )
 
 
+def _num(v: Any) -> float:
+    return float("nan") if v is None else float(v)
+
+
 def diagnose(results: dict[str, Any], manifest: dict[str, Any]) -> str:
     """When base + CoVer does not beat base by >= 15 points, the numbers that say why."""
     rows = results["rows"]
@@ -426,10 +544,58 @@ def diagnose(results: dict[str, Any], manifest: dict[str, Any]) -> str:
     rnd = rows.get("base+random_rephrase", {})
     lines.append(
         f"- rephrase quality: base {base_ok[0]:.1f} / {base_ok[1]:.1f} vs one random paper rephrase "
-        f"{rnd.get('id_avg') or float('nan'):.1f} / {rnd.get('ood_avg') or float('nan'):.1f} (ID / OOD); "
+        f"{_num(rnd.get('id_avg')):.1f} / {_num(rnd.get('ood_avg')):.1f} (ID / OOD); "
         "rephrases that do not move the policy toward the task cannot be selected into success."
     )
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- stage 7: compute
+def compute_costs(state: DemoState) -> list[dict[str, Any]]:
+    """Training FLOPs of the base policy, the augmented policy and the verifier ensemble, relative to the base."""
+    import torch
+
+    from cover.data.augment import rephrase_pairs
+    from cover.eval.compute import TrainingCost, cost_table, verifier_train_cost
+
+    m = state.manifest
+    costs = []
+    for name, label in (("base", "base policy"), ("inst_aug", "policy w/ inst. aug.")):
+        t = m["policies"][name]["training"]
+        costs.append(TrainingCost(label, t["flops_per_sample"], t["samples_seen"], t["one_time_flops"], "measured (policy trainer)"))
+    aug = m["policies"]["inst_aug"]["training"]
+    variants = float(aug.get("instruction_variants", 1.0))
+    costs.append(
+        TrainingCost(
+            f"policy w/ inst. aug., equal epochs over the {variants:.1f}x augmented set",
+            aug["flops_per_sample"], int(aug["samples_seen"] * variants), aug["one_time_flops"],
+            "extrapolated: measured per-sample FLOPs × samples an equal-epoch run over the augmented set would see",
+        )
+    )
+    v = m["verifier"]
+    verifier = load_verifier_from(m)
+    probe = state.train.subset(np.arange(min(16, len(state.train))))
+    pairs = rephrase_pairs(state.train, state.bank, None)
+    costs.append(
+        verifier_train_cost(
+            verifier,
+            torch.from_numpy(probe.images), torch.from_numpy(probe.histories), torch.from_numpy(probe.chunks),
+            torch.from_numpy(probe.history_mask), torch.from_numpy(probe.chunk_mask),
+            [probe.instruction(i) for i in range(len(probe))],
+            num_images=len(state.train), num_texts=len(pairs.texts),
+            pairs_seen=v["steps"] * v["batch_size"], members=v["ensemble"],
+        )
+    )
+    return cost_table(costs)
+
+
+def stage_compute(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
+    folder = state.out / "compute"
+    table = compute_costs(state)
+    write_json_atomic(folder / "compute.json", table)
+    state.manifest["compute"] = {"json": str(folder / "compute.json")}
+    _save_manifest(state)
+    hooks.done("compute", ", ".join(f"{c['name']}: {c['total_flops']:.2g} ({c['relative']:.2f}x)" for c in table))
 
 
 # ---------------------------------------------------------------- stage 8: report
@@ -572,25 +738,46 @@ def stage_report(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
 
 
 # ---------------------------------------------------------------- the whole run
+STAGES: tuple[tuple[str, Callable[[DemoConfig, DemoState, Hooks], None]], ...] = ()  # filled below
+
+
 def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
-    """Run every stage in order; returns the manifest (which also lands in `out/manifest.json`)."""
+    """Run every stage in order; returns the manifest (which also lands in `out/manifest.json`).
+
+    With `cfg.resume`, stages the manifest in `out` already records are not run again (their data is reloaded).
+    """
     hooks = hooks or Hooks()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    state = DemoState(out=out, manifest={"preset": cfg.preset, "started": time.time()})
+    previous = json.loads((out / MANIFEST).read_text()) if cfg.resume and (out / MANIFEST).is_file() else None
+    if previous and "data" in previous:
+        state = state_from_manifest(previous, out)
+    else:
+        previous = None
+        state = DemoState(out=out, manifest={"preset": cfg.preset})
+    state.manifest["preset"] = cfg.preset
     write_config(out, cfg, "demo_config.json")
     t_all = time.perf_counter()
-    stages: list[tuple[str, Callable[[DemoConfig, DemoState, Hooks], None]]] = [
-        ("data", stage_data),
-        ("policies", stage_policies),
-        ("scaling", stage_scaling),
-    ]
-    for name, fn in stages:
+    for name, fn in STAGES:
+        if previous and name in previous and name != "report":
+            continue
         t0 = time.perf_counter()
         fn(cfg, state, hooks)
         state.timings[name] = time.perf_counter() - t0
-        state.manifest["timings_s"] = state.timings
+        state.manifest["timings_s"] = {**state.manifest.get("timings_s", {}), **state.timings}
         _save_manifest(state)
     state.manifest["wall_time_s"] = time.perf_counter() - t_all
     _save_manifest(state)
     return state.manifest
+
+
+STAGES = (
+    ("data", stage_data),
+    ("policies", stage_policies),
+    ("verifier", stage_verifier),
+    ("offline", stage_offline),
+    ("scaling", stage_scaling),
+    ("closed_loop", stage_closed_loop),
+    ("compute", stage_compute),
+    ("report", stage_report),
+)

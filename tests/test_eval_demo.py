@@ -1,0 +1,43 @@
+"""The demo end to end (smoke preset): every stage runs and the report's closed-loop table is complete."""
+
+import json
+import os
+
+import pytest
+
+from cover.eval.report import ID_TASKS, OOD_TASKS, ROW_LABELS, ROWS
+
+pytest.importorskip("mujoco")
+
+
+def test_demo_smoke_end_to_end(tmp_path, capsys):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from cover.eval.demo import main
+
+    out = tmp_path / "demo"
+    main(["--preset", "smoke", "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert "report:" in printed and "total wall time" in printed
+    manifest = json.loads((out / "manifest.json").read_text())
+    for stage in ("data", "policies", "verifier", "offline", "scaling", "closed_loop", "compute", "report"):
+        assert stage in manifest, f"stage {stage} missing from the manifest"
+    report = (out / "report.md").read_text()
+    table = report.split("## Closed loop")[1].split("##")[0]
+    for row in ROWS:
+        assert ROW_LABELS[row] in table
+    for task in ID_TASKS + OOD_TASKS:
+        assert task in table
+    results = json.loads((out / "closed_loop" / "results.json").read_text())
+    assert set(results["rows"]) == set(ROWS)
+    for r in results["rows"].values():
+        assert set(r["tasks"]) == set(ID_TASKS + OOD_TASKS)
+        assert 0.0 <= r["id_avg"] <= 100.0 and 0.0 <= r["ood_avg"] <= 100.0
+    assert list((out / "closed_loop" / "videos").glob("*.mp4")), "no rollout videos were saved"
+    for name in ("scaling/scaling.png", "offline/offline.json", "compute/compute.json", "data/config.json"):
+        assert (out / name).is_file(), name
+    offline = json.loads((out / "offline" / "offline.json").read_text())
+    assert 0.0 <= offline["top1_retrieval"] <= 1.0 and offline["pool_size"] == 16
+    compute = json.loads((out / "compute" / "compute.json").read_text())
+    assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
+    scaling = json.loads((out / "scaling" / "scaling.json").read_text())
+    assert set(scaling["fits_k"]) == {"repeated", "gaussian", "rephrase", "hybrid"}
