@@ -53,7 +53,7 @@ class ClosedLoopConfig:
 
 
 QUICK = ClosedLoopConfig(episodes=2, seeds=(0, 1, 2), max_chunks=12)
-FULL = ClosedLoopConfig(episodes=8, seeds=(0, 1, 2))
+FULL = ClosedLoopConfig(episodes=5, seeds=(0, 1, 2))
 
 
 class AgentFactory(Protocol):
