@@ -41,3 +41,17 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())
     assert set(scaling["fits_k"]) == {"repeated", "gaussian", "rephrase", "hybrid"}
+
+    # the verifier sweeps run on the demo's data and land in the regenerated report
+    from cover.eval.pipeline import sweeps_from_manifest
+    from cover.eval.sweeps import SweepConfig
+
+    tiny = SweepConfig(
+        multiplicities=(2,), model_sizes=("tiny",), batch_sizes=(8,), epochs=(1,), ensemble_sizes=(1, 2),
+        base_steps=3, base_batch_size=8,
+    )
+    sweeps = sweeps_from_manifest(manifest, tiny, out / "sweeps")
+    assert [n for n, _ in sweeps["ensemble_size"]] == [1, 2]
+    assert all(0.0 <= acc <= 1.0 for vals in sweeps.values() for _, acc in vals)
+    main(["--preset", "smoke", "--out", str(out), "--resume"])
+    assert "Verifier scaling sweeps" in (out / "report.md").read_text()

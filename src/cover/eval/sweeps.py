@@ -29,6 +29,8 @@ class SweepConfig:
     epochs: tuple[int, ...] = (1, 2, 4)  # passes over the augmented training set
     ensemble_sizes: tuple[int, ...] = (1, 2, 4, 8)  # members averaged at test time
     axes: tuple[str, ...] = AXES  # which axes to run
+    base_steps: int = 200  # optimizer steps of every run (except along the epochs axis)
+    base_batch_size: int = 64  # batch of every run (except along the batch-size axis)
 
     def __post_init__(self) -> None:
         unknown = set(self.axes) - set(AXES)
@@ -37,7 +39,8 @@ class SweepConfig:
 
 
 QUICK = SweepConfig(
-    multiplicities=(1, 2, 4), model_sizes=("tiny", "small"), batch_sizes=(16, 64), epochs=(1, 3), ensemble_sizes=(1, 2, 3)
+    multiplicities=(2, 4, 8, 16), model_sizes=("tiny", "small"), batch_sizes=(16, 64), epochs=(1, 2),
+    ensemble_sizes=(1, 2, 4), base_steps=80,
 )
 FULL = SweepConfig()
 
