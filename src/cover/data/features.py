@@ -80,9 +80,9 @@ class TokenTable:
 
 @dataclass
 class FeatureCache:
-    """Image tokens per frame of one dataset plus text tokens per unique instruction."""
+    """Image tokens per frame of one dataset (None: images are encoded on the fly) plus text tokens per instruction."""
 
-    images: TokenTable
+    images: TokenTable | None
     texts: TokenTable
     text_index: dict[str, int]  # instruction string -> row of `texts`
 
@@ -291,14 +291,16 @@ def text_features(
 
 def feature_cache(
     backbone: FeatureBackbone,
-    images: np.ndarray,
+    images: np.ndarray | None,
     texts: list[str],
     cfg: FeatureCacheConfig = FeatureCacheConfig(),
 ) -> FeatureCache:
-    """Image and text caches for one dataset and its instruction strings (each built only on a miss)."""
-    image_table, image_hit = image_features(backbone, images, cfg)
+    """Image (unless `images` is None) and text caches for one dataset and its instruction strings."""
+    image_table, image_hit = image_features(backbone, images, cfg) if images is not None else (None, None)
     text_table, index, text_hit = text_features(backbone, texts, cfg)
     log.info(
-        "feature cache: images %s, texts %s", "hit" if image_hit else "built", "hit" if text_hit else "built"
+        "feature cache: images %s, texts %s",
+        {True: "hit", False: "built", None: "not cached"}[image_hit],
+        "hit" if text_hit else "built",
     )
     return FeatureCache(images=image_table, texts=text_table, text_index=index)

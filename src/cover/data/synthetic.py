@@ -1,8 +1,8 @@
 """Synthetic verifier windows whose correct action follows from image + instruction (for tests and the demo).
 
-Each episode draws a few coloured shapes at random positions and a gripper marker; the instruction names one
-shape by colour and kind ("move to the red ball"), and the expert actions move the gripper toward it, then close
-the gripper. Only the image says where the target is and only the instruction says which shape it is, so a
+Each episode draws a few coloured shapes at random positions and a gripper marker that starts at the table
+centre; the instruction names one shape by colour and kind ("move to the red ball"), and the expert moves the
+gripper toward it at constant speed, then descends and closes the gripper. Only the image says where the target is and only the instruction says which shape it is, so a
 verifier must use both to pick the right chunk (the retrieval task of the paper's appendix "Verifier Scaling
 Details"). Actions follow the Bridge layout (Δxyz, Δrpy, gripper; `cover.types`).
 """
@@ -37,6 +37,7 @@ REPHRASES = (
     "bring the arm to the {colour} {shape}",
 )
 STATE_DIM = 4  # gripper x, y, z and opening
+HOME = (0.5, 0.5)  # every episode starts with the gripper above the table centre (a robot's home pose)
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,9 @@ class SyntheticConfig:
     history: int = DEFAULT_HISTORY  # C past actions per window
     chunk: int = DEFAULT_CHUNK  # T future actions per window
     approach_fraction: float = 0.75  # share of the episode spent moving to the target (then descend + close)
-    action_noise: float = 0.01  # std of Gaussian noise on every action dimension
+    # std of Gaussian noise on the translation (xyz) only: the rotation dims stay exactly zero, since per-dim
+    # normalisation would blow noise-only dims up to unit variance, a per-window fingerprint a verifier memorises
+    action_noise: float = 0.01
     seed: int = 0  # scene, target and noise seed
 
     def __post_init__(self) -> None:
@@ -65,10 +68,11 @@ class SyntheticConfig:
             )
 
 
+# Scene diversity matters more than episode length: with a few hundred scenes a verifier memorises them.
 PRESETS: dict[str, SyntheticConfig] = {
-    "tiny": SyntheticConfig(episodes=12, episode_length=8),  # unit tests
-    "small": SyntheticConfig(episodes=48, episode_length=16),  # training tests, quick CLI runs
-    "demo": SyntheticConfig(episodes=200, episode_length=20, image_size=128),  # `make demo` pre-benchmark
+    "tiny": SyntheticConfig(episodes=12, episode_length=8),  # unit tests of the data path
+    "small": SyntheticConfig(episodes=1000, episode_length=6),  # training tests, quick CLI runs
+    "demo": SyntheticConfig(episodes=3000, episode_length=8),  # `make demo` pre-benchmark
 }
 
 
@@ -111,12 +115,12 @@ def _render(size: int, objects: list[tuple[str, str, np.ndarray]], gripper: np.n
 
 
 def _place(n: int, rng, min_gap: float = 0.24) -> np.ndarray:
-    """n well-separated (x, y) positions inside the frame margins."""
+    """n (x, y) positions inside the frame margins, apart from each other and from the gripper's home."""
     for _ in range(1000):
-        pts = rng.uniform(0.15, 0.85, size=(n, 2))
-        gaps = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n) * 9
+        pts = np.concatenate([rng.uniform(0.12, 0.88, size=(n, 2)), [HOME]])
+        gaps = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n + 1) * 9
         if gaps.min() >= min_gap:
-            return pts
+            return pts[:n]
     raise RuntimeError(f"could not place {n} separated objects; use fewer objects")
 
 
@@ -132,10 +136,9 @@ def make_synthetic(cfg: SyntheticConfig = SyntheticConfig()) -> WindowDataset:
     for ep in range(cfg.episodes):
         colours = rng.choice(colour_names, size=cfg.objects, replace=False)
         shapes = rng.choice(SHAPES, size=cfg.objects)
-        positions = _place(cfg.objects + 1, rng)  # the last slot is the gripper's start
-        objects = [(str(c), str(s), p) for c, s, p in zip(colours, shapes, positions[:-1])]
+        objects = [(str(c), str(s), p) for c, s, p in zip(colours, shapes, _place(cfg.objects, rng))]
         target = int(rng.integers(cfg.objects))
-        gripper = np.array([*positions[-1], 0.3, 1.0])  # x, y, z (height), opening (1 = open)
+        gripper = np.array([*HOME, 0.3, 1.0])  # x, y, z (height), opening (1 = open)
         actions = np.zeros((cfg.episode_length, BRIDGE_ACTION_DIM), dtype=np.float32)
         arrive = max(1, round(cfg.approach_fraction * cfg.episode_length))
         for t in range(cfg.episode_length):
@@ -149,7 +152,7 @@ def make_synthetic(cfg: SyntheticConfig = SyntheticConfig()) -> WindowDataset:
             a[:2] = move
             a[2] = -0.05 if near else 0.0  # descend once above the target
             a[6] = 0.0 if near else 1.0  # Bridge gripper: 1 open, 0 closed
-            a += rng.normal(0.0, cfg.action_noise, size=BRIDGE_ACTION_DIM)
+            a[:3] += rng.normal(0.0, cfg.action_noise, size=3)
             actions[t] = a
             gripper = gripper + np.array([a[0], a[1], a[2], 0.0])
             gripper[3] = a[6]

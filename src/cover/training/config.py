@@ -1,0 +1,162 @@
+"""Verifier training configuration (paper §3.2 Alg. 1, §4.1-4.2) and its named presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from cover.data.features import FeatureCacheConfig
+from cover.verifier import VerifierConfig
+
+TrainMode = Literal["cached", "online", "end_to_end"]
+LossName = Literal["info_nce", "sigmoid"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything one verifier training run (or one ensemble of runs) depends on."""
+
+    verifier: VerifierConfig = field(default_factory=lambda: VerifierConfig.preset("tiny"))  # head + backbone
+    # cached: frozen towers run once into the feature cache and only the head trains (the default, paper §3.2);
+    # online: frozen towers run every step (no cache); end_to_end: the image tower trains too, on the fly
+    mode: TrainMode = "cached"
+    loss: LossName = "info_nce"  # bidirectional InfoNCE (Alg. 1) or the SigLIP sigmoid variant
+    steps: int = 2000  # optimizer steps per ensemble member
+    batch_size: int = (
+        256  # GLOBAL (window, rephrase) pairs per step = in-batch negatives per row (paper §4.1)
+    )
+    micro_batch_size: int = 0  # > 0: GradCache accumulation over micro-batches of this size per rank; 0 = off
+    lr: float = 3e-4  # peak AdamW learning rate
+    weight_decay: float = 0.05  # AdamW decay on matrices only (not norms, biases, logit scale)
+    betas: tuple[float, float] = (0.9, 0.98)  # AdamW betas (CLIP's large-batch choice)
+    eps: float = 1e-6  # AdamW epsilon
+    warmup_steps: int = 100  # linear warmup from 0 to `lr`
+    min_lr_ratio: float = 0.1  # cosine decay ends at lr * min_lr_ratio
+    grad_clip: float = 1.0  # max global gradient norm; 0 disables clipping
+    precision: Literal["auto", "fp32", "bf16"] = "auto"  # auto: bf16 autocast on CUDA, fp32 elsewhere
+    max_rephrases: int | None = None  # cap on |I(l)| per template (template included), e.g. 16 for 16x
+    sigmoid_bias_init: float = -10.0  # initial learnable bias of the sigmoid loss (SigLIP)
+    seed: int = 0  # member e uses seed + e for its init, data order and dropout
+    ensemble: int = 1  # E members differing only in seed, sharing the feature cache (paper §4.1)
+    checkpoint_every: int = 500  # steps between resumable checkpoints; 0 = only the final one
+    keep_checkpoints: int = 2  # newest resumable checkpoints kept per member
+    resume: bool = True  # continue from the newest checkpoint found in the output folder
+    interrupt_at: int = 0  # > 0: checkpoint at this step, drop all in-memory state and resume from disk
+    log_every: int = 20  # steps between console / TensorBoard records
+    val_every: int = 0  # steps between held-out retrieval evaluations; 0 = at the end only
+    val_pool: int = 64  # retrieval pool: the true action window + distractors from other episodes (appendix)
+    val_batch_size: int = 256  # windows per forward pass during evaluation
+    tensorboard: bool = (
+        True  # write TensorBoard scalars under <out>/tensorboard (needs the `tensorboard` extra)
+    )
+    wandb_project: str = ""  # non-empty: also log to this Weights & Biases project (needs the `wandb` extra)
+    cache: FeatureCacheConfig = field(default_factory=FeatureCacheConfig)  # frozen-feature cache location
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: cuda:<local rank> when available
+
+    def __post_init__(self) -> None:
+        positive = (
+            "steps",
+            "batch_size",
+            "ensemble",
+            "log_every",
+            "val_pool",
+            "val_batch_size",
+            "keep_checkpoints",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("micro_batch_size", "warmup_steps", "checkpoint_every", "interrupt_at", "val_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.lr <= 0 or self.weight_decay < 0 or self.grad_clip < 0 or not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(
+                f"need lr > 0, weight_decay >= 0, grad_clip >= 0, 0 <= min_lr_ratio <= 1; got lr={self.lr}, "
+                f"weight_decay={self.weight_decay}, grad_clip={self.grad_clip}, min_lr_ratio={self.min_lr_ratio}"
+            )
+        if self.interrupt_at >= self.steps:
+            raise ValueError(f"interrupt_at={self.interrupt_at} must be below steps={self.steps}")
+        if self.mode == "end_to_end" and not self.verifier.backbone.train_image_encoder:
+            raise ValueError(
+                "mode='end_to_end' trains the image tower: set verifier.backbone.train_image_encoder=True "
+                "(or use TrainConfig.preset(..., mode='end_to_end'), which does)"
+            )
+        if self.mode != "end_to_end" and self.verifier.backbone.train_image_encoder:
+            raise ValueError(
+                f"verifier.backbone.train_image_encoder=True only makes sense with mode='end_to_end', got {self.mode!r}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> TrainConfig:
+        """A named preset, with fields replaced by `overrides`; mode='end_to_end' also unfreezes the image tower."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown training preset {name!r}; presets: {sorted(PRESETS)}")
+        cfg = PRESETS[name]
+        if overrides.get("mode") == "end_to_end" and "verifier" not in overrides:
+            backbone = dataclasses.replace(cfg.verifier.backbone, train_image_encoder=True)
+            overrides["verifier"] = dataclasses.replace(cfg.verifier, backbone=backbone)
+        return dataclasses.replace(cfg, **overrides)
+
+
+def _verifier(name: str, **backbone: Any) -> VerifierConfig:
+    cfg = VerifierConfig.preset(name)
+    return (
+        dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, **backbone)) if backbone else cfg
+    )
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # 4 steps in 2 GradCache micro-batches, interrupted at step 2 and resumed from disk: exercises every path
+    "debug": TrainConfig(
+        verifier=_verifier("debug"),
+        steps=4,
+        batch_size=16,
+        micro_batch_size=4,
+        warmup_steps=1,
+        checkpoint_every=2,
+        interrupt_at=2,
+        log_every=1,
+        val_pool=8,
+        tensorboard=False,
+    ),
+    # minutes on a laptop CPU: the synthetic task or a small simulator dataset
+    "quick": TrainConfig(
+        verifier=_verifier("tiny", image_size=64),
+        steps=300,
+        batch_size=128,
+        lr=1e-3,
+        warmup_steps=30,
+        checkpoint_every=100,
+        log_every=10,
+    ),
+    # a single-GPU run on a real dataset
+    "default": TrainConfig(
+        verifier=_verifier("small"),
+        steps=5000,
+        batch_size=2048,
+        micro_batch_size=512,
+        lr=5e-4,
+        warmup_steps=250,
+        checkpoint_every=500,
+    ),
+    # paper §4.2: 1B verifier (ViT-L/16 SigLIP2), batch 32,768, 2k steps on 8 GPUs, 16x rephrases, ensemble of 3.
+    # The paper does not state lr / warmup / decay; these are CLIP-style large-batch values.
+    "paper": TrainConfig(
+        verifier=_verifier("siglip2-l16"),
+        steps=2000,
+        batch_size=32768,
+        micro_batch_size=1024,
+        lr=5e-4,
+        weight_decay=0.1,
+        warmup_steps=100,
+        max_rephrases=16,
+        ensemble=3,
+        checkpoint_every=250,
+        log_every=10,
+        val_every=500,
+    ),
+}
