@@ -47,8 +47,11 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def timed(fn, device: torch.device, repeats: int, warmup: int) -> float:
-    """Median wall time of fn() in ms."""
+STATS = {"median": statistics.median, "min": min}  # min: the least-contended repeat, for shared machines
+
+
+def timed(fn, device: torch.device, repeats: int, warmup: int, stat=statistics.median) -> float:
+    """Wall time of fn() in ms, reduced over repeats by `stat` (median by default)."""
     for _ in range(warmup):
         fn()
     times = []
@@ -58,7 +61,7 @@ def timed(fn, device: torch.device, repeats: int, warmup: int) -> float:
         fn()
         sync(device)
         times.append(1e3 * (time.perf_counter() - start))
-    return statistics.median(times)
+    return stat(times)
 
 
 def measure_grid(
@@ -70,8 +73,9 @@ def measure_grid(
     device: torch.device,
     repeats: int,
     warmup: int,
+    stat=statistics.median,
 ) -> tuple[float, float, float, dict[str, float]]:
-    """(isolated policy ms, context ms, actions+score+select ms, pipeline median timings) for one K×M grid."""
+    """(isolated policy ms, context ms, actions+score+select ms, pipeline timings) for one K×M grid."""
     n, spec, pcfg = k * m, verifier.config.actions, policy.config
     images1 = torch.from_numpy(obs["observation/image"])[None]
     states1 = torch.from_numpy(obs["observation/state"])[None]
@@ -84,8 +88,9 @@ def measure_grid(
         device,
         repeats,
         warmup,
+        stat,
     )
-    context_ms = timed(lambda: verifier.encode_context(images1, [INSTRUCTION]), device, repeats, warmup)
+    context_ms = timed(lambda: verifier.encode_context(images1, [INSTRUCTION]), device, repeats, warmup, stat)
     ctx = verifier.encode_context(images1, [INSTRUCTION])
     hist = torch.randn(n, spec.history, spec.dim, device=device)
     hmask = torch.ones(n, spec.history, dtype=torch.bool, device=device)
@@ -96,7 +101,7 @@ def measure_grid(
         a = verifier.encode_actions(hist, chunks, hmask, cmask)
         return select_hierarchical(verifier.score(ctx, a[None]).reshape(k, m).cpu())
 
-    actions_ms = timed(verify_actions, device, repeats, warmup)
+    actions_ms = timed(verify_actions, device, repeats, warmup, stat)
     agent = VerifiedPolicy(
         policy,
         verifier,
@@ -110,7 +115,7 @@ def measure_grid(
         policy_ms,
         context_ms,
         actions_ms,
-        {key: statistics.median(t[key] for t in steps) for key in steps[0]},
+        {key: stat([t[key] for t in steps]) for key in steps[0]},
     )
 
 
@@ -119,6 +124,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--stat", choices=sorted(STATS), default="median", help="reduction over repeats")
     parser.add_argument("--image-size", type=int, default=128, help="side of the square RGB observation")
     args = parser.parse_args()
     device = torch.device(args.device)
@@ -167,11 +173,19 @@ def main() -> None:
             warm.infer(obs)
         warm.close()
         for k, m in GRIDS:
-            rows.append((k, m, *measure_grid(k, m, policy, verifier, obs, device, args.repeats, args.warmup)))
+            rows.append(
+                (
+                    k,
+                    m,
+                    *measure_grid(
+                        k, m, policy, verifier, obs, device, args.repeats, args.warmup, STATS[args.stat]
+                    ),
+                )
+            )
 
     print()
     print(
-        "isolated medians (ms)                        | pipeline medians (ms), context concurrent with policy"
+        f"isolated {args.stat}s (ms)                        | pipeline {args.stat}s (ms), context concurrent with policy"
     )
     print(
         f"{'K×M':>7} {'policy':>9} {'context':>9} {'act+score':>10} | {'policy':>9} {'total':>9} "
