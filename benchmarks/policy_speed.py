@@ -1,6 +1,6 @@
 """FlowPolicy speed: one batched K×M call vs K×M single calls, the shared-observation fast path, a training step.
 
-Run: .venv/bin/python benchmarks/policy_speed.py [--preset default] [--repeats 7]
+Run: .venv/bin/python benchmarks/policy_speed.py [--preset default] [--repeats 7] [--threads 1]
 Prints medians (ms) and ratios. Uses a random-init policy and a seeded stand-in text tower (text features are
 cached per string, so the tower is off the measured path either way).
 """
@@ -52,7 +52,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--preset", default="default", choices=sorted(POLICY_PRESETS))
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
     args = ap.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     cfg = POLICY_PRESETS[args.preset]
     stats = ActionStats(np.zeros(cfg.action_dim, np.float32), np.ones(cfg.action_dim, np.float32))

@@ -231,3 +231,13 @@ def test_missing_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path) -> No
     config.unlink()
     with pytest.raises(FileNotFoundError, match="config.json is missing"):
         FlowPolicy.from_pretrained(ckpt, text_encoder=FakeText())
+
+
+@pytest.mark.parametrize("preset", sorted(POLICY_PRESETS))
+def test_every_preset_builds_and_samples_from_128px_frames(preset: str) -> None:
+    cfg = POLICY_PRESETS[preset].replace(state_dim=3)
+    zeros = ActionStats(np.zeros(7, np.float32), np.ones(7, np.float32))
+    policy = FlowPolicy(cfg, zeros, ActionStats(np.zeros(3, np.float32), np.ones(3, np.float32)), FakeText())
+    images = torch.randint(0, 256, (2, 128, 128, 3), dtype=torch.uint8)
+    out = policy.sample_chunks(images, torch.zeros(2, 3), TASKS, noise=_noise(2, 0))
+    assert out.shape == (2, 4, 7) and torch.isfinite(out).all()

@@ -21,7 +21,7 @@ class TrainPolicyArgs:
     data: Path  # LeRobot v3.0 dataset folder (e.g. written by `cover data generate`)
     out: Path  # checkpoint directory to write (config.json + model.safetensors)
     rephrase_bank: Path | None = None  # JSON {template: [rephrases]}: trains "π0 (rephrase)"
-    preset: Literal["tiny", "default"] = "default"  # PolicyTrainConfig preset
+    preset: Literal["tiny", "quick", "default"] = "default"  # PolicyTrainConfig preset
     steps: int | None = None  # override the preset's optimizer steps
     time_limit_s: float | None = None  # override the preset's wall-clock cap
     seed: int | None = None  # override the preset's seed

@@ -101,7 +101,7 @@ class PolicyConfig:
 
 
 POLICY_PRESETS: dict[str, PolicyConfig] = {
-    # tests: a few thousand parameters, 32 px frames
+    # tests: ~70 k parameters, 32 px frames
     "tiny": PolicyConfig(
         cnn_refine_from=0,
         image_size=32,
@@ -112,7 +112,9 @@ POLICY_PRESETS: dict[str, PolicyConfig] = {
         mlp_ratio=2,
         num_steps=4,
     ),
-    # the demo: fits the CPU budget of two trainings on ~5-10k frames (see benchmarks/policy_train_speed.py)
+    # short demos (a minute per policy): a narrower, shallower expert over the same conv stem
+    "quick": PolicyConfig(width=64, depth=2, heads=4, mlp_ratio=2),
+    # the full demo: two trainings on ~5-10k frames within minutes each (see benchmarks/policy_speed.py)
     "default": PolicyConfig(),
 }
 

@@ -90,6 +90,10 @@ TRAIN_PRESETS: dict[str, PolicyTrainConfig] = {
         warmup_steps=5,
         val_max_windows=64,
     ),
+    # short demos: about a minute per policy
+    "quick": PolicyTrainConfig(
+        policy=POLICY_PRESETS["quick"], steps=400, batch_size=32, lr=2e-3, time_limit_s=60.0
+    ),
     # the demo: two of these (base + rephrase) on ~5-10k frames within the CPU budget of a 2-core machine
     "default": PolicyTrainConfig(policy=POLICY_PRESETS["default"], steps=800, time_limit_s=200.0),
 }
