@@ -124,10 +124,15 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument(
+        "--threads", type=int, default=0, help="torch intra-op threads of the caller (0 = default)"
+    )
     parser.add_argument("--stat", choices=sorted(STATS), default="median", help="reduction over repeats")
     parser.add_argument("--image-size", type=int, default=128, help="side of the square RGB observation")
     args = parser.parse_args()
     device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
     print(
