@@ -58,7 +58,8 @@ class DemoConfig:
     closed_loop: cl.ClosedLoopConfig = cl.QUICK  # closed-loop table sizes
     sweeps: sw.SweepConfig | None = None  # verifier scaling sweeps (None: skipped)
     seed: int = 0  # data, training and evaluation seed
-    resume: bool = False  # skip stages the manifest in `out` already records
+    resume: bool = False  # skip stages the manifest in `out` records as finished
+    torch_threads: int = 0  # intra-op threads of this process; 0 = all cores if the machine is idle, else 1
 
     def __post_init__(self) -> None:
         if self.data_source not in ("sim", "synthetic"):
@@ -821,6 +822,24 @@ def stage_report(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
 
 
 # ---------------------------------------------------------------- the whole run
+def set_torch_threads(n: int) -> int:
+    """Set torch's intra-op threads; 0 = every core on an idle machine, one on a loaded one.
+
+    OpenMP workers spin while they wait, so on a machine whose cores are already busy two threads per
+    process run several times slower than one (measured: 12x for policy training at load 6 on 2 cores).
+    """
+    import os
+
+    import torch
+
+    if n <= 0:
+        cores = os.cpu_count() or 1
+        n = 1 if os.getloadavg()[0] > 0.5 * cores else cores
+    torch.set_num_threads(n)
+    log.info("torch intra-op threads: %d", n)
+    return n
+
+
 STAGES: tuple[tuple[str, Callable[[DemoConfig, DemoState, Hooks], None]], ...] = ()  # filled below
 
 
@@ -830,6 +849,7 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
     With `cfg.resume`, stages the manifest in `out` already records are not run again (their data is reloaded).
     """
     hooks = hooks or Hooks()
+    set_torch_threads(cfg.torch_threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     previous = json.loads((out / MANIFEST).read_text()) if cfg.resume and (out / MANIFEST).is_file() else None
@@ -841,8 +861,9 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
     state.manifest["preset"] = cfg.preset
     write_config(out, cfg, "demo_config.json")
     t_all = time.perf_counter()
+    done = set(previous.get("timings_s", {})) if previous else set()  # stages that ran to completion
     for name, fn in STAGES:
-        if previous and name in previous and name != "report":
+        if name in done and name != "report":
             continue
         t0 = time.perf_counter()
         fn(cfg, state, hooks)
