@@ -102,11 +102,11 @@ class TrainConfig:
         return dataclasses.replace(cfg, **overrides)
 
 
-def _verifier(name: str, **backbone: Any) -> VerifierConfig:
+def _verifier(name: str, logit_scale_init: float | None = None, **backbone: Any) -> VerifierConfig:
     cfg = VerifierConfig.preset(name)
-    return (
-        dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, **backbone)) if backbone else cfg
-    )
+    if logit_scale_init is not None:
+        cfg = dataclasses.replace(cfg, logit_scale_init=logit_scale_init)
+    return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, **backbone)) if backbone else cfg
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -123,12 +123,13 @@ PRESETS: dict[str, TrainConfig] = {
         val_pool=8,
         tensorboard=False,
     ),
-    # minutes on a laptop CPU: the synthetic task or a small simulator dataset
+    # minutes on a laptop CPU: the synthetic task or a small simulator dataset. A sharper initial temperature
+    # (logit scale 30 instead of CLIP's 14.3) learned faster on the synthetic task in a few hundred steps.
     "quick": TrainConfig(
-        verifier=_verifier("tiny", image_size=64),
+        verifier=_verifier("tiny", logit_scale_init=30.0, image_size=64),
         steps=300,
-        batch_size=128,
-        lr=1e-3,
+        batch_size=256,
+        lr=2e-3,
         warmup_steps=30,
         checkpoint_every=100,
         log_every=10,

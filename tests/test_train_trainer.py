@@ -1,0 +1,204 @@
+"""train_verifier end to end on synthetic windows: checkpoints, resume, modes, ensembles, held-out retrieval."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from cover.data.features import FeatureCacheConfig
+from cover.data.synthetic import make_synthetic, preset, rephrase_bank
+from cover.ensemble import VerifierEnsemble, load_verifier
+from cover.training import checkpoint as ckpt
+from cover.training.config import TrainConfig
+from cover.training.trainer import PairSampler, lr_at, train_verifier
+from cover.verifier import Verifier, VerifierConfig
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # tiny matrices: extra threads only add synchronisation on a shared machine
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def tiny_split():
+    return make_synthetic(preset("tiny")).split_by_episode(0.25, seed=0)
+
+
+def _cfg(tmp_path, **overrides) -> TrainConfig:
+    base = dict(
+        steps=6, batch_size=16, micro_batch_size=0, interrupt_at=0, checkpoint_every=3, tensorboard=False,
+        cache=FeatureCacheConfig(root=str(tmp_path / "cache")),
+    )  # fmt: skip
+    base.update(overrides)
+    return TrainConfig.preset("debug", **base)
+
+
+def _weights(folder) -> dict[str, torch.Tensor]:
+    return load_file(str(folder / "model.safetensors"))
+
+
+def _same_weights(a, b) -> None:
+    wa, wb = _weights(a), _weights(b)
+    assert set(wa) == set(wb)
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0, msg=k)
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    cfg = TrainConfig(steps=100, warmup_steps=10, lr=1.0, min_lr_ratio=0.1)
+    assert lr_at(0, cfg) == pytest.approx(0.1) and lr_at(9, cfg) == pytest.approx(1.0)
+    assert lr_at(55, cfg) == pytest.approx(0.55) and lr_at(100, cfg) == pytest.approx(0.1)
+
+
+def test_sampler_is_a_function_of_seed_and_step():
+    a, b = PairSampler(50, 8, seed=3), PairSampler(50, 8, seed=3)
+    assert np.array_equal(a.batch(7), b.batch(7)) and np.array_equal(a.batch(0), b.batch(0))
+    epoch = np.concatenate([a.batch(s) for s in range(6)])
+    assert len(np.unique(epoch)) == 48  # one epoch: no pair twice
+    with pytest.raises(ValueError, match="exceeds the 10 training pairs"):
+        PairSampler(10, 16, seed=0)
+
+
+def test_debug_preset_interrupts_resumes_and_matches_an_uninterrupted_run(tmp_path, tiny_split):
+    train, val = tiny_split
+    debug = TrainConfig.preset("debug", cache=FeatureCacheConfig(root=str(tmp_path / "cache")))
+    assert debug.interrupt_at == 2 and debug.micro_batch_size > 0  # resume and GradCache paths both run
+    a = train_verifier(debug, train, val, rephrase_bank(), tmp_path / "a")
+    b = train_verifier(
+        dataclasses.replace(debug, interrupt_at=0), train, val, rephrase_bank(), tmp_path / "b"
+    )
+    _same_weights(tmp_path / "a" / "verifier", tmp_path / "b" / "verifier")
+    assert a.members[0].final_loss == b.members[0].final_loss
+    assert (tmp_path / "a" / "train_config.json").is_file() and (tmp_path / "a" / "result.json").is_file()
+    assert json.loads((tmp_path / "a" / "result.json").read_text())["val_pool"] == a.val_pool
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path, tiny_split):
+    train, val = tiny_split
+    cfg = _cfg(tmp_path)
+    full = train_verifier(cfg, train, None, rephrase_bank(), tmp_path / "full")
+
+    class Killed(Exception):
+        pass
+
+    def kill_after_4(info):
+        if info.step == 4:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train_verifier(cfg, train, None, rephrase_bank(), tmp_path / "resumed", on_step=kill_after_4)
+    root = tmp_path / "resumed" / "member-0" / "checkpoints"
+    assert [p.name for p in ckpt.list_checkpoints(root)] == ["step-00000003"]  # step 4 was never saved
+    resumed = train_verifier(cfg, train, None, rephrase_bank(), tmp_path / "resumed")
+    _same_weights(tmp_path / "full" / "verifier", tmp_path / "resumed" / "verifier")
+    assert resumed.members[0].final_loss == full.members[0].final_loss
+
+
+def test_checkpoint_round_trip_restores_model_optimizer_and_rng(tmp_path, tiny_split):
+    train, _ = tiny_split
+    train_verifier(_cfg(tmp_path, steps=3), train, None, None, tmp_path / "run")
+    folder = ckpt.latest_checkpoint(tmp_path / "run" / "member-0" / "checkpoints")
+    assert folder is not None and folder.name == "step-00000003"
+    state = ckpt.load_trainer_state(folder)
+    assert state.step == 3 and "rng.torch" in state.tensors
+    assert any(k.endswith(".exp_avg_sq") for k in state.tensors)
+    assert not any(p.suffix in (".pt", ".pkl", ".bin") for p in folder.iterdir())  # nothing pickled
+    verifier = Verifier.from_pretrained(folder)  # the checkpoint is a loadable verifier
+    torch.testing.assert_close(verifier.head.action_mean, torch.from_numpy(train.action_stats().mean))
+
+
+def test_resume_refuses_a_different_run(tmp_path, tiny_split):
+    train, _ = tiny_split
+    train_verifier(_cfg(tmp_path, steps=3), train, None, None, tmp_path / "run")
+    with pytest.raises(ckpt.ResumeError, match="lr"):
+        train_verifier(_cfg(tmp_path, steps=6, lr=0.1), train, None, None, tmp_path / "run")
+
+
+def test_ensemble_members_share_the_cache_and_save_an_ensemble(tmp_path, tiny_split):
+    train, val = tiny_split
+    result = train_verifier(
+        _cfg(tmp_path, steps=2, ensemble=2), train, val, rephrase_bank(), tmp_path / "ens"
+    )
+    assert [m.seed for m in result.members] == [0, 1]
+    model = load_verifier(result.verifier_dir)
+    assert isinstance(model, VerifierEnsemble) and len(model) == 2
+    w0, w1 = model.heads[0].state_dict(), model.heads[1].state_dict()
+    assert not torch.equal(w0["action_out.weight"], w1["action_out.weight"])  # seeds differ
+    caches = sorted(p.name.split("-")[0] for p in (tmp_path / "cache").iterdir())
+    assert caches == ["img", "img", "txt"]  # train + val frames, one text table, shared by both members
+
+
+def test_end_to_end_mode_trains_the_image_tower(tmp_path, tiny_split):
+    train, val = tiny_split
+    cfg = _cfg(tmp_path, steps=2, mode="end_to_end", micro_batch_size=8)
+    result = train_verifier(cfg, train, val, None, tmp_path / "e2e")
+    weights = _weights(tmp_path / "e2e" / "verifier")
+    tower = {k: v for k, v in weights.items() if k.startswith("backbone.image_tower.")}
+    assert tower, "an end-to-end checkpoint must carry the trained image tower"
+    from cover.backbones import build_backbone
+
+    fresh = build_backbone(cfg.verifier.backbone).image_tower.state_dict()
+    changed = [
+        k for k, v in tower.items() if not torch.equal(v, fresh[k.removeprefix("backbone.image_tower.")])
+    ]
+    assert changed, "the image tower did not move"
+    assert result.val_top1 is not None
+    assert not (tmp_path / "cache").exists() or not any(
+        p.name.startswith("img") for p in (tmp_path / "cache").iterdir()
+    )
+
+
+def test_sigmoid_loss_trains_and_checkpoints_its_bias(tmp_path, tiny_split):
+    train, _ = tiny_split
+    train_verifier(_cfg(tmp_path, steps=3, loss="sigmoid"), train, None, None, tmp_path / "sig")
+    folder = ckpt.latest_checkpoint(tmp_path / "sig" / "member-0" / "checkpoints")
+    bias = ckpt.load_trainer_state(folder).tensors["loss.logit_bias"]
+    assert bias.item() != -10.0  # learned away from its init
+
+
+def test_bad_configs_are_rejected_with_the_fix(tmp_path, tiny_split):
+    train, _ = tiny_split
+    with pytest.raises(ValueError, match="exceeds the"):
+        train_verifier(_cfg(tmp_path, batch_size=100000), train, None, None, tmp_path / "x")
+    with pytest.raises(ValueError, match="train_image_encoder"):
+        TrainConfig(mode="end_to_end")
+    with pytest.raises(ValueError, match="interrupt_at"):
+        TrainConfig(steps=3, interrupt_at=3)
+
+
+# Thresholds for the synthetic task (pool of 64, chance 1/64 = 1.6%): the action is only predictable from where
+# the NAMED shape is in the frame, so beating chance needs both the image and the instruction.
+def _synthetic_run(tmp_path, verifier_preset: str, steps: int, batch_size: int):
+    data = make_synthetic(preset("small"))
+    train, val = data.split_by_episode(0.2, seed=0)
+    quick = TrainConfig.preset("quick")
+    verifier = dataclasses.replace(VerifierConfig.preset(verifier_preset), logit_scale_init=30.0,
+                                   backbone=quick.verifier.backbone)  # fmt: skip
+    cfg = dataclasses.replace(
+        quick, verifier=verifier, steps=steps, batch_size=batch_size, checkpoint_every=0, tensorboard=False,
+        cache=FeatureCacheConfig(root=str(tmp_path / "cache")),
+    )  # fmt: skip
+    result = train_verifier(cfg, train, val, rephrase_bank(), tmp_path / "run")
+    assert result.val_pool == 64 and result.val_windows == 1200
+    print(
+        f"held-out top-1 @64 ({verifier_preset}, {steps} steps): {result.val_top1:.3f} (chance {result.chance:.3f})"
+    )
+    return result
+
+
+def test_training_beats_chance_fivefold_on_heldout_synthetic_episodes(tmp_path):
+    assert _synthetic_run(tmp_path, "tiny", steps=250, batch_size=128).val_top1 >= 0.08  # 5x chance
+
+
+@pytest.mark.slow
+def test_training_reaches_high_heldout_retrieval_on_synthetic_episodes(tmp_path):
+    assert _synthetic_run(tmp_path, "small", steps=600, batch_size=256).val_top1 >= 0.30  # 19x chance
