@@ -95,7 +95,10 @@ TRAIN_PRESETS: dict[str, PolicyTrainConfig] = {
         policy=POLICY_PRESETS["quick"], steps=400, batch_size=32, lr=2e-3, time_limit_s=60.0
     ),
     # the demo: two of these (base + rephrase) on ~5-10k frames within the CPU budget of a 2-core machine
-    "default": PolicyTrainConfig(policy=POLICY_PRESETS["default"], steps=800, time_limit_s=200.0),
+    # (CPU-bound, so smaller, more frequent steps at a higher rate learn more per second than batch 64 at 1e-3)
+    "default": PolicyTrainConfig(
+        policy=POLICY_PRESETS["default"], steps=3000, batch_size=32, lr=2e-3, time_limit_s=200.0
+    ),
 }
 
 
