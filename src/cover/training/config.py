@@ -106,7 +106,9 @@ def _verifier(name: str, logit_scale_init: float | None = None, **backbone: Any)
     cfg = VerifierConfig.preset(name)
     if logit_scale_init is not None:
         cfg = dataclasses.replace(cfg, logit_scale_init=logit_scale_init)
-    return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, **backbone)) if backbone else cfg
+    return (
+        dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, **backbone)) if backbone else cfg
+    )
 
 
 PRESETS: dict[str, TrainConfig] = {

@@ -393,7 +393,7 @@ class _Run:
                         if k not in ("member", "step", "steps")
                     }
                     sinks.write(info.step, values)
-                    log.info(
+                    (log.info if self.world.is_main else log.debug)(
                         "member %d step %d/%d loss %.4f top1 %.3f/%.3f scale %.2f",
                         index, info.step, cfg.steps, info.loss, info.top1_context_to_action,
                         info.top1_action_to_context, info.logit_scale,

@@ -1,0 +1,87 @@
+"""`cover train verifier`: parse a frozen config, load data, call `train_verifier` (with a progress bar)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+from cover.training.config import LossName, TrainMode
+
+
+@dataclass(frozen=True)
+class TrainVerifierArgs:
+    """Train a CoVer verifier (or an ensemble) with rephrase-augmented contrastive learning (paper §3.2)."""
+
+    out: Path  # output folder: verifier/, member-*/checkpoints, tensorboard/, result.json
+    data: str = "synthetic"  # LeRobot v3.0 folder, WindowDataset .npz, or "synthetic"
+    preset: Literal["debug", "quick", "default", "paper"] = "quick"  # TrainConfig preset
+    rephrase_bank: Path | None = (
+        None  # JSON {template: [rephrases]}; default: synthetic bank / templates only
+    )
+    synthetic_preset: Literal["tiny", "small", "demo"] = "small"  # size of the synthetic dataset
+    val_fraction: float = 0.2  # share of EPISODES held out for retrieval; 0 = no validation
+    ensemble: int | None = None  # E members differing only in seed
+    steps: int | None = None  # optimizer steps per member
+    batch_size: int | None = None  # global pairs per step (in-batch negatives)
+    micro_batch_size: int | None = None  # GradCache micro-batch per process; 0 = off
+    lr: float | None = None  # peak learning rate
+    mode: TrainMode | None = None  # cached | online | end_to_end
+    loss: LossName | None = None  # info_nce | sigmoid
+    max_rephrases: int | None = None  # cap on instructions per template (template included)
+    seed: int | None = None  # base seed (member e uses seed + e)
+    resume: bool | None = None  # continue from the newest checkpoint in --out
+    cache_dir: str | None = None  # feature-cache folder
+    device: Literal["auto", "cpu", "cuda"] | None = None  # training device
+    tensorboard: bool | None = None  # TensorBoard scalars under --out/tensorboard
+    num_threads: int | None = None  # torch CPU threads (1 avoids stalls on a shared CPU)
+
+
+def _config(args: TrainVerifierArgs):
+    from cover.training.config import TrainConfig
+
+    fields = ("ensemble", "steps", "batch_size", "micro_batch_size", "lr", "mode", "loss", "max_rephrases",
+              "seed", "resume", "device", "tensorboard")  # fmt: skip
+    overrides = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
+    cfg = TrainConfig.preset(args.preset, **overrides)
+    if args.cache_dir is not None:
+        cfg = dataclasses.replace(cfg, cache=dataclasses.replace(cfg.cache, root=args.cache_dir))
+    return cfg
+
+
+def train_verifier(argv: list[str]) -> None:
+    args = tyro.cli(TrainVerifierArgs, args=argv)
+    from tqdm import tqdm
+
+    from cover.training.sources import load_bank, load_split
+    from cover.training.trainer import train_verifier as run
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.num_threads is not None:
+        import torch
+
+        torch.set_num_threads(args.num_threads)
+    cfg = _config(args)
+    spec = cfg.verifier.actions
+    train, val = load_split(
+        args.data, spec.history, spec.chunk, args.val_fraction, cfg.seed, args.synthetic_preset
+    )
+    bank = load_bank(args.rephrase_bank, args.data)
+    main_rank = int(os.environ.get("RANK", "0")) == 0
+    with tqdm(total=cfg.steps * cfg.ensemble, desc="verifier", unit="step", disable=not main_rank) as bar:
+
+        def on_step(info) -> None:
+            bar.update(1)
+            bar.set_postfix(
+                member=info.member, loss=f"{info.loss:.3f}", top1=f"{info.top1_context_to_action:.2f}"
+            )
+
+        result = run(cfg, train, val, bank, args.out, on_step=on_step)
+    if main_rank:
+        print(json.dumps(result.to_dict(), indent=2))
