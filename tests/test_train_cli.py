@@ -1,0 +1,47 @@
+"""`cover train verifier`: the thin CLI over train_verifier, and the data sources it accepts."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from cover.cli import main
+from cover.data.synthetic import make_synthetic, preset
+from cover.ensemble import VerifierEnsemble, load_verifier
+from cover.training.sources import load_bank, load_source
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_cli_trains_an_ensemble_on_a_saved_dataset(tmp_path, capsys):
+    data = make_synthetic(preset("tiny"))
+    data.save(tmp_path / "windows.npz")
+    bank = {t: [f"please {t}"] for t in data.tasks}
+    (tmp_path / "bank.json").write_text(json.dumps(bank))
+    main([
+        "train", "verifier", "--preset", "debug", "--data", str(tmp_path / "windows.npz"),
+        "--rephrase-bank", str(tmp_path / "bank.json"), "--out", str(tmp_path / "out"), "--ensemble", "2",
+        "--val-fraction", "0.25", "--cache-dir", str(tmp_path / "cache"), "--tensorboard", "False",
+    ])  # fmt: skip
+    printed = json.loads(capsys.readouterr().out)
+    result = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert printed == result and len(result["members"]) == 2 and result["train_pairs"] == 2 * 72
+    assert isinstance(load_verifier(tmp_path / "out" / "verifier"), VerifierEnsemble)
+    saved = json.loads((tmp_path / "out" / "train_config.json").read_text())
+    assert saved["ensemble"] == 2 and saved["steps"] == 4  # the resolved config sits next to the artifact
+
+
+def test_sources_name_what_is_wrong(tmp_path):
+    with pytest.raises(FileNotFoundError, match="LeRobot v3.0 folder"):
+        load_source(str(tmp_path / "nowhere"), 6, 4)
+    synthetic = load_source("synthetic", history=3, chunk=2, synthetic_preset="tiny")
+    assert synthetic.histories.shape[1:] == (3, 7) and synthetic.chunks.shape[1:] == (2, 7)
+    assert load_bank(None, "synthetic") and load_bank(None, str(tmp_path)) is None
