@@ -58,7 +58,8 @@ class PolicyTrainConfig:
     warmup_steps: int = 30  # linear warmup before the cosine decay
     min_lr_ratio: float = 0.05  # final learning rate as a fraction of the peak
     grad_clip: float = 1.0  # max global gradient norm
-    shift_pixels: int = 2  # random-shift augmentation (pixels at image_size); 0 disables it
+    shift_pixels: int = 1  # random-shift augmentation (pixels at image_size); small: the camera is fixed, so
+    # absolute image position is the target location (±1 px at 64 px is roughly ±1 cm of table)
     val_fraction: float = 0.1  # share of episodes held out for the action-MSE check
     val_max_windows: int = 512  # held-out windows scored (a fixed seeded subset)
     time_limit_s: float | None = None  # wall-clock cap; the schedule then anneals on elapsed time
