@@ -23,6 +23,7 @@ class DemoArgs:
     data_source: Literal["", "sim", "synthetic"] = ""  # "" = the preset's
     seed: int = -1  # -1 = the preset's
     resume: bool = False  # skip stages already recorded in the output folder's manifest
+    from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
 
 
 class _RichHooks(Hooks):
@@ -60,7 +61,7 @@ def main(argv: list[str]) -> None:
         changes["data_source"] = args.data_source
     if args.seed >= 0:
         changes["seed"] = args.seed
-    cfg = dataclasses.replace(cfg, resume=args.resume, **changes)
+    cfg = dataclasses.replace(cfg, resume=args.resume, from_stage=args.from_stage, **changes)
     hooks = _RichHooks()
     t0 = time.perf_counter()
     try:

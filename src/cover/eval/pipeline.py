@@ -59,6 +59,7 @@ class DemoConfig:
     sweeps: sw.SweepConfig | None = None  # verifier scaling sweeps (None: skipped)
     seed: int = 0  # data, training and evaluation seed
     resume: bool = False  # skip stages the manifest in `out` records as finished
+    from_stage: str = ""  # with resume: rerun this stage and every later one ("" = only unfinished ones)
     torch_threads: int = 0  # intra-op threads of this process; 0 = all cores if the machine is idle, else 1
 
     def __post_init__(self) -> None:
@@ -862,6 +863,11 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
     write_config(out, cfg, "demo_config.json")
     t_all = time.perf_counter()
     done = set(previous.get("timings_s", {})) if previous else set()  # stages that ran to completion
+    if cfg.from_stage:
+        names = [n for n, _ in STAGES]
+        if cfg.from_stage not in names:
+            raise ValueError(f"unknown stage {cfg.from_stage!r}; stages: {names}")
+        done -= set(names[names.index(cfg.from_stage) :])
     for name, fn in STAGES:
         if name in done and name != "report":
             continue
