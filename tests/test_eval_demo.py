@@ -5,13 +5,15 @@ import os
 
 import pytest
 
-from cover.eval.report import ID_TASKS, OOD_TASKS, ROW_LABELS, ROWS
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported anywhere in this process
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from cover.eval.report import ID_TASKS, OOD_TASKS, ROW_LABELS, ROWS  # noqa: E402
 
 pytest.importorskip("mujoco")
 
 
 def test_demo_smoke_end_to_end(tmp_path, capsys):
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from cover.eval.demo import main
 
     out = tmp_path / "demo"
@@ -41,6 +43,21 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())
     assert set(scaling["fits_k"]) == {"repeated", "gaussian", "rephrase", "hybrid"}
+
+    # `cover eval closed-loop --instructions FILE` on the demo's checkpoints, CoVer with offline rephrases
+    from cover.eval.cli import closed_loop
+
+    ins = tmp_path / "ins.json"
+    ins.write_text(json.dumps({"carrot_on_plate": ["place the orange vegetable onto the dish"]}))
+    cl_out = tmp_path / "cl"
+    closed_loop([
+        "--artifacts", str(out), "--out", str(cl_out), "--instructions", str(ins), "--rows", "base+cover",
+        "--tasks", "carrot_on_plate", "--episodes", "1", "--seeds", "0", "--max-chunks", "2", "--workers", "0",
+        "--num-rephrases", "3", "--num-samples", "2", "--videos-per-cell", "0",
+    ])
+    res = json.loads((cl_out / "results.json").read_text())
+    assert set(res["rows"]) == {"base+cover"} and "carrot_on_plate" in res["rows"]["base+cover"]["tasks"]
+    assert "base+cover" in capsys.readouterr().out
 
     # the verifier sweeps run on the demo's data and land in the regenerated report
     from cover.eval.pipeline import sweeps_from_manifest
