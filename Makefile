@@ -8,7 +8,10 @@ export PYOPENGL_PLATFORM ?= egl
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: install system-deps demo demo-quick test test-slow lint bench clean
+LEROBOT_VENV := .venv-lerobot
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
+
+.PHONY: install system-deps lerobot-venv demo demo-quick test test-slow lint clean
 
 system-deps:
 	@if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libEGL.so.1; then \
@@ -27,15 +30,27 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# LeRobot's own dataset loader (lerobot-dataset pins numpy 2) in a side venv, used by the compatibility test.
+# torchvision comes without its deps: only torchvision.transforms is needed to read image features.
+$(LEROBOT_STAMP):
+	test -x $(LEROBOT_VENV)/bin/python || $(PY) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LEROBOT_VENV)/bin/python -m pip install -q "torch==2.13.0"
+	$(LEROBOT_VENV)/bin/python -m pip install -q "lerobot-dataset==0.4.4"
+	$(LEROBOT_VENV)/bin/python -m pip install -q --no-deps "torchvision==0.28.0"
+	touch $(LEROBOT_STAMP)
+
+lerobot-venv: $(LEROBOT_STAMP)
+
 demo: install
 	$(BIN)/cover demo --preset full
 
 demo-quick: install
 	$(BIN)/cover demo --preset quick
 
-test: install
+test: install lerobot-venv
 	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/python -m pytest -q
+	COVER_LEROBOT_PYTHON=$(CURDIR)/$(LEROBOT_VENV)/bin/python $(BIN)/python -m pytest -q
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow
@@ -44,4 +59,4 @@ lint: install
 	$(BIN)/ruff check src tests benchmarks
 
 clean:
-	rm -rf $(VENV) runs outputs artifacts
+	rm -rf $(VENV) $(LEROBOT_VENV) runs outputs artifacts

@@ -1,9 +1,9 @@
 """Our v3.0 datasets load in LeRobot's own `LeRobotDataset` (the `lerobot-dataset` package, import `ledataset`).
 
-That package pins numpy 2, so it lives in a separate venv; point COVER_LEROBOT_PYTHON at its python:
-    python3 -m venv /tmp/lrdvenv && /tmp/lrdvenv/bin/pip install torch==2.13.0
-    /tmp/lrdvenv/bin/pip install lerobot-dataset==0.4.4 && /tmp/lrdvenv/bin/pip install --no-deps torchvision==0.28.0
-The test is skipped when that interpreter is absent.
+That package pins numpy 2, so it lives in a separate venv, which `make test` builds (`make lerobot-venv`:
+.venv-lerobot with torch 2.13.0, lerobot-dataset 0.4.4 and torchvision without its deps) and points
+COVER_LEROBOT_PYTHON at. When that variable is set, a missing interpreter is a failure, not a skip; the skip
+applies only to a bare `pytest` run on a machine without the side venv.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ import pytest
 
 from cover.data.lerobot import ACTION_KEY, IMAGE_KEY, STATE_KEY, default_features, write_dataset
 
-PYTHON = Path(os.environ.get("COVER_LEROBOT_PYTHON", "/tmp/lrdvenv/bin/python"))
+REQUIRED = "COVER_LEROBOT_PYTHON" in os.environ
+PYTHON = Path(os.environ.get("COVER_LEROBOT_PYTHON", ".venv-lerobot/bin/python"))
 
 # torchvision's PyPI wheel is a CUDA build whose C ops cannot load next to a CPU torch; LeRobot's image path
 # only needs torchvision.transforms, so the op registrations are skipped in the child process.
@@ -40,8 +41,9 @@ LOADER = textwrap.dedent(
 ).replace("IMG", IMAGE_KEY)
 
 
-@pytest.mark.skipif(not PYTHON.exists(), reason=f"no lerobot-dataset interpreter at {PYTHON}")
+@pytest.mark.skipif(not REQUIRED and not PYTHON.exists(), reason=f"no lerobot-dataset venv at {PYTHON}: run `make lerobot-venv`")
 def test_lerobot_dataset_loads_our_dataset(tmp_path):
+    assert PYTHON.exists(), f"COVER_LEROBOT_PYTHON={PYTHON} does not exist: run `make lerobot-venv`"
     rng = np.random.default_rng(0)
     eps = [
         {
