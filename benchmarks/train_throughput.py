@@ -3,7 +3,8 @@
 Builds a RANDOM-WEIGHT SigLIP2-B-sized dual encoder from a config (vision and text towers: hidden 768, 12 layers,
 12 heads, MLP 3072, 16 px patches, 256 patches per frame; nothing is downloaded), saves it to a temp folder and
 loads it through the `hf` backbone under verifier heads of two sizes (`small`: width 128; `siglip2-b16`: width
-768, the paper-size head). For each head it trains twice with `train_verifier`:
+384, the paper-size head: its forward+backward is a small fraction of a tower pass, as in the paper's compute
+appendix). For each head it trains twice with `train_verifier`:
   cached  frames and instructions encoded once into the feature cache (the default mode), head-only steps;
   online  the frozen towers run inside every step (mode="online").
 and prints the median step time, samples/s, their ratio and the one-off cost of building the cache (shared by

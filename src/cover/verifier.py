@@ -128,20 +128,23 @@ def _paper(model: str, width: int, fusion: int, action: int, heads: int, text_to
 
 
 # Embedded sizes (minilm_convnet backbone) for the offline model-size sweep, and the paper's three backbones
-# (appendix table "Verifier model size specifications"; the paper gives backbones, the head sizes are ours).
+# (appendix table "Verifier model size specifications"). The paper names only the backbones; its compute appendix
+# ("Training Computational Cost Analysis": backward ≈ 1.0e9 FLOPs vs forward ≈ 3.3e11 per sample) implies a
+# head that is a small fraction of a tower pass, so the heads below cost ~1.8 (B/16) and ~3 (L/16) GFLOPs
+# forward+backward per sample at 256 patch tokens (measured with torch's FlopCounterMode).
 PRESETS: dict[str, VerifierConfig] = {
     "debug": _embedded(width=32, fusion=1, action=1, heads=2, image_width=32, image_size=32),
     "tiny": _embedded(width=64, fusion=1, action=1, heads=2, image_width=64),
     "small": _embedded(width=128, fusion=1, action=2, heads=4, image_width=128),
     "base": _embedded(width=256, fusion=2, action=4, heads=8, image_width=256),
     "clip-b16": _paper(
-        "openai/clip-vit-base-patch16", width=512, fusion=2, action=4, heads=8, text_tokens=77
+        "openai/clip-vit-base-patch16", width=384, fusion=1, action=2, heads=6, text_tokens=77
     ),
     "siglip2-b16": _paper(
-        "google/siglip2-base-patch16-224", width=768, fusion=2, action=4, heads=12, text_tokens=64
+        "google/siglip2-base-patch16-224", width=384, fusion=1, action=2, heads=6, text_tokens=64
     ),
     "siglip2-l16": _paper(
-        "google/siglip2-large-patch16-256", width=1024, fusion=4, action=6, heads=16, text_tokens=64
+        "google/siglip2-large-patch16-256", width=512, fusion=1, action=2, heads=8, text_tokens=64
     ),
 }
 
