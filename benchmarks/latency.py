@@ -1,14 +1,15 @@
 """Per-step latency of CoVer-VLA's test-time verification (paper §4.5, appendix "Latency and Throughput Analysis").
 
 For K×M candidates in {1, 8, 16, 40} it measures, with the embedded FlowPolicy ("default" preset) and the
-default verifier (random init: latency does not depend on the weights):
+verifier the full demo deploys (its TrainConfig's head and ensemble size; random init: latency does not depend
+on the weights; `--verifier-preset` / `--ensemble` pick another, `--verifier-dir` loads trained checkpoints):
   isolated   policy sampling (one batched call of K·M), context encoding (image + l', B = 1), action encoding
              + scoring + selection (K·M candidates);
   pipeline   VerifiedPolicy.infer with the context encoded concurrently: total, critical-path verification
              cost (total - policy), and the share of the context encoding hidden behind the policy (overlap).
 Prints medians over repeats and the ratio critical-path verification cost / policy sampling at K×M = 40.
 
-    .venv/bin/python benchmarks/latency.py [--device cuda] [--repeats 10]
+    .venv/bin/python benchmarks/latency.py [--device cuda] [--repeats 10] [--verifier-preset base --ensemble 1]
 """
 
 from __future__ import annotations
@@ -119,6 +120,29 @@ def measure_grid(
     )
 
 
+def build_verifier(preset: str, members: int, folder: str) -> tuple[torch.nn.Module, str]:
+    """The verifier to time: trained checkpoints, or random heads of the demo's (or the given) preset."""
+    if folder:
+        from cover.ensemble import load_verifier
+
+        return load_verifier(folder), f"loaded from {folder}"
+    from cover.ensemble import VerifierEnsemble
+    from cover.eval.pipeline import FULL, verifier_train_config
+    from cover.verifier import VerifierHead
+
+    deployed = verifier_train_config(FULL)
+    config = VerifierConfig.preset(preset) if preset else deployed.verifier
+    members = members or FULL.ensemble
+    single = Verifier(config)
+    if members == 1:
+        return single, f"preset {preset or 'of the full demo'}, 1 member"
+    heads = [single.head] + [
+        VerifierHead(config, single.backbone.image_dim, single.backbone.text_dim) for _ in range(members - 1)
+    ]
+    name = f"preset {preset or 'of the full demo'}, ensemble of {members}"
+    return VerifierEnsemble(single.backbone, heads, config), name
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cpu")
@@ -129,6 +153,11 @@ def main() -> None:
     )
     parser.add_argument("--stat", choices=sorted(STATS), default="median", help="reduction over repeats")
     parser.add_argument("--image-size", type=int, default=128, help="side of the square RGB observation")
+    parser.add_argument(
+        "--verifier-preset", default="", help="cover.verifier preset ('' = the full demo's deployed head)"
+    )
+    parser.add_argument("--ensemble", type=int, default=0, help="ensemble members (0 = the full demo's)")
+    parser.add_argument("--verifier-dir", default="", help="load a trained verifier / ensemble instead")
     args = parser.parse_args()
     device = torch.device(args.device)
     if args.threads:
@@ -150,11 +179,12 @@ def main() -> None:
         ActionStats(np.zeros(pcfg.action_dim, np.float32), np.ones(pcfg.action_dim, np.float32)),
         ActionStats(np.zeros(pcfg.state_dim, np.float32), np.ones(pcfg.state_dim, np.float32)),
     ).to(device)
-    verifier = Verifier(VerifierConfig()).to(device).eval()
+    verifier, described = build_verifier(args.verifier_preset, args.ensemble, args.verifier_dir)
+    verifier = verifier.to(device).eval()
     spec = verifier.config.actions
     print(
         f"policy: FlowPolicy 'default' ({policy.num_parameters() / 1e6:.2f} M params, {pcfg.num_steps} flow steps); "
-        f"verifier: default config (width {verifier.config.width}, C={spec.history}, T={spec.chunk})"
+        f"verifier: {described} (width {verifier.config.width}, C={spec.history}, T={spec.chunk})"
     )
 
     rng = np.random.default_rng(0)
