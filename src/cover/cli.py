@@ -19,6 +19,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("eval", "offline"): ("cover.eval.cli:offline", "offline verifier metrics (retrieval, P/R/F1, RMSE)"),
     ("eval", "scaling"): ("cover.eval.cli:scaling", "test-time scaling analysis: oracle NRMSE vs k and FLOPs"),
     ("eval", "closed-loop"): ("cover.eval.cli:closed_loop", "closed-loop success under red-team instructions"),
+    ("eval", "sweeps"): ("cover.eval.cli:sweeps", "verifier scaling sweeps: rephrases, size, batch, epochs, ensemble"),
     ("serve",): ("cover.serving.cli:serve", "serve a base or verified policy over the openpi websocket protocol"),
     ("demo",): ("cover.eval.demo:main", "the main job: data -> policies -> verifier -> metrics -> report"),
 }
@@ -37,6 +38,7 @@ def main(argv: list[str] | None = None) -> None:
         if tuple(argv[: len(path)]) == path:
             module_name, func_name = target.split(":")
             func = getattr(importlib.import_module(module_name), func_name)
+            sys.argv[0] = "cover " + " ".join(path)  # usage lines read "cover train verifier ...", not the script path
             func(argv[len(path) :])
             return
     print(_usage(), file=sys.stderr if argv and argv[0] not in ("-h", "--help") else sys.stdout)
