@@ -78,7 +78,7 @@ def offline(argv: list[str]) -> None:
     _setup_logging()
     cfg = dataclasses.replace(pl.off.FULL, max_queries=args.max_queries, pool_size=args.pool_size, seed=args.seed)
     result = pl.offline_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, args.with_policy)
-    print(pl._offline_summary(result))
+    print(pl.offline_summary(result))
     print(f"results: {Path(args.out) / 'offline.json'}")
 
 

@@ -425,12 +425,12 @@ def stage_offline(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """Retrieval@64, P/R/F1 and selected RMSE vs candidates on unseen layouts under held-out phrasings."""
     folder = state.out / "offline"
     result = offline_run(state, cfg.offline, folder, True, hooks, cfg.seed)
-    state.manifest["offline"] = {"json": str(folder / "offline.json"), "summary": _offline_summary(result)}
+    state.manifest["offline"] = {"json": str(folder / "offline.json"), "summary": offline_summary(result)}
     _save_manifest(state)
     hooks.done("offline", state.manifest["offline"]["summary"])
 
 
-def _offline_summary(r: dict[str, Any]) -> str:
+def offline_summary(r: dict[str, Any]) -> str:
     b = r["binary"]
     return (
         f"top-1 retrieval {100 * r['top1_retrieval']:.1f}% (pool {r['pool_size']}, chance {100 * r['top1_chance']:.1f}%), "
