@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import zlib
 
 import numpy as np
@@ -241,3 +242,40 @@ def test_every_preset_builds_and_samples_from_128px_frames(preset: str) -> None:
     images = torch.randint(0, 256, (2, 128, 128, 3), dtype=torch.uint8)
     out = policy.sample_chunks(images, torch.zeros(2, 3), TASKS, noise=_noise(2, 0))
     assert out.shape == (2, 4, 7) and torch.isfinite(out).all()
+
+
+def test_spatial_softmax_locates_a_bright_spot_and_keypoint_config_validates() -> None:
+    from cover.policies.flow import SpatialSoftmax, coord_channels
+
+    head = SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        head.conv.weight.fill_(1.0)
+        head.conv.bias.zero_()
+        head.log_temperature.fill_(math.log(0.05))  # sharp: the expectation sits on the peak
+    x = torch.zeros(2, 1, 8, 8)
+    x[0, 0, 1, 6] = 5.0  # row 1 (top), column 6 (right)
+    x[1, 0, 6, 1] = 5.0
+    kp = head(x)  # (B, K, 2) = x, y
+    coords = coord_channels(x)
+    assert kp.shape == (2, 1, 2)
+    assert torch.allclose(kp[0, 0], coords[0, :, 1, 6], atol=1e-3)
+    assert torch.allclose(kp[1, 0], coords[0, :, 6, 1], atol=1e-3)
+    assert kp[0, 0, 0] > 0.5 and kp[0, 0, 1] < -0.5  # right and top
+    with pytest.raises(ValueError, match="keypoint_stage"):
+        PolicyConfig(cnn_channels=(8, 8), keypoints=4, keypoint_stage=2)
+    with pytest.raises(ValueError, match="keypoints must be"):
+        PolicyConfig(keypoints=-1)
+
+
+def test_keypoint_context_depends_on_where_the_object_is() -> None:
+    """With CoordConv + keypoints, moving a blob moves the global context (mean pooling alone is blind to it)."""
+    cfg = POLICY_PRESETS["tiny"].replace(coord_conv=True, keypoints=4, state_dim=3)
+    unit = lambda n: ActionStats(np.zeros(n, np.float32), np.ones(n, np.float32))  # noqa: E731
+    policy = FlowPolicy(cfg, unit(cfg.action_dim), unit(3), text_encoder=FakeText())
+    a = np.zeros((1, 32, 32, 3), np.uint8)
+    b = a.copy()
+    a[0, 2:6, 2:6] = 255
+    b[0, 26:30, 26:30] = 255
+    states = torch.zeros(2, 3)
+    ctx, _ = policy.context(torch.from_numpy(np.concatenate([a, b])), states, [TASKS[0]] * 2)
+    assert not torch.allclose(ctx.cond[0], ctx.cond[1], atol=1e-4)

@@ -115,3 +115,17 @@ def test_schedule_time_sampling_and_shift_are_sane() -> None:
     shifted = random_shift(x, 2, torch.Generator().manual_seed(0))
     assert shifted.shape == x.shape and not torch.equal(shifted, x)
     assert torch.equal(random_shift(x, 0, torch.Generator()), x)
+
+
+def test_ema_weights_are_saved_and_decay_validates(tmp_path) -> None:
+    with pytest.raises(ValueError, match="ema_decay"):
+        dataclasses.replace(TRAIN_PRESETS["tiny"], ema_decay=1.0)
+    data = make_dataset(n_episodes=4)
+    base = dataclasses.replace(TRAIN_PRESETS["tiny"], steps=20)
+    train_policy(base, data, tmp_path / "raw", text_encoder=FakeText())
+    train_policy(dataclasses.replace(base, ema_decay=0.9), data, tmp_path / "ema", text_encoder=FakeText())
+    raw = FlowPolicy.from_pretrained(tmp_path / "raw", text_encoder=FakeText()).net.state_dict()
+    ema = FlowPolicy.from_pretrained(tmp_path / "ema", text_encoder=FakeText()).net.state_dict()
+    assert raw.keys() == ema.keys()
+    # same seed, same updates: only the averaging differs, and it must reach the saved weights
+    assert any(not torch.allclose(raw[k], ema[k]) for k in raw)

@@ -58,6 +58,10 @@ class PolicyTrainConfig:
     warmup_steps: int = 30  # linear warmup before the cosine decay
     min_lr_ratio: float = 0.05  # final learning rate as a fraction of the peak
     grad_clip: float = 1.0  # max global gradient norm
+    aux_weight: float = 0.5  # weight of the aux-head regression loss (used when the policy has aux_head)
+    # exponential moving average of the weights, saved instead of the raw ones (0 = off); at a high learning
+    # rate the average sits nearer the optimum than the last iterate
+    ema_decay: float = 0.0
     shift_pixels: int = 1  # random-shift augmentation (pixels at image_size); small: the camera is fixed, so
     # absolute image position is the target location (±1 px at 64 px is roughly ±1 cm of table)
     val_fraction: float = 0.1  # share of episodes held out for the action-MSE check
@@ -72,6 +76,8 @@ class PolicyTrainConfig:
             raise ValueError("steps, batch_size and noise_per_sample must be >= 1")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.time_limit_s is not None and self.time_limit_s <= 0:
             raise ValueError(f"time_limit_s must be positive or None, got {self.time_limit_s}")
 
@@ -98,7 +104,11 @@ TRAIN_PRESETS: dict[str, PolicyTrainConfig] = {
     # the demo: two of these (base + rephrase) on ~5-10k frames within the CPU budget of a 2-core machine
     # (CPU-bound, so smaller, more frequent steps at a higher rate learn more per second than batch 64 at 1e-3)
     "default": PolicyTrainConfig(
-        policy=POLICY_PRESETS["default"], steps=3000, batch_size=32, lr=2e-3, time_limit_s=200.0
+        policy=POLICY_PRESETS["default"],
+        steps=3000,
+        batch_size=32,
+        lr=2e-3,
+        time_limit_s=200.0,
     ),
 }
 
@@ -314,8 +324,13 @@ def _train(
         noise = torch.randn(len(index), *chunks.shape[1:], generator=gen).to(dev)
         tau = sample_flow_time(len(index), gen).to(dev)
         x, target = flow_interpolate(chunks[index], noise, tau)
-        return flow_matching_loss(net.velocity(x, tau, ctx, index), target, mask[index])
+        loss = flow_matching_loss(net.velocity(x, tau, ctx, index), target, mask[index])
+        if config.aux_head and cfg.aux_weight > 0:
+            loss = loss + cfg.aux_weight * flow_matching_loss(net.aux_chunks(ctx), chunks, mask)
+        return loss
 
+    params = [p for p in net.parameters() if p.requires_grad]
+    ema = [p.detach().clone() for p in params] if cfg.ema_decay > 0 else None
     net.train()
     losses: list[float] = []
     curve: list[tuple[int, float]] = []
@@ -347,6 +362,11 @@ def _train(
         torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
         optim.step()
         optim.zero_grad(set_to_none=True)
+        if ema is not None:
+            # warm-started decay (as timm's ModelEmaV2 ramp): early averages do not drag in the random init
+            decay = min(cfg.ema_decay, (1 + step) / (10 + step))
+            with torch.no_grad():
+                torch._foreach_lerp_(ema, [p.detach() for p in params], 1.0 - decay)
         value = float(loss.detach())
         if not math.isfinite(value):
             raise FloatingPointError(
@@ -358,6 +378,10 @@ def _train(
         if progress is not None:
             progress(step, cfg.steps, value)
     seconds = time.perf_counter() - start
+    if ema is not None:
+        with torch.no_grad():
+            for p, e in zip(params, ema):
+                p.copy_(e)
     if stopped:
         logger.info(
             "policy training stopped by time_limit_s=%.0f after %d/%d steps",
