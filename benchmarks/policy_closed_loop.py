@@ -2,6 +2,7 @@
 
 Run: MUJOCO_GL=egl .venv/bin/python benchmarks/policy_closed_loop.py --data DIR [--preset default]
      [--time-limit 200] [--episodes 10] [--threads 2] [--ckpt DIR (skip training, evaluate this checkpoint)]
+     [--policy-set keypoints=32 coord_conv=True width=64 depth=2 mlp_ratio=2 aux_head=True] [--train-set ema_decay=0.99]
 
 DIR is a LeRobot dataset from `cover data generate --out DIR --episodes N`. Each ID task is rolled `--episodes`
 times with its template instruction (the plain "π0" row), the whole chunk executed open-loop as in
@@ -12,6 +13,7 @@ the success rate per task, plus the machine's load average so shared-CPU runs ca
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import os
 import tempfile
@@ -47,6 +49,17 @@ def per_dim_mse(policy: FlowPolicy, data, n: int = 256, seed: int = 0) -> np.nda
     return err.sum((0, 1)) / mask.sum()
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """["width=64", "coord_conv=True"] -> {"width": 64, "coord_conv": True} (values as Python literals)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"override {item!r} must be key=value")
+        out[key] = ast.literal_eval(value)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True)
@@ -58,6 +71,12 @@ def main() -> None:
     ap.add_argument("--ckpt", default=None, help="evaluate this checkpoint instead of training")
     ap.add_argument("--out", default=None, help="where to save the trained checkpoint")
     ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument(
+        "--policy-set", nargs="*", default=[], help="PolicyConfig overrides, e.g. keypoints=32 width=64"
+    )
+    ap.add_argument(
+        "--train-set", nargs="*", default=[], help="PolicyTrainConfig overrides, e.g. ema_decay=0.99"
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print(f"load average before: {os.getloadavg()}")
@@ -74,7 +93,10 @@ def main() -> None:
             changes["time_limit_s"] = args.time_limit
         if args.steps is not None:
             changes["steps"] = args.steps
-        cfg = dataclasses.replace(cfg, **changes)
+        changes.update(parse_overrides(args.train_set))
+        cfg = dataclasses.replace(
+            cfg, policy=cfg.policy.replace(**parse_overrides(args.policy_set)), **changes
+        )
         out = args.out or tempfile.mkdtemp(prefix="policy_cl_")
         res = train_policy(cfg, data, out)
         print(
