@@ -139,13 +139,14 @@ PRESETS: dict[str, TrainConfig] = {
     # the demo's simulator expert data (~6k windows, 158 tasks) on a 2-core CPU, ensemble of 3. On the demo's
     # held-out tasks (pool 64, benchmarks/verifier_accuracy.py) the "tiny" head memorises the training windows
     # (train loss 4.5 -> 1.7 over 1500 steps while held-out top-1 stays at 5-8%, with lr 1e-3 or 2e-3 alike);
-    # the "small" head (width 128, 2 action layers) generalises: 16.7% after 400 steps of batch 128 at lr 1e-3.
+    # the "small" head (width 128, 2 action layers) generalises: one member 16.7% at 400 steps, 18.0% at 600;
+    # three members 18.3% at 400 steps and 22.5% at 600. Batch 64 instead of 128 fell back to 6%.
     "demo": TrainConfig(
         verifier=_verifier("small", logit_scale_init=30.0, image_size=64),
-        steps=400,
+        steps=600,
         batch_size=128,
         lr=1e-3,
-        warmup_steps=40,
+        warmup_steps=60,
         ensemble=3,
         checkpoint_every=0,
         log_every=20,
