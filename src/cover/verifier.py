@@ -101,30 +101,27 @@ class VerifierConfig:
         return cfg if actions is None else replace(cfg, actions=actions)
 
 
+def _head(backbone: BackboneConfig, width: int, fusion: int, action: int, heads: int) -> VerifierConfig:
+    return VerifierConfig(
+        backbone=backbone,
+        embed_dim=width,
+        width=width,
+        fusion_heads=heads,
+        fusion_layers=fusion,
+        action_layers=action,
+        action_heads=heads,
+    )
+
+
 def _embedded(
     width: int, fusion: int, action: int, heads: int, image_width: int, image_size: int = 128
 ) -> VerifierConfig:
-    return VerifierConfig(
-        backbone=BackboneConfig(kind="minilm_convnet", image_size=image_size, image_width=image_width),
-        embed_dim=width,
-        width=width,
-        fusion_heads=heads,
-        fusion_layers=fusion,
-        action_layers=action,
-        action_heads=heads,
-    )
+    backbone = BackboneConfig(kind="minilm_convnet", image_size=image_size, image_width=image_width)
+    return _head(backbone, width, fusion, action, heads)
 
 
 def _paper(model: str, width: int, fusion: int, action: int, heads: int, text_tokens: int) -> VerifierConfig:
-    return VerifierConfig(
-        backbone=BackboneConfig(kind="hf", model=model, max_text_tokens=text_tokens),
-        embed_dim=width,
-        width=width,
-        fusion_heads=heads,
-        fusion_layers=fusion,
-        action_layers=action,
-        action_heads=heads,
-    )
+    return _head(BackboneConfig(kind="hf", model=model, max_text_tokens=text_tokens), width, fusion, action, heads)
 
 
 # Embedded sizes (minilm_convnet backbone) for the offline model-size sweep, and the paper's three backbones
