@@ -19,11 +19,11 @@ from cover.verifier import (
     Verifier,
     VerifierConfig,
     VerifierHead,
+    VerifierScoring,
     check_batch,
     check_head_fits,
     checkpoint_meta,
     checkpoint_tensors,
-    cosine_scores,
     load_module_strict,
     read_checkpoint,
     read_checkpoint_meta,
@@ -37,7 +37,7 @@ def mean_embedding(embeddings: list[torch.Tensor]) -> torch.Tensor:
     return F.normalize(torch.stack(embeddings).mean(0), dim=-1)
 
 
-class VerifierEnsemble(nn.Module):
+class VerifierEnsemble(VerifierScoring, nn.Module):
     """E verifier heads over one shared frozen backbone; the same methods as `Verifier`."""
 
     def __init__(self, backbone: Backbone, heads: list[VerifierHead], config: VerifierConfig) -> None:
@@ -104,29 +104,9 @@ class VerifierEnsemble(nn.Module):
             [h.encode_actions(histories, chunks, history_mask, chunk_mask) for h in self.heads]
         )
 
-    def score(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """context (B, D), actions (B, N, D) -> (B, N) cosine; also (D,), (N, D) -> (N,)."""
-        return cosine_scores(context, actions)
-
-    def forward(
-        self,
-        images: torch.Tensor,
-        instructions: list[str],
-        histories: torch.Tensor,
-        chunks: torch.Tensor,
-        history_mask: torch.Tensor | None = None,
-        chunk_mask: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.encode_context(images, instructions), self.encode_actions(
-            histories, chunks, history_mask, chunk_mask
-        )
-
     def set_action_stats(self, stats: ActionStats) -> None:
         for head in self.heads:
             head.set_action_stats(stats)
-
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        return [p for p in self.parameters() if p.requires_grad]
 
     # -- checkpoints -------------------------------------------------------------------------------------------
     def save_pretrained(self, directory: str | Path) -> Path:

@@ -121,7 +121,9 @@ def _embedded(
 
 
 def _paper(model: str, width: int, fusion: int, action: int, heads: int, text_tokens: int) -> VerifierConfig:
-    return _head(BackboneConfig(kind="hf", model=model, max_text_tokens=text_tokens), width, fusion, action, heads)
+    return _head(
+        BackboneConfig(kind="hf", model=model, max_text_tokens=text_tokens), width, fusion, action, heads
+    )
 
 
 # Embedded sizes (minilm_convnet backbone) for the offline model-size sweep, and the paper's three backbones
@@ -591,7 +593,33 @@ def resolve_backbone(
 # ----------------------------------------------------------------------------------------------------------------
 # the verifier
 # ----------------------------------------------------------------------------------------------------------------
-class Verifier(nn.Module):
+class VerifierScoring:
+    """What a single verifier and an ensemble share on top of encode_context / encode_actions."""
+
+    def score(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """context (B, D), actions (B, N, D) -> (B, N) cosine; also (D,), (N, D) -> (N,)."""
+        return cosine_scores(context, actions)
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        instructions: list[str],
+        histories: torch.Tensor,
+        chunks: torch.Tensor,
+        history_mask: torch.Tensor | None = None,
+        chunk_mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One window batch -> (f (B, D), a (B, D)), the two sides of the InfoNCE logits."""
+        return self.encode_context(images, instructions), self.encode_actions(
+            histories, chunks, history_mask, chunk_mask
+        )
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """What an optimizer should see: the head(s), plus the image tower in end-to-end mode."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+
+class Verifier(VerifierScoring, nn.Module):
     """Frozen backbone (outside the head) + one trainable `VerifierHead`."""
 
     def __init__(
@@ -642,30 +670,8 @@ class Verifier(nn.Module):
         """histories (B,C,A), chunks (B,T,A) -> a (B, D) L2-normalised."""
         return self.head.encode_actions(histories, chunks, history_mask, chunk_mask)
 
-    def score(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """context (B, D), actions (B, N, D) -> (B, N) cosine; also (D,), (N, D) -> (N,)."""
-        return cosine_scores(context, actions)
-
-    def forward(
-        self,
-        images: torch.Tensor,
-        instructions: list[str],
-        histories: torch.Tensor,
-        chunks: torch.Tensor,
-        history_mask: torch.Tensor | None = None,
-        chunk_mask: torch.Tensor | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """One window batch -> (f (B, D), a (B, D)), the two sides of the InfoNCE logits."""
-        return self.encode_context(images, instructions), self.encode_actions(
-            histories, chunks, history_mask, chunk_mask
-        )
-
     def set_action_stats(self, stats: ActionStats) -> None:
         self.head.set_action_stats(stats)
-
-    def trainable_parameters(self) -> list[nn.Parameter]:
-        """What an optimizer should see: the head, plus the image tower in end-to-end mode."""
-        return [p for p in self.parameters() if p.requires_grad]
 
     def logit_scale(self) -> torch.Tensor:
         return self.head.logit_scale()
