@@ -26,6 +26,10 @@ def test_generate_train_split_round_trips(tmp_path):
     assert all(t.startswith(("put", "stack")) for t in w.tasks)
     assert w.images.std() > 5  # rendered scenes, not blank frames
     assert np.abs(w.chunks[w.chunk_mask]).max() > 0
+    # privileged target / receiver image positions ride along as LeRobot feature `observation.keypoints`
+    assert meta.features["observation.keypoints"]["names"] == ["target_x", "target_y", "receiver_x", "receiver_y"]
+    assert w.keypoints is not None and w.keypoints.shape == (len(w), 4) and np.abs(w.keypoints).max() < 1
+    assert np.ptp(w.keypoints[:, :2], axis=0).max() > 0.05  # the target moves in the image as it is carried
 
 
 def test_generate_eval_split_cycles_tasks_and_is_seeded(tmp_path):

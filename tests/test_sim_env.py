@@ -148,3 +148,29 @@ def test_training_resets_always_find_a_layout_and_impossible_scenes_fail_clearly
     crowded = TaskSpec("crowded", "carrot", "plate", "on", distractors=tuple(r for r in RECEPTACLES if r != "plate"))
     with pytest.raises(LayoutError, match="without overlap"):
         sample_layout(crowded, np.random.default_rng(0), tries=5)
+
+
+def test_image_keypoints_land_on_the_named_target_and_receiver():
+    """The recorded keypoints (training labels for where the named objects are) hit those objects' pixels."""
+    import mujoco
+
+    from cover.sim.tasks import EVAL_TASKS
+
+    size = 128
+    env = TabletopEnv("carrot_on_plate", image_size=size)
+    seg = mujoco.Renderer(env.scene.model, size, size)
+    seg.enable_segmentation_rendering()
+    try:
+        for seed, task in enumerate(EVAL_TASKS):
+            env.reset(seed=seed, options={"task": task.id})
+            kp = env.image_keypoints()
+            assert kp.shape == (4,) and kp.dtype == np.float32 and np.all(np.abs(kp) < 1)
+            seg.update_scene(env.scene.data, camera="front", scene_option=env.scene.render_options())
+            geom_ids = seg.render()[..., 0]
+            for (x, y), name in zip(kp.reshape(2, 2), (task.target, task.receptacle)):
+                col, row = int((x + 1) / 2 * size), int((y + 1) / 2 * size)
+                hit = geom_ids[row, col]
+                assert hit in env.scene.geoms[name], f"{task.id}: keypoint of {name} at ({row}, {col}) hits geom {hit}"
+    finally:
+        seg.close()
+        env.close()

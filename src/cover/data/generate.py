@@ -17,7 +17,14 @@ from typing import Any, Literal
 
 import numpy as np
 
-from cover.data.lerobot import ACTION_KEY, IMAGE_KEY, STATE_KEY, LeRobotWriter, default_features
+from cover.data.lerobot import (
+    ACTION_KEY,
+    IMAGE_KEY,
+    KEYPOINTS_KEY,
+    STATE_KEY,
+    LeRobotWriter,
+    default_features,
+)
 from cover.types import CONTROL_HZ
 
 logger = logging.getLogger(__name__)
@@ -32,6 +39,7 @@ class Rollout:
     images: np.ndarray  # (L, H, W, 3) uint8, the observation before each action
     states: np.ndarray  # (L, S) float32
     actions: np.ndarray  # (L, 7) float32
+    keypoints: np.ndarray  # (L, 4) float32 target and receiver image positions (`TabletopEnv.image_keypoints`)
     instruction: str  # the template instruction
     task_id: str
 
@@ -78,12 +86,13 @@ def rollout(job: tuple[int, int, str | None, float]) -> Rollout | None:
     options = {"task": task_id} if task_id is not None else {"task": "train"}
     obs, info = env.reset(seed=seed, options=options)
     expert.reset()
-    images, states, actions = [], [], []
+    images, states, actions, keypoints = [], [], [], []
     success = False
     while True:
         action = np.asarray(expert.act(env), dtype=np.float32)
         images.append(obs["image"])
         states.append(np.asarray(obs["state"], dtype=np.float32))
+        keypoints.append(env.unwrapped.image_keypoints())
         actions.append(action)
         obs, _, terminated, truncated, info = env.step(action)
         success = bool(info.get("success", False))
@@ -92,7 +101,9 @@ def rollout(job: tuple[int, int, str | None, float]) -> Rollout | None:
     if not success:
         return None
     task = env.unwrapped.task
-    return Rollout(np.stack(images), np.stack(states), np.stack(actions), task.instruction, task.id)
+    return Rollout(
+        np.stack(images), np.stack(states), np.stack(actions), np.stack(keypoints), task.instruction, task.id
+    )
 
 
 def _jobs(seed: int, image_size: int, split: Split, noise: float) -> Iterator[tuple[int, int, str | None, float]]:
@@ -130,7 +141,7 @@ def generate_dataset(
     from cover.sim.env import STATE_DIM
 
     t0 = time.perf_counter()
-    features = default_features(image_size, STATE_DIM, 7, video=video, fps=CONTROL_HZ)
+    features = default_features(image_size, STATE_DIM, 7, video=video, fps=CONTROL_HZ, keypoints=True)
     max_attempts = max_attempts_factor * episodes
     attempts = 0
     writer = LeRobotWriter(out, CONTROL_HZ, features, robot_type="cover_tabletop_widowx", split=split, overwrite=overwrite)
@@ -145,7 +156,12 @@ def generate_dataset(
                 continue
             for t in range(len(result.actions)):
                 writer.add_frame(
-                    {IMAGE_KEY: result.images[t], STATE_KEY: result.states[t], ACTION_KEY: result.actions[t]},
+                    {
+                        IMAGE_KEY: result.images[t],
+                        STATE_KEY: result.states[t],
+                        ACTION_KEY: result.actions[t],
+                        KEYPOINTS_KEY: result.keypoints[t],
+                    },
                     result.instruction,
                 )
             writer.save_episode()

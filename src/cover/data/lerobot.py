@@ -64,6 +64,10 @@ NUMERIC_DTYPES = ("float32", "float64", "int32", "int64", "bool")
 IMAGE_KEY = "observation.images.image_0"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
+# privileged per-frame labels of generated data: where the named objects are in image_0 (see
+# `TabletopEnv.image_keypoints`); a training signal for policies, not an observation
+KEYPOINTS_KEY = "observation.keypoints"
+KEYPOINT_NAMES = ("target_x", "target_y", "receiver_x", "receiver_y")
 
 
 class DatasetFormatError(ValueError):
@@ -105,15 +109,24 @@ BRIDGE_ACTION_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 
 
 def default_features(
-    image_size: int, state_dim: int, action_dim: int = 7, video: bool = False, fps: int = 5
+    image_size: int,
+    state_dim: int,
+    action_dim: int = 7,
+    video: bool = False,
+    fps: int = 5,
+    keypoints: bool = False,
 ) -> dict[str, dict[str, Any]]:
-    """Features of our generated datasets: one square camera, the proprio state and the Bridge action."""
+    """Features of our generated datasets: one square camera, the proprio state and the Bridge action, plus
+    (`keypoints`) the target's and receiver's image positions under `KEYPOINTS_KEY`."""
     action_names = BRIDGE_ACTION_NAMES if action_dim == len(BRIDGE_ACTION_NAMES) else None
-    return {
+    features = {
         IMAGE_KEY: camera_feature(image_size, image_size, video=video, fps=fps),
         STATE_KEY: vector_feature(state_dim),
         ACTION_KEY: vector_feature(action_dim, action_names),
     }
+    if keypoints:
+        features[KEYPOINTS_KEY] = vector_feature(len(KEYPOINT_NAMES), KEYPOINT_NAMES)
+    return features
 
 
 def _validate_features(features: Mapping[str, Mapping[str, Any]]) -> None:
@@ -554,6 +567,7 @@ class FeatureKeys:
     image: str | None = None  # camera feature; None = the first `image`/`video` feature in info.json
     state: str | None = STATE_KEY  # proprio vector; None = no state (zeros of width 0)
     action: str = ACTION_KEY  # the action vector (A,)
+    keypoints: str | None = KEYPOINTS_KEY  # privileged image keypoints, read when the dataset has them
 
 
 @dataclass
@@ -725,6 +739,7 @@ class EpisodeFrames:
     states: np.ndarray  # (L, S) float32
     actions: np.ndarray  # (L, A) float32
     task_index: np.ndarray  # (L,) int64
+    keypoints: np.ndarray | None = None  # (L, 2·P) float32 when the dataset has `FeatureKeys.keypoints`
 
 
 def read_episodes(
@@ -747,9 +762,12 @@ def read_episodes(
 
     action_dim = int(feats[keys.action]["shape"][0])
     state_dim = int(feats[keys.state]["shape"][0]) if keys.state else 0
+    kp_key = keys.keypoints if keys.keypoints in feats else None  # optional: absent in most datasets
+    kp_dim = int(feats[kp_key]["shape"][0]) if kp_key else 0
     is_video = images and feats[image_key]["dtype"] == "video"
     columns = ["episode_index", "frame_index", "task_index", keys.action]
     columns += [keys.state] if keys.state else []
+    columns += [kp_key] if kp_key else []
     columns += [image_key] if images and not is_video else []
     out: dict[int, EpisodeFrames] = {}
     for (chunk_index, file_index), file_rows in by_file.items():
@@ -794,6 +812,7 @@ def read_episodes(
                 states=states,
                 actions=_column_to_numpy(part, keys.action, action_dim, path),
                 task_index=part.column("task_index").to_numpy().astype(np.int64),
+                keypoints=_column_to_numpy(part, kp_key, kp_dim, path) if kp_key else None,
             )
     return meta, [out[e] for e in wanted]
 
@@ -831,4 +850,9 @@ def load_windows(
         episode=np.concatenate([np.full(len(ep.actions), ep.episode_index, np.int64) for ep in eps]),
         timestep=np.concatenate([np.arange(len(ep.actions), dtype=np.int64) for ep in eps]),
         tasks=list(meta.tasks),
+        keypoints=(
+            np.concatenate([ep.keypoints for ep in eps]).astype(np.float32)
+            if all(ep.keypoints is not None for ep in eps)
+            else None
+        ),
     )

@@ -50,6 +50,9 @@ class WindowDataset:
     episode: np.ndarray  # (N,) int64 episode id
     timestep: np.ndarray  # (N,) int64 frame index within the episode
     tasks: list[str]  # template instruction per task index
+    # (N, 2·P) float32 privileged image keypoints of the frame (x, y in [-1, 1] per point; our generated data:
+    # target, receiver), a training signal only, never an observation; None when the dataset has none
+    keypoints: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -65,9 +68,9 @@ class WindowDataset:
         """Raise ValueError naming the first inconsistent field."""
         n = self.images.shape[0]
         for f in fields(self):
-            if f.name == "tasks":
-                continue
             value = getattr(self, f.name)
+            if f.name == "tasks" or (f.name == "keypoints" and value is None):
+                continue
             if not isinstance(value, np.ndarray):
                 raise ValueError(f"WindowDataset.{f.name} must be a numpy array, got {type(value).__name__}")
             if value.shape[0] != n:
@@ -80,8 +83,10 @@ class WindowDataset:
             )
         if self.history_mask.shape != self.histories.shape[:2] or self.chunk_mask.shape != self.chunks.shape[:2]:
             raise ValueError("history_mask must be (N, C) and chunk_mask (N, T), matching histories and chunks")
-        for name in ("histories", "chunks", "states"):
-            if not np.isfinite(getattr(self, name)).all():
+        if self.keypoints is not None and (self.keypoints.ndim != 2 or self.keypoints.shape[1] % 2):
+            raise ValueError(f"keypoints must be (N, 2·P) (x, y per point), got {self.keypoints.shape}")
+        for name in ("histories", "chunks", "states", "keypoints"):
+            if getattr(self, name) is not None and not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"WindowDataset.{name} contains NaN or Inf values")
         if n and (self.task_index.min() < 0 or self.task_index.max() >= len(self.tasks)):
             raise ValueError(f"task_index out of range for {len(self.tasks)} tasks")
@@ -93,8 +98,13 @@ class WindowDataset:
 
     def subset(self, idx: np.ndarray) -> WindowDataset:
         idx = np.asarray(idx)
-        arrays = {f.name: getattr(self, f.name)[idx] for f in fields(self) if f.name != "tasks"}
+        arrays = {n: a[idx] for n, a in self._arrays().items()}
         return WindowDataset(**arrays, tasks=list(self.tasks))
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        """Every array field that is set (keypoints only when present)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "tasks"}
+        return {n: a for n, a in out.items() if a is not None}
 
     def split_by_episode(self, val_fraction: float, seed: int = 0) -> tuple[WindowDataset, WindowDataset]:
         """Train/val split by whole episodes, so no frame, neighbour or rephrase of a val window is trained on."""
@@ -119,7 +129,7 @@ class WindowDataset:
         """Write an .npz atomically (temp file, then rename)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "tasks"}
+        arrays = self._arrays()
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
         os.close(fd)
         try:
@@ -134,7 +144,12 @@ class WindowDataset:
     def load(cls, path: str | Path) -> WindowDataset:
         try:
             with np.load(path, allow_pickle=False) as z:
-                arrays = {f.name: z[f.name] for f in fields(cls) if f.name != "tasks"}
+                optional = {"keypoints"}
+                arrays = {
+                    f.name: z[f.name]
+                    for f in fields(cls)
+                    if f.name != "tasks" and (f.name not in optional or f.name in z.files)
+                }
                 tasks = json.loads(str(z["tasks_json"]))
         except (OSError, KeyError, ValueError) as e:
             raise ValueError(f"{path} is not a readable WindowDataset .npz file ({e})") from e

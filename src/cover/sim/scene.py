@@ -274,6 +274,25 @@ class Scene:
         v = self.dof_adr[name]
         return float(np.linalg.norm(self.data.qvel[v : v + 3]))
 
+    def project(self, points: np.ndarray, camera: str = CAMERA) -> np.ndarray:
+        """World points (..., 3) -> (..., 2) image coordinates of `camera` in [-1, 1]: x to the right, y down
+        (pixel-centre convention of `cover.policies.flow.coord_channels`; (-1, -1) is the top-left corner).
+
+        Pinhole model of a MuJoCo camera: it looks along its local -z with local y up and a vertical field of
+        view `cam_fovy`; the rendered images are square, so both axes share the focal length.
+        """
+        m, d = self.model, self.data
+        cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cam < 0:
+            raise ValueError(f"the scene has no camera {camera!r}")
+        points = np.asarray(points, dtype=np.float64)
+        local = (points - d.cam_xpos[cam]) @ d.cam_xmat[cam].reshape(3, 3)  # rows: R^T (p - c)
+        depth = -local[..., 2]
+        if np.any(depth <= 0):
+            raise ValueError("a point lies behind the camera; it has no image position")
+        focal = 1.0 / math.tan(math.radians(float(m.cam_fovy[cam])) / 2.0)
+        return np.stack([focal * local[..., 0] / depth, -focal * local[..., 1] / depth], axis=-1)
+
     def grasp_point(self, name: str) -> np.ndarray:
         """World position (3,) of the object's grasp point (its centre, `grasp_height` above the base)."""
         spec = OBJECTS[name]
