@@ -101,7 +101,8 @@ def main() -> None:
         res = train_policy(cfg, data, out)
         print(
             f"trained {res.steps} steps in {res.seconds:.0f} s (time limit {cfg.time_limit_s}), "
-            f"{res.num_parameters} params, final loss {res.final_loss:.4f}, held-out MSE {res.val_mse:.3f} -> {out}"
+            f"{res.num_parameters} params, final loss {res.final_loss:.4f}, held-out MSE {res.val_mse:.3f}, "
+            f"held-out keypoint error {res.val_keypoint_error:.3f}, goal error {res.val_goal_error_m:.3f} m -> {out}"
         )
         policy = FlowPolicy.from_pretrained(out)
         val = data.split_by_episode(cfg.val_fraction, seed=cfg.seed)[1]

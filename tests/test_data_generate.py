@@ -30,6 +30,8 @@ def test_generate_train_split_round_trips(tmp_path):
     assert meta.features["observation.keypoints"]["names"] == ["target_x", "target_y", "receiver_x", "receiver_y"]
     assert w.keypoints is not None and w.keypoints.shape == (len(w), 4) and np.abs(w.keypoints).max() < 1
     assert np.ptp(w.keypoints[:, :2], axis=0).max() > 0.05  # the target moves in the image as it is carried
+    assert w.positions is not None and w.positions.shape == (len(w), 6)
+    assert np.all(w.positions[:, [2, 5]] > -0.01) and np.all(np.abs(w.positions[:, :2]) < 0.4)  # on the table
 
 
 def test_generate_eval_split_cycles_tasks_and_is_seeded(tmp_path):
@@ -41,3 +43,22 @@ def test_generate_eval_split_cycles_tasks_and_is_seeded(tmp_path):
     assert wa.tasks == wb.tasks and len(wa.tasks) == 2  # the first two evaluation tasks in turn
     np.testing.assert_array_equal(wa.chunks, wb.chunks)
     np.testing.assert_array_equal(wa.images, wb.images)
+
+
+def test_perturbed_rollouts_record_the_expert_command_not_the_executed_action():
+    """DART-style data: the executed Δxyz is perturbed, so replaying the recorded actions drifts from the
+    recorded states, while an unperturbed rollout replays exactly; both succeed."""
+    from cover.data.generate import rollout
+    from cover.sim.env import TabletopEnv
+
+    env = TabletopEnv("train", image_size=32)
+    drift = {}
+    for perturbation in (0.0, 0.02):
+        episode = rollout((11, 32, None, 0.0, perturbation))
+        assert episode is not None  # the expert still succeeds under perturbation
+        env.reset(seed=11, options={"task": "train"})
+        replayed = [env.step(a)[0]["state"] for a in episode.actions[:-1]]
+        drift[perturbation] = float(np.abs(np.stack(replayed) - episode.states[1:]).max())
+    env.close()
+    assert drift[0.0] < 1e-6, drift
+    assert drift[0.02] > 0.01, drift  # centimetres off the recorded path

@@ -46,11 +46,18 @@ class FakeText:
         return out, mask
 
 
-def make_dataset(n_episodes: int = 12, length: int = 8, size: int = 32, seed: int = 0) -> WindowDataset:
-    """Two coloured squares; the chunk moves toward the square the instruction names (task = episode % 2)."""
+def make_dataset(
+    n_episodes: int = 12, length: int = 8, size: int = 32, seed: int = 0, keypoints: bool = False
+) -> WindowDataset:
+    """Two coloured squares; the chunk moves toward the square the instruction names (task = episode % 2).
+
+    `keypoints`: label each frame with the named square's and the other square's centres (x, y in [-1, 1]),
+    as generated simulator data labels the target and the receiver, and with "world" positions of the same
+    points (x, y scaled by 0.2, z = 0)."""
     rng = np.random.default_rng(seed)
     rows: dict[str, list] = {
-        k: [] for k in ("images", "states", "chunks", "task_index", "episode", "timestep")
+        k: []
+        for k in ("images", "states", "chunks", "task_index", "episode", "timestep", "keypoints", "positions")
     }
     for ep in range(n_episodes):
         pos = rng.integers(4, size - 4, size=(2, 2))
@@ -61,7 +68,10 @@ def make_dataset(n_episodes: int = 12, length: int = 8, size: int = 32, seed: in
         chunk = np.zeros((4, 7), np.float32)
         chunk[:, :2] = (pos[task] - size / 2) / size
         chunk[:, 6] = task
+        centres = -1 + 2 * pos[[task, 1 - task]][:, ::-1] / size  # (row, col) -> (x, y)
         for t in range(length):
+            rows["keypoints"].append(centres.reshape(-1).astype(np.float32))
+            rows["positions"].append(np.pad(0.2 * centres, ((0, 0), (0, 1))).reshape(-1).astype(np.float32))
             rows["images"].append(img)
             rows["states"].append(rng.normal(size=3).astype(np.float32))
             rows["chunks"].append(chunk)
@@ -80,6 +90,8 @@ def make_dataset(n_episodes: int = 12, length: int = 8, size: int = 32, seed: in
         episode=np.asarray(rows["episode"]),
         timestep=np.asarray(rows["timestep"]),
         tasks=list(TASKS),
+        keypoints=np.stack(rows["keypoints"]) if keypoints else None,
+        positions=np.stack(rows["positions"]) if keypoints else None,
     )
 
 
@@ -255,9 +267,9 @@ def test_spatial_softmax_locates_a_bright_spot_and_keypoint_config_validates() -
     x = torch.zeros(2, 1, 8, 8)
     x[0, 0, 1, 6] = 5.0  # row 1 (top), column 6 (right)
     x[1, 0, 6, 1] = 5.0
-    kp = head(x)  # (B, K, 2) = x, y
+    kp, logits = head(x)  # (B, K, 2) = x, y; (B, K, H·W)
     coords = coord_channels(x)
-    assert kp.shape == (2, 1, 2)
+    assert kp.shape == (2, 1, 2) and logits.shape == (2, 1, 64)
     assert torch.allclose(kp[0, 0], coords[0, :, 1, 6], atol=1e-3)
     assert torch.allclose(kp[1, 0], coords[0, :, 6, 1], atol=1e-3)
     assert kp[0, 0, 0] > 0.5 and kp[0, 0, 1] < -0.5  # right and top

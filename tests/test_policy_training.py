@@ -13,7 +13,9 @@ import torch
 from cover.policies.flow import FlowPolicy
 from cover.policies.training import (
     TRAIN_PRESETS,
+    heldout_label_errors,
     instruction_pools,
+    keypoint_loss,
     load_rephrase_bank,
     lr_factor,
     random_shift,
@@ -112,9 +114,95 @@ def test_schedule_time_sampling_and_shift_are_sane() -> None:
     assert float(tau.min()) >= 0.0 and float(tau.max()) <= 1.0
     assert float(tau.mean()) < 0.45  # π0's Beta(1.5, 1) weighting favours the noisy end (τ near 0)
     x = torch.arange(2 * 3 * 8 * 8, dtype=torch.float32).view(2, 3, 8, 8)
-    shifted = random_shift(x, 2, torch.Generator().manual_seed(0))
+    shifted, _ = random_shift(x, 2, torch.Generator().manual_seed(0))
     assert shifted.shape == x.shape and not torch.equal(shifted, x)
-    assert torch.equal(random_shift(x, 0, torch.Generator()), x)
+    unshifted, offset = random_shift(x, 0, torch.Generator())
+    assert torch.equal(unshifted, x) and torch.equal(offset, torch.zeros(2, 2))
+
+
+def test_random_shift_offset_moves_keypoint_labels_with_the_content() -> None:
+    """A single lit pixel ends up where its [-1, 1] coordinate plus the returned offset says."""
+    s, n = 16, 32
+    row, col = 7, 9
+    x = torch.zeros(n, 1, s, s)
+    x[:, :, row, col] = 1.0
+    shifted, offset = random_shift(x, 2, torch.Generator().manual_seed(3))
+    centre = lambda i: -1 + (2 * i + 1) / s  # noqa: E731  pixel-centre coordinate, as coord_channels
+    moved = torch.tensor([centre(col), centre(row)]) + offset  # (n, 2) predicted (x, y)
+    assert offset.abs().max() > 0  # the draw did shift some images
+    for i in range(n):
+        r, c = divmod(int(shifted[i, 0].argmax()), s)
+        assert torch.allclose(moved[i], torch.tensor([centre(c), centre(r)]), atol=1e-6)
+
+
+def test_keypoint_loss_teaches_where_the_named_object_is(tmp_path) -> None:
+    """With labels, the first spatial-softmax keypoints learn the named square's and the other's positions;
+    the same run without the keypoint loss does not (its keypoints are unsupervised)."""
+    data = make_dataset(n_episodes=24, keypoints=True)
+    base = dataclasses.replace(
+        TRAIN_PRESETS["tiny"],
+        policy=TRAIN_PRESETS["tiny"].policy.replace(keypoints=4, keypoint_stage=0),
+        steps=200,
+        lr=3e-3,
+    )
+    errors = {}
+    for weight in (1.0, 0.0):
+        cfg = dataclasses.replace(base, keypoint_weight=weight)
+        result = train_policy(cfg, data, tmp_path / str(weight), text_encoder=FakeText())
+        policy = FlowPolicy.from_pretrained(tmp_path / str(weight), text_encoder=FakeText())
+        errors[weight] = heldout_label_errors(policy, data.split_by_episode(0.1, seed=0)[1], 256)[0]
+        assert math.isnan(result.val_keypoint_error) == (weight == 0.0)
+    assert errors[1.0] < 0.25, errors  # about 4 px of a 32 px image
+    assert errors[1.0] < 0.5 * errors[0.0], errors
+
+
+def test_keypoint_loss_is_lowest_when_the_softmax_matches_the_label() -> None:
+    from cover.policies.flow import SpatialSoftmax, coord_channels
+
+    head = SpatialSoftmax(1, 1)
+    with torch.no_grad():
+        head.conv.weight.fill_(1.0)
+        head.conv.bias.zero_()
+    label = torch.tensor([[[0.625, -0.375]]])  # the centre of row 2, column 6 of an 8×8 map
+    grid = coord_channels(torch.zeros(1, 1, 8, 8))[0]  # (2, 8, 8) x, y
+
+    def bump(x: float, y: float) -> torch.Tensor:  # log-Gaussian of 1 cell (0.25) std around (x, y)
+        return (-((grid[0] - x) ** 2 + (grid[1] - y) ** 2) / (2 * 0.25**2))[None, None]
+
+    losses = {}
+    for name, logits_map in {
+        "right": bump(0.625, -0.375),
+        "near": bump(0.375, -0.125),
+        "flat": torch.zeros(1, 1, 8, 8),
+        "wrong": bump(-0.625, 0.625),
+    }.items():
+        kp, logits = head(logits_map)
+        losses[name] = float(keypoint_loss(kp, logits, label).detach())
+    assert losses["right"] < losses["near"] < losses["flat"] < losses["wrong"], losses
+    with pytest.raises(ValueError, match="square map"):
+        keypoint_loss(kp, logits[..., :10], label)
+
+
+def test_goal_head_learns_offsets_from_the_gripper(tmp_path) -> None:
+    """The goal head regresses each labelled point's position minus the gripper's (state[:, :3]); without the
+    goal loss the same head is untrained. A head for the wrong number of points is refused by name."""
+    data = make_dataset(n_episodes=24, keypoints=True)
+    policy_cfg = TRAIN_PRESETS["tiny"].policy.replace(keypoints=4, keypoint_stage=0, goal_points=2, goal_scale_m=1.0)
+    base = dataclasses.replace(TRAIN_PRESETS["tiny"], policy=policy_cfg, steps=200, lr=3e-3)
+    errors = {w: train_policy(dataclasses.replace(base, goal_weight=w), data, tmp_path / str(w), text_encoder=FakeText())
+              for w in (1.0, 0.0)}
+    trained, untrained = errors[1.0].val_goal_error_m, errors[0.0].val_goal_error_m
+    assert math.isnan(untrained) is False and trained < 0.5 * untrained, (trained, untrained)
+    with pytest.raises(ValueError, match="goal_points=2"):
+        bad = dataclasses.replace(base, policy=policy_cfg.replace(goal_points=3), steps=2)
+        train_policy(bad, data, tmp_path / "bad", text_encoder=FakeText())
+
+
+def test_keypoint_loss_needs_enough_policy_keypoints(tmp_path) -> None:
+    data = make_dataset(n_episodes=4, keypoints=True)
+    cfg = dataclasses.replace(TRAIN_PRESETS["tiny"], steps=5)  # the tiny policy has no keypoints: no loss
+    result = train_policy(cfg, data, tmp_path / "p", text_encoder=FakeText())
+    assert math.isnan(result.val_keypoint_error)
 
 
 def test_ema_weights_are_saved_and_decay_validates(tmp_path) -> None:

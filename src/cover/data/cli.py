@@ -21,6 +21,7 @@ class GenerateConfig:
     image_size: int = 128  # camera H = W in pixels
     workers: int = 1  # rollout processes (2 saturates a 2-core machine)
     expert_noise: float = 0.0  # std (m) of noise on the expert's Δxyz
+    perturbation: float = 0.0  # std (m) of DART noise on the executed Δxyz; the recorded action stays clean
     video: bool = False  # store the camera as mp4 (lossy) instead of PNG frames
     overwrite: bool = False  # replace an existing dataset at --out
 

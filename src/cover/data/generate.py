@@ -21,6 +21,7 @@ from cover.data.lerobot import (
     ACTION_KEY,
     IMAGE_KEY,
     KEYPOINTS_KEY,
+    POSITIONS_KEY,
     STATE_KEY,
     LeRobotWriter,
     default_features,
@@ -40,6 +41,7 @@ class Rollout:
     states: np.ndarray  # (L, S) float32
     actions: np.ndarray  # (L, 7) float32
     keypoints: np.ndarray  # (L, 4) float32 target and receiver image positions (`TabletopEnv.image_keypoints`)
+    positions: np.ndarray  # (L, 6) float32 the same points in the world frame (`TabletopEnv.object_positions`)
     instruction: str  # the template instruction
     task_id: str
 
@@ -75,26 +77,43 @@ def _env(image_size: int) -> Any:
     return _ENV[image_size]
 
 
-def rollout(job: tuple[int, int, str | None, float]) -> Rollout | None:
-    """Run the expert once: (episode seed, image size, eval task id or None, action noise) -> Rollout, or None
-    when the expert failed (the episode is then not written)."""
+PERTURBED_SHARE = 1 / 3  # share of moving steps whose executed Δxyz is perturbed (`perturbation` > 0)
+Job = tuple[int, int, str | None, float, float]  # seed, image size, eval task id or None, noise, perturbation
+
+
+def rollout(job: Job) -> Rollout | None:
+    """Run the expert once: (episode seed, image size, eval task id or None, action noise, perturbation) ->
+    Rollout, or None when the expert failed (the episode is then not written).
+
+    `perturbation` > 0 is DART-style noise injection (Laskey et al., 2017): the executed Δxyz gets Gaussian
+    noise of that std (m) on a random `PERTURBED_SHARE` of the moving steps, while the recorded action stays the expert's command at the
+    recorded state. The data then shows states off the expert's own path — a gripper a few centimetres beside
+    the object — labelled with the correction, which a cloned policy needs once its own errors take it there.
+    """
     from cover.sim.expert import ScriptedExpert
 
-    seed, image_size, task_id, noise = job
+    seed, image_size, task_id, noise, perturbation = job
+    perturb_rng = np.random.default_rng([seed, 1])
     env = _env(image_size)
     expert = ScriptedExpert(noise=noise, seed=seed)
     options = {"task": task_id} if task_id is not None else {"task": "train"}
     obs, info = env.reset(seed=seed, options=options)
     expert.reset()
-    images, states, actions, keypoints = [], [], [], []
+    images, states, actions, keypoints, positions = [], [], [], [], []
     success = False
     while True:
         action = np.asarray(expert.act(env), dtype=np.float32)
         images.append(obs["image"])
         states.append(np.asarray(obs["state"], dtype=np.float32))
         keypoints.append(env.unwrapped.image_keypoints())
+        positions.append(env.unwrapped.object_positions())
         actions.append(action)
-        obs, _, terminated, truncated, info = env.step(action)
+        executed = action
+        # gripper-only steps (close, open) stay exact; unperturbed steps let the expert reach its 4 mm tolerance
+        if perturbation > 0 and np.any(action[:3] != 0) and perturb_rng.random() < PERTURBED_SHARE:
+            executed = action.copy()
+            executed[:3] += perturb_rng.normal(0.0, perturbation, 3).astype(np.float32)
+        obs, _, terminated, truncated, info = env.step(executed)
         success = bool(info.get("success", False))
         if terminated or truncated:
             break
@@ -102,16 +121,22 @@ def rollout(job: tuple[int, int, str | None, float]) -> Rollout | None:
         return None
     task = env.unwrapped.task
     return Rollout(
-        np.stack(images), np.stack(states), np.stack(actions), np.stack(keypoints), task.instruction, task.id
+        np.stack(images),
+        np.stack(states),
+        np.stack(actions),
+        np.stack(keypoints),
+        np.stack(positions),
+        task.instruction,
+        task.id,
     )
 
 
-def _jobs(seed: int, image_size: int, split: Split, noise: float) -> Iterator[tuple[int, int, str | None, float]]:
+def _jobs(seed: int, image_size: int, split: Split, noise: float, perturbation: float) -> Iterator[Job]:
     eval_ids = _eval_task_ids() if split == "eval" else None
     i = 0
     while True:
         task_id = eval_ids[i % len(eval_ids)] if eval_ids else None
-        yield (seed * 1_000_003 + i, image_size, task_id, noise)
+        yield (seed * 1_000_003 + i, image_size, task_id, noise, perturbation)
         i += 1
 
 
@@ -123,6 +148,7 @@ def generate_dataset(
     split: Split = "train",
     workers: int = 1,
     expert_noise: float = 0.0,
+    perturbation: float = 0.0,
     video: bool = False,
     overwrite: bool = False,
     max_attempts_factor: int = 10,
@@ -147,7 +173,7 @@ def generate_dataset(
     writer = LeRobotWriter(out, CONTROL_HZ, features, robot_type="cover_tabletop_widowx", split=split, overwrite=overwrite)
     pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
     try:
-        jobs = _jobs(seed, image_size, split, expert_noise)
+        jobs = _jobs(seed, image_size, split, expert_noise, perturbation)
         bounded = (next(jobs) for _ in range(max_attempts))
         results = pool.imap(rollout, bounded, chunksize=1) if pool else map(rollout, bounded)
         for result in results:
@@ -161,6 +187,7 @@ def generate_dataset(
                         STATE_KEY: result.states[t],
                         ACTION_KEY: result.actions[t],
                         KEYPOINTS_KEY: result.keypoints[t],
+                        POSITIONS_KEY: result.positions[t],
                     },
                     result.instruction,
                 )
@@ -172,7 +199,7 @@ def generate_dataset(
         if writer.num_episodes < episodes:
             raise RuntimeError(
                 f"the expert succeeded in only {writer.num_episodes} of {attempts} rollouts; "
-                f"raise max_attempts_factor or lower expert_noise"
+                f"raise max_attempts_factor or lower expert_noise / perturbation"
             )
         frames = writer.num_frames
         root = writer.finalize()

@@ -32,7 +32,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from cover.data.windows import WindowDataset, build_windows
+from cover.data.windows import OPTIONAL_ARRAYS, WindowDataset, build_windows
 from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
 
 logger = logging.getLogger(__name__)
@@ -68,6 +68,9 @@ ACTION_KEY = "action"
 # `TabletopEnv.image_keypoints`); a training signal for policies, not an observation
 KEYPOINTS_KEY = "observation.keypoints"
 KEYPOINT_NAMES = ("target_x", "target_y", "receiver_x", "receiver_y")
+# the same points in the world frame (m), LeRobot's name for privileged simulator state
+POSITIONS_KEY = "observation.environment_state"
+POSITION_NAMES = tuple(f"{who}_{axis}" for who in ("target", "receiver") for axis in "xyz")
 
 
 class DatasetFormatError(ValueError):
@@ -117,7 +120,8 @@ def default_features(
     keypoints: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Features of our generated datasets: one square camera, the proprio state and the Bridge action, plus
-    (`keypoints`) the target's and receiver's image positions under `KEYPOINTS_KEY`."""
+    (`keypoints`) the target's and receiver's image positions under `KEYPOINTS_KEY` and their world positions
+    under `POSITIONS_KEY`."""
     action_names = BRIDGE_ACTION_NAMES if action_dim == len(BRIDGE_ACTION_NAMES) else None
     features = {
         IMAGE_KEY: camera_feature(image_size, image_size, video=video, fps=fps),
@@ -126,6 +130,7 @@ def default_features(
     }
     if keypoints:
         features[KEYPOINTS_KEY] = vector_feature(len(KEYPOINT_NAMES), KEYPOINT_NAMES)
+        features[POSITIONS_KEY] = vector_feature(len(POSITION_NAMES), POSITION_NAMES)
     return features
 
 
@@ -568,6 +573,7 @@ class FeatureKeys:
     state: str | None = STATE_KEY  # proprio vector; None = no state (zeros of width 0)
     action: str = ACTION_KEY  # the action vector (A,)
     keypoints: str | None = KEYPOINTS_KEY  # privileged image keypoints, read when the dataset has them
+    positions: str | None = POSITIONS_KEY  # privileged world positions of the same points, likewise
 
 
 @dataclass
@@ -740,6 +746,7 @@ class EpisodeFrames:
     actions: np.ndarray  # (L, A) float32
     task_index: np.ndarray  # (L,) int64
     keypoints: np.ndarray | None = None  # (L, 2·P) float32 when the dataset has `FeatureKeys.keypoints`
+    positions: np.ndarray | None = None  # (L, 3·P) float32 when the dataset has `FeatureKeys.positions`
 
 
 def read_episodes(
@@ -762,12 +769,12 @@ def read_episodes(
 
     action_dim = int(feats[keys.action]["shape"][0])
     state_dim = int(feats[keys.state]["shape"][0]) if keys.state else 0
-    kp_key = keys.keypoints if keys.keypoints in feats else None  # optional: absent in most datasets
-    kp_dim = int(feats[kp_key]["shape"][0]) if kp_key else 0
+    # optional privileged labels, absent in most datasets: {EpisodeFrames field: column}
+    labels = {f: k for f, k in (("keypoints", keys.keypoints), ("positions", keys.positions)) if k in feats}
     is_video = images and feats[image_key]["dtype"] == "video"
     columns = ["episode_index", "frame_index", "task_index", keys.action]
     columns += [keys.state] if keys.state else []
-    columns += [kp_key] if kp_key else []
+    columns += list(labels.values())
     columns += [image_key] if images and not is_video else []
     out: dict[int, EpisodeFrames] = {}
     for (chunk_index, file_index), file_rows in by_file.items():
@@ -812,7 +819,7 @@ def read_episodes(
                 states=states,
                 actions=_column_to_numpy(part, keys.action, action_dim, path),
                 task_index=part.column("task_index").to_numpy().astype(np.int64),
-                keypoints=_column_to_numpy(part, kp_key, kp_dim, path) if kp_key else None,
+                **{f: _column_to_numpy(part, k, int(feats[k]["shape"][0]), path) for f, k in labels.items()},
             )
     return meta, [out[e] for e in wanted]
 
@@ -850,9 +857,12 @@ def load_windows(
         episode=np.concatenate([np.full(len(ep.actions), ep.episode_index, np.int64) for ep in eps]),
         timestep=np.concatenate([np.arange(len(ep.actions), dtype=np.int64) for ep in eps]),
         tasks=list(meta.tasks),
-        keypoints=(
-            np.concatenate([ep.keypoints for ep in eps]).astype(np.float32)
-            if all(ep.keypoints is not None for ep in eps)
-            else None
-        ),
+        **{name: _optional_labels([getattr(ep, name) for ep in eps]) for name in OPTIONAL_ARRAYS},
     )
+
+
+def _optional_labels(parts: list[np.ndarray | None]) -> np.ndarray | None:
+    """Per-episode optional label arrays -> one float32 array, or None unless every episode has them."""
+    if any(p is None for p in parts):
+        return None
+    return np.concatenate(parts).astype(np.float32)

@@ -36,6 +36,9 @@ class ActionStats:
         return cls(np.asarray(d["mean"], dtype=np.float32), np.asarray(d["std"], dtype=np.float32))
 
 
+OPTIONAL_ARRAYS = ("keypoints", "positions")  # privileged per-frame labels some datasets carry
+
+
 @dataclass
 class WindowDataset:
     """N windows; shapes documented per field. Every array shares the leading dimension N."""
@@ -53,6 +56,8 @@ class WindowDataset:
     # (N, 2·P) float32 privileged image keypoints of the frame (x, y in [-1, 1] per point; our generated data:
     # target, receiver), a training signal only, never an observation; None when the dataset has none
     keypoints: np.ndarray | None = None
+    # (N, 3·P) float32 privileged world positions (m) of the same points; None when the dataset has none
+    positions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -69,7 +74,7 @@ class WindowDataset:
         n = self.images.shape[0]
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "tasks" or (f.name == "keypoints" and value is None):
+            if f.name == "tasks" or (f.name in OPTIONAL_ARRAYS and value is None):
                 continue
             if not isinstance(value, np.ndarray):
                 raise ValueError(f"WindowDataset.{f.name} must be a numpy array, got {type(value).__name__}")
@@ -85,7 +90,9 @@ class WindowDataset:
             raise ValueError("history_mask must be (N, C) and chunk_mask (N, T), matching histories and chunks")
         if self.keypoints is not None and (self.keypoints.ndim != 2 or self.keypoints.shape[1] % 2):
             raise ValueError(f"keypoints must be (N, 2·P) (x, y per point), got {self.keypoints.shape}")
-        for name in ("histories", "chunks", "states", "keypoints"):
+        if self.positions is not None and (self.positions.ndim != 2 or self.positions.shape[1] % 3):
+            raise ValueError(f"positions must be (N, 3·P) (x, y, z per point), got {self.positions.shape}")
+        for name in ("histories", "chunks", "states", *OPTIONAL_ARRAYS):
             if getattr(self, name) is not None and not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"WindowDataset.{name} contains NaN or Inf values")
         if n and (self.task_index.min() < 0 or self.task_index.max() >= len(self.tasks)):
@@ -102,7 +109,7 @@ class WindowDataset:
         return WindowDataset(**arrays, tasks=list(self.tasks))
 
     def _arrays(self) -> dict[str, np.ndarray]:
-        """Every array field that is set (keypoints only when present)."""
+        """Every array field that is set (the optional labels only when present)."""
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "tasks"}
         return {n: a for n, a in out.items() if a is not None}
 
@@ -144,11 +151,10 @@ class WindowDataset:
     def load(cls, path: str | Path) -> WindowDataset:
         try:
             with np.load(path, allow_pickle=False) as z:
-                optional = {"keypoints"}
                 arrays = {
                     f.name: z[f.name]
                     for f in fields(cls)
-                    if f.name != "tasks" and (f.name not in optional or f.name in z.files)
+                    if f.name != "tasks" and (f.name not in OPTIONAL_ARRAYS or f.name in z.files)
                 }
                 tasks = json.loads(str(z["tasks_json"]))
         except (OSError, KeyError, ValueError) as e:

@@ -64,10 +64,16 @@ class PolicyConfig:
     keypoints: int = 0  # K spatial-softmax keypoints of the instruction-modulated map (0 = none); their
     # expected (x, y) enter the global context vector, so "where is the named object" is a direct input
     keypoint_stage: int = -1  # conv stage whose output the keypoints are read from (-1 = the last)
+    goal_points: int = 0  # P points whose position relative to the gripper a goal head predicts from the
+    # context (0 = none); the prediction is fed back into the context vector, so the action expert reads a
+    # where-to-go vector directly. Trained on privileged world positions (WindowDataset.positions)
+    goal_scale_m: float = 0.1  # the goal head's unit (m): offsets are predicted as multiples of this
     aux_head: bool = False  # a linear read-out of the chunk from the context vector, trained by plain
     # regression next to the flow loss: a low-noise gradient that teaches the encoder where to go early on
 
     def __post_init__(self) -> None:
+        if self.goal_points < 0:
+            raise ValueError(f"goal_points must be >= 0, got {self.goal_points}")
         if min(self.action_dim, self.chunk_size, self.state_dim, self.depth, self.heads, self.num_steps) < 1:
             raise ValueError(f"PolicyConfig sizes must be >= 1, got {self}")
         if self.width % self.heads or (self.width // self.heads) % 2:
@@ -319,12 +325,12 @@ class SpatialSoftmax(nn.Module):
         self.conv = nn.Conv2d(channels, keypoints, 1)
         self.log_temperature = nn.Parameter(torch.zeros(()))  # learned sharpness
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, C, H, W) -> (B, K, 2) expected x, y in [-1, 1]."""
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, C, H, W) -> expected x, y in [-1, 1] (B, K, 2) and the position logits (B, K, H·W)."""
         logits = self.conv(x).flatten(2) / self.log_temperature.exp()  # (B, K, H·W)
         weights = torch.softmax(logits, dim=-1)
         coords = coord_channels(x).flatten(2)[0]  # (2, H·W)
-        return weights @ coords.transpose(0, 1)
+        return weights @ coords.transpose(0, 1), logits
 
 
 @dataclass
@@ -333,6 +339,9 @@ class Context:
 
     cond: torch.Tensor  # (Bc, D) global context vector added to the time embedding
     kv: list[tuple[torch.Tensor, torch.Tensor]]  # per expert block: keys, values (Bc, H, P, dh)
+    keypoints: torch.Tensor | None = None  # (Bc, K, 2) expected image positions (PolicyConfig.keypoints > 0)
+    keypoint_logits: torch.Tensor | None = None  # (Bc, K, h·w) their position logits over the keypoint map
+    goals: torch.Tensor | None = None  # (Bc, 3·P) predicted point positions relative to the gripper (goal head)
 
 
 class FlowNet(nn.Module):
@@ -359,6 +368,9 @@ class FlowNet(nn.Module):
             self.keypoint_head = SpatialSoftmax(c.cnn_channels[c.keypoint_stage], c.keypoints)
             self.keypoint_proj = nn.Sequential(nn.Linear(2 * c.keypoints, d), nn.SiLU(), nn.Linear(d, d))
         self.cond_mlp = nn.Sequential(nn.Linear((3 + bool(c.keypoints)) * d, d), nn.SiLU(), nn.Linear(d, d))
+        if c.goal_points:
+            self.goal_out = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, 3 * c.goal_points))
+            self.goal_in = nn.Sequential(nn.Linear(3 * c.goal_points, d), nn.SiLU(), nn.Linear(d, d))
         if c.aux_head:
             self.aux_out = nn.Linear(d, c.chunk_size * c.action_dim)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
@@ -385,16 +397,22 @@ class FlowNet(nn.Module):
             maps.append(x)
         img = self.image_proj(x.flatten(2).transpose(1, 2)) + self.image_pos  # (B, P, D)
         state = self.state_proj(states)  # (B, D)
-        extra, pooled = [], [text, state, img.mean(1)]
+        extra, pooled, points, logits = [], [text, state, img.mean(1)], None, None
         if c.keypoints:
             # keypoints of the FiLM-modulated map: the instruction picks which object each one tracks
-            kp = self.keypoint_proj(self.keypoint_head(maps[c.keypoint_stage]).flatten(1))  # (B, D)
+            points, logits = self.keypoint_head(maps[c.keypoint_stage])  # (B, K, 2), (B, K, h·w)
+            kp = self.keypoint_proj(points.flatten(1))  # (B, D)
             extra, pooled = [kp[:, None]], [*pooled, kp]
         tokens = self.context_norm(
             torch.cat([img, state[:, None], self.text_token(text)[:, None], *extra], dim=1)
         )
         cond = self.cond_mlp(torch.cat(pooled, dim=-1))
-        return Context(cond=cond, kv=[block.context_kv(tokens) for block in self.blocks])
+        goals = None
+        if c.goal_points:
+            goals = self.goal_out(cond)  # where the target and receiver are, relative to the gripper
+            cond = cond + self.goal_in(goals)
+        kv = [block.context_kv(tokens) for block in self.blocks]
+        return Context(cond=cond, kv=kv, keypoints=points, keypoint_logits=logits, goals=goals)
 
     def aux_chunks(self, context: Context) -> torch.Tensor:
         """Context (Bc rows) -> (Bc, T, A) regressed normalised chunk (training signal only; needs aux_head)."""

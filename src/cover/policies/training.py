@@ -59,6 +59,14 @@ class PolicyTrainConfig:
     min_lr_ratio: float = 0.05  # final learning rate as a fraction of the peak
     grad_clip: float = 1.0  # max global gradient norm
     aux_weight: float = 0.5  # weight of the aux-head regression loss (used when the policy has aux_head)
+    # weight of the keypoint loss: when the data has privileged image keypoints (WindowDataset.keypoints, P
+    # points) and the policy has >= P spatial-softmax keypoints, the first P are regressed onto them, so the
+    # instruction-modulated map learns where the named target and receiver are (0 = off)
+    keypoint_weight: float = 1.0
+    # weight of the goal loss: when the data has privileged world positions (WindowDataset.positions, P points)
+    # and the policy has a goal head for P points, it regresses their offsets from the gripper (the first 3
+    # state dimensions, the TCP position) in units of PolicyConfig.goal_scale_m (0 = off)
+    goal_weight: float = 1.0
     # exponential moving average of the weights, saved instead of the raw ones (0 = off); at a high learning
     # rate the average sits nearer the optimum than the last iterate
     ema_decay: float = 0.0
@@ -125,6 +133,8 @@ class PolicyTrainResult:
     val_mse: float  # held-out action MSE in normalised units (predicting the mean scores ~1.0)
     val_mse_env: float  # the same in environment units
     val_windows: int  # held-out windows scored
+    val_keypoint_error: float  # held-out keypoint distance in [-1, 1] image units (NaN: no keypoint loss)
+    val_goal_error_m: float  # held-out goal-head error in metres (NaN: no goal loss)
     train_windows: int  # windows in the training split
     rephrase: bool  # trained with rephrase augmentation ("π0 (rephrase)")
     instruction_variants: float  # mean instructions per template seen in training (1.0 = templates only)
@@ -200,17 +210,81 @@ def flow_matching_loss(velocity: torch.Tensor, target: torch.Tensor, mask: torch
     return ((velocity - target) ** 2 * weight).sum() / (weight.sum() * velocity.shape[-1]).clamp_min(1.0)
 
 
-def random_shift(pixels: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
-    """(B, C, S, S) -> same shape, each image translated by up to ±pad pixels (edge-replicated, as DrQ)."""
-    if pad <= 0:
-        return pixels
+def random_shift(
+    pixels: torch.Tensor, pad: int, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, C, S, S) -> (same shape, each image translated by up to ±pad pixels, edge-replicated as DrQ;
+    (B, 2) the translation (x, y) in [-1, 1] image coordinates, to move keypoint labels with the content)."""
     b, _, s, _ = pixels.shape
+    if pad <= 0:
+        return pixels, torch.zeros(b, 2)
     padded = torch.nn.functional.pad(pixels, (pad, pad, pad, pad), mode="replicate")
     dy, dx = (torch.randint(0, 2 * pad + 1, (b,), generator=generator) for _ in range(2))
+    offset = torch.stack([pad - dx, pad - dy], dim=1).float() * (2.0 / s)  # content at p moves to p + offset
     rows = (dy[:, None] + torch.arange(s)[None]).to(pixels.device)  # (B, S)
     cols = (dx[:, None] + torch.arange(s)[None]).to(pixels.device)
     batch = torch.arange(b, device=pixels.device)[:, None, None]
-    return padded.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)
+    shifted = padded.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)
+    return shifted, offset
+
+
+def keypoint_points(config: PolicyConfig, data: WindowDataset, weight: float) -> int:
+    """How many of the policy's keypoints the keypoint loss supervises: the data's labelled points P when the
+    data has labels, the weight is positive and the policy has >= P keypoints; else 0 (with a note why)."""
+    if weight <= 0 or data.keypoints is None:
+        return 0
+    points = data.keypoints.shape[1] // 2
+    if config.keypoints < points:
+        logger.info(
+            "the data labels %d image keypoints but the policy has %d; no keypoint loss (set "
+            "PolicyConfig.keypoints >= %d to use them)",
+            points,
+            config.keypoints,
+            points,
+        )
+        return 0
+    return points
+
+
+def goal_labels(config: PolicyConfig, data: WindowDataset, weight: float, metres: bool = False) -> np.ndarray | None:
+    """(N, 3·P) goal-head targets: each labelled point's world position minus the gripper's (state[:, :3]), in
+    units of `config.goal_scale_m` (or in metres); None when the goal loss is off, the data has no positions or the policy no goal head."""
+    if weight <= 0 or data.positions is None or not config.goal_points:
+        return None
+    points = data.positions.shape[1] // 3
+    if config.goal_points != points:
+        raise ValueError(
+            f"the policy's goal head predicts {config.goal_points} points but the data labels {points}; "
+            f"set PolicyConfig.goal_points={points}"
+        )
+    if data.states.shape[1] < 3:
+        raise ValueError("the goal loss needs the gripper position in the first 3 state dimensions")
+    offsets = data.positions.reshape(len(data), points, 3) - data.states[:, None, :3]
+    scale = 1.0 if metres else config.goal_scale_m
+    return (offsets / scale).reshape(len(data), -1).astype(np.float32)
+
+
+def keypoint_loss(
+    predicted: torch.Tensor, logits: torch.Tensor, labels: torch.Tensor, sigma: float = 1.0
+) -> torch.Tensor:
+    """Keypoint loss on the first P spatial-softmax keypoints: predicted (B, P, 2) expected positions and their
+    logits (B, P, h·w) over a square h×w map, labels (B, P, 2) in [-1, 1] image coordinates.
+
+    Cross-entropy of the position softmax against a Gaussian (std `sigma` map cells) at the label, plus the
+    squared distance of the expected position. The cross-entropy is what makes it learnable: from a uniform
+    softmax the expected position barely moves under a regression loss, while every wrong cell is pushed down
+    directly by the cross-entropy.
+    """
+    side = math.isqrt(logits.shape[-1])
+    if side * side != logits.shape[-1]:
+        raise ValueError(f"keypoint logits cover {logits.shape[-1]} positions, not a square map")
+    centres = torch.linspace(-1 + 1 / side, 1 - 1 / side, side, device=labels.device)
+    dx = (centres[None, None, :] - labels[..., :1]) ** 2  # (B, P, w)
+    dy = (centres[None, None, :] - labels[..., 1:]) ** 2  # (B, P, h)
+    cell = 2.0 / side
+    target = -(dy[..., :, None] + dx[..., None, :]).flatten(2) / (2 * (sigma * cell) ** 2)  # (B, P, h·w) row-major
+    cross_entropy = -(torch.softmax(target, -1) * torch.log_softmax(logits, -1)).sum(-1).mean()
+    return cross_entropy + ((predicted - labels) ** 2).sum(-1).mean()
 
 
 def lr_factor(progress: float, warmup: float, min_ratio: float) -> float:
@@ -248,6 +322,37 @@ def heldout_action_mse(
         count += float(data.chunk_mask[rows].sum()) * data.action_dim
     count = max(count, 1.0)
     return sq_norm / count, sq_env / count, len(idx)
+
+
+@torch.no_grad()
+def heldout_label_errors(
+    policy: FlowPolicy, data: WindowDataset, max_windows: int, seed: int = 0, batch_size: int = 256
+) -> tuple[float, float]:
+    """On held-out windows: (mean distance between the policy's first P keypoints and the labelled target /
+    receiver image positions, in [-1, 1] image units where half the image width is 1.0; mean distance in
+    metres between the goal head's offsets and the labelled ones). NaN where the data or policy lacks them."""
+    points = keypoint_points(policy.config, data, 1.0)
+    goals = goal_labels(policy.config, data, 1.0, metres=True)
+    if len(data) == 0 or (not points and goals is None):
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(len(data), size=min(max_windows, len(data)), replace=False))
+    kp_errors, goal_errors = [], []
+    for start in range(0, len(idx), batch_size):
+        rows = idx[start : start + batch_size]
+        ctx, _ = policy.context(
+            torch.from_numpy(data.images[rows]), torch.from_numpy(data.states[rows]), [data.instruction(i) for i in rows]
+        )
+        if points:
+            assert ctx.keypoints is not None and data.keypoints is not None
+            labels = torch.from_numpy(data.keypoints[rows]).view(len(rows), points, 2)
+            kp_errors.append((ctx.keypoints[:, :points].cpu() - labels).norm(dim=-1).flatten())
+        if goals is not None:
+            assert ctx.goals is not None
+            predicted = ctx.goals.cpu().view(len(rows), -1, 3) * policy.config.goal_scale_m
+            goal_errors.append((predicted - torch.from_numpy(goals[rows]).view(len(rows), -1, 3)).norm(dim=-1).flatten())
+    mean = lambda parts: float(torch.cat(parts).mean()) if parts else math.nan  # noqa: E731
+    return mean(kp_errors), mean(goal_errors)
 
 
 def train_policy(
@@ -309,10 +414,13 @@ def _train(
     optim = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     a_mean, a_std = torch.from_numpy(action_stats.mean), torch.from_numpy(action_stats.std)
     r = cfg.noise_per_sample
+    labelled = keypoint_points(config, train, cfg.keypoint_weight)
+    goal_targets = goal_labels(config, train, cfg.goal_weight)
 
     def step_loss(rows: np.ndarray) -> torch.Tensor:
         images = torch.from_numpy(train.images[rows])
-        pixels = random_shift(to_pixels(images, config.image_size), cfg.shift_pixels, gen).to(dev)
+        pixels, offset = random_shift(to_pixels(images, config.image_size), cfg.shift_pixels, gen)
+        pixels = pixels.to(dev)
         states = policy.normalize_states(torch.from_numpy(train.states[rows]).to(dev))
         task = torch.from_numpy(train.task_index[rows])
         choice = (torch.rand(len(rows), generator=gen) * pool_size[task]).long()  # uniform within the pool
@@ -327,6 +435,16 @@ def _train(
         loss = flow_matching_loss(net.velocity(x, tau, ctx, index), target, mask[index])
         if config.aux_head and cfg.aux_weight > 0:
             loss = loss + cfg.aux_weight * flow_matching_loss(net.aux_chunks(ctx), chunks, mask)
+        if labelled:
+            assert ctx.keypoints is not None and ctx.keypoint_logits is not None and train.keypoints is not None
+            labels = torch.from_numpy(train.keypoints[rows]).view(len(rows), labelled, 2) + offset[:, None]
+            loss = loss + cfg.keypoint_weight * keypoint_loss(
+                ctx.keypoints[:, :labelled], ctx.keypoint_logits[:, :labelled], labels.to(dev)
+            )
+        if goal_targets is not None:
+            assert ctx.goals is not None
+            goal_loss = ((ctx.goals - torch.from_numpy(goal_targets[rows]).to(dev)) ** 2).mean()
+            loss = loss + cfg.goal_weight * goal_loss
         return loss
 
     params = [p for p in net.parameters() if p.requires_grad]
@@ -392,6 +510,7 @@ def _train(
     net.eval()
 
     val_mse, val_mse_env, n_val = heldout_action_mse(policy, val, cfg.val_max_windows, seed=cfg.seed)
+    val_kp, val_goal = heldout_label_errors(policy, val, cfg.val_max_windows, seed=cfg.seed)
     tail = losses[-max(1, len(losses) // 10) :] if losses else [float("nan")]
     samples = step * cfg.batch_size
     result = PolicyTrainResult(
@@ -403,6 +522,8 @@ def _train(
         val_mse=val_mse,
         val_mse_env=val_mse_env,
         val_windows=n_val,
+        val_keypoint_error=val_kp,
+        val_goal_error_m=val_goal,
         train_windows=len(train),
         rephrase=rephrase_bank is not None,
         instruction_variants=float(np.mean([len(p) for p in pools])),

@@ -255,17 +255,20 @@ class TabletopEnv(gym.Env):
         """(position (3,), quaternion wxyz (4,)) of the object's body origin."""
         return self.scene.object_pos(name), self.scene.object_quat(name)
 
-    def image_keypoints(self) -> np.ndarray:
-        """(4,) float32 image coordinates in [-1, 1] of the target's grasp point and the receiver's support
-        centre in the observation camera: [target_x, target_y, receiver_x, receiver_y] (x right, y down).
+    def object_positions(self) -> np.ndarray:
+        """(6,) float32 world positions (m) of the target's grasp point and the receiver's support centre.
 
-        Privileged labels, recorded next to each frame of generated data (`KEYPOINTS_KEY`) so a policy can
-        be taught *where* the named objects are; never part of the observation.
+        Privileged labels, recorded next to each frame of generated data (`POSITIONS_KEY`) so a policy can be
+        taught *where* the named objects are; never part of the observation.
         """
         receiver = OBJECTS[self.task.receptacle]
         support = self.scene.object_pos(self.task.receptacle) + np.array([0.0, 0.0, receiver.support_height])
-        points = np.stack([self.scene.grasp_point(self.task.target), support])
-        return self.scene.project(points).reshape(-1).astype(np.float32)
+        return np.concatenate([self.scene.grasp_point(self.task.target), support]).astype(np.float32)
+
+    def image_keypoints(self) -> np.ndarray:
+        """(4,) float32 image coordinates in [-1, 1] of the `object_positions` points in the observation
+        camera: [target_x, target_y, receiver_x, receiver_y] (x right, y down); recorded as `KEYPOINTS_KEY`."""
+        return self.scene.project(self.object_positions().reshape(2, 3)).reshape(-1).astype(np.float32)
 
     def set_object_pose(self, name: str, pos: Any, quat: Any | None = None) -> None:
         """Teleport a free object in the current episode (tests, hand-made scenarios); releases it if held."""
