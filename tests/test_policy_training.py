@@ -151,7 +151,7 @@ def test_keypoint_loss_teaches_where_the_named_object_is(tmp_path) -> None:
         result = train_policy(cfg, data, tmp_path / str(weight), text_encoder=FakeText())
         policy = FlowPolicy.from_pretrained(tmp_path / str(weight), text_encoder=FakeText())
         errors[weight] = heldout_label_errors(policy, data.split_by_episode(0.1, seed=0)[1], 256)[0]
-        assert math.isnan(result.val_keypoint_error) == (weight == 0.0)
+        assert result.val_keypoint_error == pytest.approx(errors[weight], rel=1e-4)  # reported either way
     assert errors[1.0] < 0.25, errors  # about 4 px of a 32 px image
     assert errors[1.0] < 0.5 * errors[0.0], errors
 

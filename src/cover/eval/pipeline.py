@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ class DemoConfig:
     out: str = str(DEFAULT_OUT)  # artifacts folder (fixed, so `cover eval` finds the last demo's checkpoints)
     data_source: str = "sim"  # "sim" (MuJoCo expert demos, LeRobot v3) or "synthetic" (cover.data.synthetic)
     episodes: int = 48  # expert demonstrations of the training mix (sim)
+    perturbation: float = 0.02  # DART noise (m) on the training demos' executed Δxyz (cover.data.generate)
     heldout_episodes: int = 14  # expert demonstrations of the 7 evaluation tasks, unseen layouts (sim)
     testtime_rephrases: int = 40  # offline rephrases per held-out template for the scaling analysis
     bank_size: int = 16  # training rephrases per template (the paper's 16x)
@@ -77,7 +79,7 @@ FULL = DemoConfig(
     episodes=360,
     heldout_episodes=42,
     policy_preset="default",
-    policy_time_limit_s=180.0,
+    policy_time_limit_s=300.0,
     verifier_preset="demo",  # small head: the tiny one memorises the simulator data (benchmarks/verifier_accuracy.py)
     verifier_steps=600,
     verifier_batch_size=128,
@@ -177,9 +179,10 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
     from cover.sim.tasks import TASKS
 
     roots = {"train": folder / "lerobot_train", "heldout": folder / "lerobot_heldout"}
-    for name, episodes, split, seed in (
-        ("train", cfg.episodes, "train", cfg.seed),
-        ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000),  # unseen layouts, the 7 eval tasks
+    for name, episodes, split, seed, perturbation in (
+        ("train", cfg.episodes, "train", cfg.seed, cfg.perturbation),
+        # unseen layouts of the 7 eval tasks, clean expert paths (the offline metrics score the expert's chunks)
+        ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0),
     ):
         advance = hooks.stage(f"expert demos ({name})", episodes)
         last = [0]
@@ -188,7 +191,10 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
             advance(n - last[0])
             last[0] = n
 
-        generate_dataset(roots[name], episodes, seed=seed, split=split, workers=2, overwrite=True, progress=tick)
+        generate_dataset(
+            roots[name], episodes, seed=seed, split=split, workers=2, perturbation=perturbation, overwrite=True,
+            progress=tick,
+        )
     train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     bank = build_bank(train.tasks, n=cfg.bank_size, seed=cfg.seed)
@@ -713,6 +719,30 @@ def stage_report(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
             f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`).",
         )
     )
+    policies = m.get("policies", {})
+    if policies:
+        rows = []
+        for name, entry in policies.items():
+            t = entry.get("training", {})
+            num = lambda key, fmt, scale=1.0, t=t: (  # noqa: E731  "—" where the policy has no such head
+                "—" if not math.isfinite(float(t.get(key, math.nan))) else format(scale * float(t[key]), fmt)
+            )
+            rows.append(
+                [name, t.get("steps"), num("seconds", ".0f"), num("val_mse", ".3f"),
+                 num("val_keypoint_error", ".3f"), num("val_goal_error_m", ".1f", 100.0)]
+            )
+        sections.append(
+            (
+                "Base policies",
+                "Held-out episodes of the training mix. Action MSE is in normalised units (predicting the mean "
+                "action scores about 1.0); keypoint error is the distance of the target / receiver keypoints "
+                "from the labelled image positions (1.0 = half the image width); goal error is the goal head's "
+                "error on the target / receiver offsets from the gripper.\n\n"
+                + rp.markdown_table(
+                    ["policy", "steps", "seconds", "action MSE", "keypoint error", "goal error (cm)"], rows
+                ),
+            )
+        )
     closed = _read(m.get("closed_loop", {}).get("json"))
     if closed:
         rates = closed.get("decisions_per_second", {})

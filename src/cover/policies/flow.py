@@ -64,16 +64,20 @@ class PolicyConfig:
     keypoints: int = 0  # K spatial-softmax keypoints of the instruction-modulated map (0 = none); their
     # expected (x, y) enter the global context vector, so "where is the named object" is a direct input
     keypoint_stage: int = -1  # conv stage whose output the keypoints are read from (-1 = the last)
-    goal_points: int = 0  # P points whose position relative to the gripper a goal head predicts from the
-    # context (0 = none); the prediction is fed back into the context vector, so the action expert reads a
-    # where-to-go vector directly. Trained on privileged world positions (WindowDataset.positions)
+    goal_points: int = 0  # P points whose world position a goal head predicts from vision and language only
+    # (text, pooled image, keypoints; not the proprio state), 0 = none. Their offsets from the gripper (the
+    # first 3 state dims), an exact subtraction, are fed back into the context vector, so the action expert
+    # reads a where-to-go vector directly. Trained on privileged world positions (WindowDataset.positions)
     goal_scale_m: float = 0.1  # the goal head's unit (m): offsets are predicted as multiples of this
     aux_head: bool = False  # a linear read-out of the chunk from the context vector, trained by plain
     # regression next to the flow loss: a low-noise gradient that teaches the encoder where to go early on
 
     def __post_init__(self) -> None:
-        if self.goal_points < 0:
-            raise ValueError(f"goal_points must be >= 0, got {self.goal_points}")
+        if self.goal_points < 0 or (self.goal_points and self.state_dim < 3):
+            raise ValueError(
+                f"goal_points must be >= 0 and needs the gripper position in the first 3 of >= 3 state dims, "
+                f"got goal_points={self.goal_points}, state_dim={self.state_dim}"
+            )
         if min(self.action_dim, self.chunk_size, self.state_dim, self.depth, self.heads, self.num_steps) < 1:
             raise ValueError(f"PolicyConfig sizes must be >= 1, got {self}")
         if self.width % self.heads or (self.width // self.heads) % 2:
@@ -130,9 +134,11 @@ POLICY_PRESETS: dict[str, PolicyConfig] = {
         num_steps=4,
     ),
     # short demos (a minute per policy): a narrower, shallower expert over the same conv stem
-    "quick": PolicyConfig(width=64, depth=2, heads=4, mlp_ratio=2),
-    # the full demo: two trainings on ~5-10k frames within minutes each (see benchmarks/policy_speed.py)
-    "default": PolicyConfig(),
+    "quick": PolicyConfig(width=64, depth=2, heads=4, mlp_ratio=2, keypoints=8, keypoint_stage=1, goal_points=2),
+    # the full demo: two trainings on ~5-10k frames within minutes each (see benchmarks/policy_speed.py); 8
+    # keypoints on the 16×16 map and a 2-point goal head, which learn where the named target and receiver are
+    # from the data's privileged labels (benchmarks/policy_closed_loop.py: ID success 0 % without them)
+    "default": PolicyConfig(keypoints=8, keypoint_stage=1, goal_points=2),
 }
 
 
@@ -369,7 +375,9 @@ class FlowNet(nn.Module):
             self.keypoint_proj = nn.Sequential(nn.Linear(2 * c.keypoints, d), nn.SiLU(), nn.Linear(d, d))
         self.cond_mlp = nn.Sequential(nn.Linear((3 + bool(c.keypoints)) * d, d), nn.SiLU(), nn.Linear(d, d))
         if c.goal_points:
-            self.goal_out = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, 3 * c.goal_points))
+            # no state input: "where is the carrot" must come from the image, not from "the gripper is low"
+            vision = (2 + bool(c.keypoints)) * d
+            self.goal_out = nn.Sequential(nn.Linear(vision, d), nn.SiLU(), nn.Linear(d, 3 * c.goal_points))
             self.goal_in = nn.Sequential(nn.Linear(3 * c.goal_points, d), nn.SiLU(), nn.Linear(d, d))
         if c.aux_head:
             self.aux_out = nn.Linear(d, c.chunk_size * c.action_dim)
@@ -385,9 +393,16 @@ class FlowNet(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def encode_context(
-        self, pixels: torch.Tensor, states: torch.Tensor, text_tokens: torch.Tensor, text_mask: torch.Tensor
+        self,
+        pixels: torch.Tensor,
+        states: torch.Tensor,
+        text_tokens: torch.Tensor,
+        text_mask: torch.Tensor,
+        gripper: torch.Tensor | None = None,
     ) -> Context:
-        """pixels (B, 3, S, S) in [-1, 1], normalised states (B, S), frozen text (B, L, Dt) + mask -> Context."""
+        """pixels (B, 3, S, S) in [-1, 1], normalised states (B, S), frozen text (B, L, Dt) + mask -> Context.
+
+        `gripper` (B, 3): the gripper position in metres (the raw first 3 state dims), needed by the goal head."""
         c = self.config
         text = self.text_pool(text_tokens, text_mask)  # (B, D)
         x = torch.cat([pixels, coord_channels(pixels)], dim=1) if c.coord_conv else pixels
@@ -398,18 +413,22 @@ class FlowNet(nn.Module):
         img = self.image_proj(x.flatten(2).transpose(1, 2)) + self.image_pos  # (B, P, D)
         state = self.state_proj(states)  # (B, D)
         extra, pooled, points, logits = [], [text, state, img.mean(1)], None, None
+        vision = [text, img.mean(1)]
         if c.keypoints:
             # keypoints of the FiLM-modulated map: the instruction picks which object each one tracks
             points, logits = self.keypoint_head(maps[c.keypoint_stage])  # (B, K, 2), (B, K, h·w)
             kp = self.keypoint_proj(points.flatten(1))  # (B, D)
-            extra, pooled = [kp[:, None]], [*pooled, kp]
+            extra, pooled, vision = [kp[:, None]], [*pooled, kp], [*vision, kp]
         tokens = self.context_norm(
             torch.cat([img, state[:, None], self.text_token(text)[:, None], *extra], dim=1)
         )
         cond = self.cond_mlp(torch.cat(pooled, dim=-1))
         goals = None
         if c.goal_points:
-            goals = self.goal_out(cond)  # where the target and receiver are, relative to the gripper
+            if gripper is None:
+                raise ValueError("a policy with a goal head needs the gripper position (B, 3) in metres")
+            where = self.goal_out(torch.cat(vision, dim=-1))  # world positions of target and receiver
+            goals = where - gripper.repeat(1, c.goal_points) / c.goal_scale_m  # offsets from the gripper
             cond = cond + self.goal_in(goals)
         kv = [block.context_kv(tokens) for block in self.blocks]
         return Context(cond=cond, kv=kv, keypoints=points, keypoint_logits=logits, goals=goals)
@@ -556,7 +575,11 @@ class FlowPolicy:
             index = None
         tokens, mask = self.text.batch(instructions, dev)
         ctx = self.net.encode_context(
-            to_pixels(images, self.config.image_size), self.normalize_states(states), tokens, mask
+            to_pixels(images, self.config.image_size),
+            self.normalize_states(states),
+            tokens,
+            mask,
+            gripper=states[:, :3].float() if self.config.goal_points else None,
         )
         return ctx, index
 

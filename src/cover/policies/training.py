@@ -421,11 +421,13 @@ def _train(
         images = torch.from_numpy(train.images[rows])
         pixels, offset = random_shift(to_pixels(images, config.image_size), cfg.shift_pixels, gen)
         pixels = pixels.to(dev)
-        states = policy.normalize_states(torch.from_numpy(train.states[rows]).to(dev))
+        raw_states = torch.from_numpy(train.states[rows]).to(dev)
+        states = policy.normalize_states(raw_states)
         task = torch.from_numpy(train.task_index[rows])
         choice = (torch.rand(len(rows), generator=gen) * pool_size[task]).long()  # uniform within the pool
         sid = pool_table[task, choice].to(dev)
-        ctx = net.encode_context(pixels, states, bank_tokens[sid], bank_mask[sid])
+        gripper = raw_states[:, :3] if config.goal_points else None
+        ctx = net.encode_context(pixels, states, bank_tokens[sid], bank_mask[sid], gripper=gripper)
         chunks = ((torch.from_numpy(train.chunks[rows]) - a_mean) / a_std).to(dev)
         mask = torch.from_numpy(train.chunk_mask[rows]).to(dev)
         index = torch.arange(len(rows), device=dev).repeat_interleave(r)  # r noise draws share one context
