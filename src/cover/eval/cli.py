@@ -111,12 +111,25 @@ class SweepArgs:
     out: str = "artifacts/eval/sweeps"  # sweeps.json + sweeps.png
     preset: str = "quick"  # sweep sizes: quick | full
     seed: int = 0
+    # overrides of the preset's values along an axis (None = the preset's)
+    multiplicities: tuple[int, ...] | None = None
+    model_sizes: tuple[str, ...] | None = None
+    batch_sizes: tuple[int, ...] | None = None
+    epochs: tuple[int, ...] | None = None
+    ensemble_sizes: tuple[int, ...] | None = None
+    axes: tuple[str, ...] | None = None  # run only these axes
+    base_steps: int | None = None  # optimizer steps of every run off the epochs axis
 
 
 def sweeps(argv: list[str]) -> None:
     args = tyro.cli(SweepArgs, args=argv)
     _setup_logging()
+    if args.preset not in ("quick", "full"):
+        raise SystemExit(f"--preset must be quick or full, got {args.preset!r}")
     cfg = pl.sw.QUICK if args.preset == "quick" else pl.sw.FULL
+    names = ("multiplicities", "model_sizes", "batch_sizes", "epochs", "ensemble_sizes", "axes", "base_steps")
+    overrides = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
+    cfg = dataclasses.replace(cfg, **overrides)
     result = pl.sweeps_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, seed=args.seed)
     for axis, vals in result.items():
         print(f"{axis:>14}: " + ", ".join(f"{v}: {100 * acc:.1f}%" for v, acc in vals))

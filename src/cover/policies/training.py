@@ -416,6 +416,13 @@ def _train(
     r = cfg.noise_per_sample
     labelled = keypoint_points(config, train, cfg.keypoint_weight)
     goal_targets = goal_labels(config, train, cfg.goal_weight)
+    if (config.keypoints and train.keypoints is None) or (config.goal_points and train.positions is None):
+        logger.warning(
+            "the policy has keypoint / goal heads but the data has no %s labels (LeRobot features %s); they "
+            "train through the flow loss alone. `cover data generate` records them",
+            "keypoint" if train.keypoints is None else "position",
+            "observation.keypoints / observation.environment_state",
+        )
 
     def step_loss(rows: np.ndarray) -> torch.Tensor:
         images = torch.from_numpy(train.images[rows])
