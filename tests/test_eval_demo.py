@@ -59,6 +59,28 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert set(res["rows"]) == {"base+cover"} and "carrot_on_plate" in res["rows"]["base+cover"]["tasks"]
     assert "base+cover" in capsys.readouterr().out
 
+    assert "## Base policies" in report and "| base |" in report.split("## Base policies")[1]
+
+    # `cover eval scaling --heldout DIR` draws its tuples from another dataset of unseen episodes
+    from cover.eval.cli import scaling, sweeps
+
+    scaling([
+        "--artifacts", str(out), "--out", str(tmp_path / "sc"), "--heldout", str(out / "data" / "lerobot_heldout"),
+        "--num-tuples", "5", "--ks", "1", "2",
+    ])
+    sc = json.loads((tmp_path / "sc" / "scaling.json").read_text())
+    assert sc["ks"] == [1, 2] and sc["num_tuples"] == 5, {k: sc[k] for k in ("ks", "num_tuples")}
+
+    # `cover eval sweeps` with per-axis overrides runs only what was asked
+    sweeps([
+        "--artifacts", str(out), "--out", str(tmp_path / "sw"), "--axes", "ensemble_size", "--ensemble-sizes", "1",
+        "2", "--base-steps", "3",
+    ])
+    sw = json.loads((tmp_path / "sw" / "sweeps.json").read_text())
+    assert list(sw) == ["ensemble_size"] and [n for n, _ in sw["ensemble_size"]] == [1, 2]
+    with pytest.raises(SystemExit, match="quick or full"):
+        sweeps(["--artifacts", str(out), "--preset", "huge"])
+
     # the verifier sweeps run on the demo's data and land in the regenerated report
     from cover.eval.pipeline import sweeps_from_manifest
     from cover.eval.sweeps import SweepConfig

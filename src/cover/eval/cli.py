@@ -91,13 +91,14 @@ class ScalingArgs:
     num_tuples: int = 1000  # held-out (s, a*, I) tuples (paper: 1,000)
     ks: tuple[int, ...] = (1, 2, 4, 8, 16, 32)  # candidate counts
     seed: int = 0
+    heldout: str = ""  # LeRobot dataset of unseen episodes to draw tuples from ("" = the demo's held-out windows)
 
 
 def scaling(argv: list[str]) -> None:
     args = tyro.cli(ScalingArgs, args=argv)
     _setup_logging()
     cfg = dataclasses.replace(pl.sc.FULL, num_tuples=args.num_tuples, ks=args.ks, seed=args.seed)
-    result = pl.scaling_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out)
+    result = pl.scaling_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, heldout=args.heldout or None)
     for s, (a, b) in result.fits_k.items():
         print(f"{s:>10}: e(k) = {a:.4f} * k^{b:.3f}   e(k=1) {result.errors[s][0]:.4f}  e(k={result.ks[-1]}) {result.errors[s][-1]:.4f}")
     print(f"results: {Path(args.out) / 'scaling.json'}")

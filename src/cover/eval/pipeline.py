@@ -378,8 +378,20 @@ def scaling_run(state: DemoState, cfg: sc.ScalingConfig, folder: Path, hooks: Ho
     return result
 
 
-def scaling_from_manifest(manifest: dict[str, Any], cfg: sc.ScalingConfig, out: str | Path) -> sc.ScalingResult:
-    return scaling_run(state_from_manifest(manifest), cfg, Path(out))
+def scaling_from_manifest(
+    manifest: dict[str, Any], cfg: sc.ScalingConfig, out: str | Path, heldout: str | Path | None = None
+) -> sc.ScalingResult:
+    """The scaling analysis with the demo's base policy; `heldout` (a LeRobot dataset of unseen episodes, e.g.
+    `cover data generate --split eval --seed 7`) replaces the demo's held-out windows as the tuple source."""
+    state = state_from_manifest(manifest)
+    if heldout:
+        from cover.data.lerobot import load_windows
+
+        state.heldout = load_windows(heldout, DEFAULT_HISTORY, DEFAULT_CHUNK)
+    if cfg.num_tuples > len(state.heldout):
+        log.warning("asked for %d tuples but the held-out data has %d windows; using all of them",
+                    cfg.num_tuples, len(state.heldout))
+    return scaling_run(state, cfg, Path(out))
 
 
 def stage_scaling(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
