@@ -86,8 +86,8 @@ def rollout(job: Job) -> Rollout | None:
     Rollout, or None when the expert failed (the episode is then not written).
 
     `perturbation` > 0 is DART-style noise injection (Laskey et al., 2017): the executed Δxyz gets Gaussian
-    noise of that std (m) on a random `PERTURBED_SHARE` of the moving steps, while the recorded action stays the expert's command at the
-    recorded state. The data then shows states off the expert's own path — a gripper a few centimetres beside
+    noise of that std (m) on a random `PERTURBED_SHARE` of the moving steps, while the recorded action stays
+    the expert's command at the recorded state. The data then shows states off the expert's own path — a gripper a few centimetres beside
     the object — labelled with the correction, which a cloned policy needs once its own errors take it there.
     """
     from cover.sim.expert import ScriptedExpert

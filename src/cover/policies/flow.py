@@ -5,6 +5,12 @@ instruction, a proprio token, and the instruction itself (frozen MiniLM tokens, 
 once per call; an action expert (a transformer over the T chunk tokens, adaLN-conditioned on the flow time τ and
 a global context vector, cross-attending to the context tokens) predicts the rectified-flow velocity.
 
+Where the named object is: optional spatial-softmax keypoints of the instruction-modulated map, and a goal head
+that predicts the target's and receiver's world positions from vision and language (not the state) and feeds
+their offsets from the gripper back into the context. Both are trained on privileged labels of generated data
+(`cover.policies.training`: keypoint and goal losses); without them the flow loss alone left this small policy
+blind to object positions.
+
 Flow convention (as π0): x_τ = τ·a + (1−τ)·ε with τ=0 pure noise and τ=1 data; the target velocity is a − ε;
 sampling integrates Euler steps from the given noise at τ=0 to τ=1. Everything runs on normalised actions and
 states (dataset statistics stored in the checkpoint); `sample_chunks` returns environment units.

@@ -60,8 +60,8 @@ class PolicyTrainConfig:
     grad_clip: float = 1.0  # max global gradient norm
     aux_weight: float = 0.5  # weight of the aux-head regression loss (used when the policy has aux_head)
     # weight of the keypoint loss: when the data has privileged image keypoints (WindowDataset.keypoints, P
-    # points) and the policy has >= P spatial-softmax keypoints, the first P are regressed onto them, so the
-    # instruction-modulated map learns where the named target and receiver are (0 = off)
+    # points) and the policy has >= P spatial-softmax keypoints, the first P are trained toward them
+    # (`keypoint_loss`), so the instruction-modulated map learns where the named target and receiver are (0 = off)
     keypoint_weight: float = 1.0
     # weight of the goal loss: when the data has privileged world positions (WindowDataset.positions, P points)
     # and the policy has a goal head for P points, it regresses their offsets from the gripper (the first 3
@@ -133,8 +133,8 @@ class PolicyTrainResult:
     val_mse: float  # held-out action MSE in normalised units (predicting the mean scores ~1.0)
     val_mse_env: float  # the same in environment units
     val_windows: int  # held-out windows scored
-    val_keypoint_error: float  # held-out keypoint distance in [-1, 1] image units (NaN: no keypoint loss)
-    val_goal_error_m: float  # held-out goal-head error in metres (NaN: no goal loss)
+    val_keypoint_error: float  # held-out keypoint distance in [-1, 1] image units (NaN: no keypoints or labels)
+    val_goal_error_m: float  # held-out goal-head error in metres (NaN: no goal head or position labels)
     train_windows: int  # windows in the training split
     rephrase: bool  # trained with rephrase augmentation ("π0 (rephrase)")
     instruction_variants: float  # mean instructions per template seen in training (1.0 = templates only)
