@@ -12,14 +12,7 @@ from cover.cli import main
 from cover.policies.flow import FlowPolicy
 from test_policy_flow import TASKS, make_dataset
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models gain nothing from intra-op threads, and on a shared CPU extra threads stall each other."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread_per_module")
 
 
 def test_train_policy_cli_with_rephrase_bank(tmp_path, monkeypatch, capsys) -> None:

@@ -17,13 +17,7 @@ from cover.policies.flow import POLICY_PRESETS, FlowPolicy, PolicyConfig, flow_i
 TASKS = ["put the red block on the left", "put the blue block on the right"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny models gain nothing from intra-op threads, and on a shared CPU extra threads stall each other."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread_per_module")
 
 
 class FakeText:

@@ -5,20 +5,13 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
 
 from cover.cli import main
 from cover.data.synthetic import make_synthetic, preset
 from cover.ensemble import VerifierEnsemble, load_verifier
 from cover.training.sources import load_bank, load_source
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_cli_trains_an_ensemble_on_a_saved_dataset(tmp_path, capsys):

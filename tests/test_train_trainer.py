@@ -18,14 +18,7 @@ from cover.training.config import TrainConfig
 from cover.training.trainer import PairSampler, lr_at, train_verifier
 from cover.verifier import Verifier, VerifierConfig
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # tiny matrices: extra threads only add synchronisation on a shared machine
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

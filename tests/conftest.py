@@ -1,0 +1,22 @@
+"""Shared test fixtures."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+import torch
+
+
+def _single_torch_thread() -> Iterator[None]:
+    """Tiny models gain nothing from intra-op threads, and on a shared CPU extra threads stall each other."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# one torch thread for a whole module (module-scoped fixtures such as a trained policy run under it too)
+one_torch_thread_per_module = pytest.fixture(scope="module")(_single_torch_thread)
+# one torch thread, restored after every test (for code under test that sets threads and does not restore them)
+one_torch_thread = pytest.fixture(_single_torch_thread)
