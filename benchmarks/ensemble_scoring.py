@@ -24,10 +24,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
+from cover.ensemble import mean_embedding  # noqa: E402
 from cover.eval import metrics  # noqa: E402
 from cover.eval import offline as off  # noqa: E402
 from cover.eval import pipeline as pl  # noqa: E402
-from cover.verifier import Verifier  # noqa: E402
+from cover.verifier import Verifier, cosine_scores  # noqa: E402
 
 
 def main() -> None:
@@ -59,10 +60,9 @@ def main() -> None:
     print(f"{len(data)} held-out windows, pool {pool} (chance {100 / pool:.1f} %)")
     print(f"{'members':>7}  {'embeddings':>10}  {'scores':>8}")
     for m in sizes:
-        c = F.normalize(torch.stack(contexts[:m]).mean(0), dim=-1)
-        a = F.normalize(torch.stack(actions[:m]).mean(0), dim=-1)
-        by_embedding = metrics.top1_retrieval(torch.einsum("nd,npd->np", c, a[pools]))
-        member_scores = [torch.einsum("nd,npd->np", ci, ai[pools]) for ci, ai in zip(contexts[:m], actions[:m])]
+        c, a = mean_embedding(contexts[:m]), mean_embedding(actions[:m])  # as VerifierEnsemble combines them
+        by_embedding = metrics.top1_retrieval(cosine_scores(c, a[pools]))
+        member_scores = [cosine_scores(ci, ai[pools]) for ci, ai in zip(contexts[:m], actions[:m])]
         by_score = metrics.top1_retrieval(torch.stack(member_scores).mean(0))
         print(f"{m:>7}  {100 * by_embedding:>9.1f}%  {100 * by_score:>7.1f}%")
 
