@@ -105,8 +105,8 @@ def rollout(job: Job) -> Rollout | None:
         action = np.asarray(expert.act(env), dtype=np.float32)
         images.append(obs["image"])
         states.append(np.asarray(obs["state"], dtype=np.float32))
-        keypoints.append(env.unwrapped.image_keypoints())
         positions.append(env.unwrapped.object_positions())
+        keypoints.append(env.unwrapped.image_keypoints(positions[-1]))
         actions.append(action)
         executed = action
         # gripper-only steps (close, open) stay exact; unperturbed steps let the expert reach its 4 mm tolerance

@@ -265,10 +265,12 @@ class TabletopEnv(gym.Env):
         support = self.scene.object_pos(self.task.receptacle) + np.array([0.0, 0.0, receiver.support_height])
         return np.concatenate([self.scene.grasp_point(self.task.target), support]).astype(np.float32)
 
-    def image_keypoints(self) -> np.ndarray:
-        """(4,) float32 image coordinates in [-1, 1] of the `object_positions` points in the observation
-        camera: [target_x, target_y, receiver_x, receiver_y] (x right, y down); recorded as `KEYPOINTS_KEY`."""
-        return self.scene.project(self.object_positions().reshape(2, 3)).reshape(-1).astype(np.float32)
+    def image_keypoints(self, positions: np.ndarray | None = None) -> np.ndarray:
+        """(4,) float32 image coordinates in [-1, 1] of the `object_positions` points (or of `positions`, a
+        (6,) result of it already at hand) in the observation camera: [target_x, target_y, receiver_x,
+        receiver_y] (x right, y down); recorded as `KEYPOINTS_KEY`."""
+        points = self.object_positions() if positions is None else np.asarray(positions)
+        return self.scene.project(points.reshape(2, 3)).reshape(-1).astype(np.float32)
 
     def set_object_pose(self, name: str, pos: Any, quat: Any | None = None) -> None:
         """Teleport a free object in the current episode (tests, hand-made scenarios); releases it if held."""
