@@ -128,8 +128,9 @@ def sweeps(argv: list[str]) -> None:
     if args.preset not in ("quick", "full"):
         raise SystemExit(f"--preset must be quick or full, got {args.preset!r}")
     cfg = pl.sw.QUICK if args.preset == "quick" else pl.sw.FULL
-    names = ("multiplicities", "model_sizes", "batch_sizes", "epochs", "ensemble_sizes", "axes", "base_steps")
-    overrides = {n: getattr(args, n) for n in names if getattr(args, n) is not None}
+    # every SweepConfig field that SweepArgs exposes and the command line set
+    fields = (f.name for f in dataclasses.fields(cfg))
+    overrides = {n: getattr(args, n) for n in fields if getattr(args, n, None) is not None}
     cfg = dataclasses.replace(cfg, **overrides)
     result = pl.sweeps_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, seed=args.seed)
     for axis, vals in result.items():

@@ -707,6 +707,13 @@ def _read(path: str | None) -> Any:
     return json.loads(Path(path).read_text()) if path and Path(path).is_file() else None
 
 
+def _number(record: dict[str, Any], key: str, fmt: str, scale: float = 1.0) -> str:
+    """record[key] × scale formatted with `fmt`, or "—" where it is missing or NaN (e.g. a policy without
+    keypoint or goal heads)."""
+    value = float(record.get(key, math.nan))
+    return format(scale * value, fmt) if math.isfinite(value) else "—"
+
+
 def _rel(path: str, out: Path) -> str:
     try:
         return str(Path(path).resolve().relative_to(out.resolve()))
@@ -736,12 +743,9 @@ def stage_report(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         rows = []
         for name, entry in policies.items():
             t = entry.get("training", {})
-            num = lambda key, fmt, scale=1.0, t=t: (  # noqa: E731  "—" where the policy has no such head
-                "—" if not math.isfinite(float(t.get(key, math.nan))) else format(scale * float(t[key]), fmt)
-            )
             rows.append(
-                [name, t.get("steps"), num("seconds", ".0f"), num("val_mse", ".3f"),
-                 num("val_keypoint_error", ".3f"), num("val_goal_error_m", ".1f", 100.0)]
+                [name, t.get("steps"), _number(t, "seconds", ".0f"), _number(t, "val_mse", ".3f"),
+                 _number(t, "val_keypoint_error", ".3f"), _number(t, "val_goal_error_m", ".1f", 100.0)]
             )
         sections.append(
             (
