@@ -11,7 +11,7 @@ export TOKENIZERS_PARALLELISM ?= false
 LEROBOT_VENV := .venv-lerobot
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 
-.PHONY: install system-deps lerobot-venv demo demo-quick test test-slow lint clean
+.PHONY: install system-deps simpler-deps lerobot-venv demo demo-quick test test-slow lint clean
 
 system-deps:
 	@if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libEGL.so.1; then \
@@ -19,8 +19,20 @@ system-deps:
 	  || echo "warning: could not install the Debian packages for offscreen rendering (libegl1 libgl1-mesa-dri libosmesa6 ffmpeg)"; \
 	fi
 
+# SIMPLER (ManiSkill 3) renders on the CPU through Vulkan: lavapipe from bookworm-backports (Mesa 25);
+# bookworm's own Mesa 22 lavapipe does not render ManiSkill's scenes. Skipped where a Vulkan ICD exists.
+BACKPORTS := /etc/apt/sources.list.d/cover-bookworm-backports.sources
+simpler-deps:
+	@if command -v apt-get >/dev/null 2>&1 && ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then \
+	  if grep -q 'VERSION_CODENAME=bookworm' /etc/os-release && [ ! -e $(BACKPORTS) ]; then \
+	    printf 'Types: deb\nURIs: http://deb.debian.org/debian\nSuites: bookworm-backports\nComponents: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n' > $(BACKPORTS); \
+	  fi; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1) \
+	  || echo "warning: could not install the Vulkan driver for SIMPLER (mesa-vulkan-drivers libvulkan1 from bookworm-backports)"; \
+	fi
+
 $(STAMP): pyproject.toml
-	$(MAKE) system-deps
+	$(MAKE) system-deps simpler-deps
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first: 2.13.0 is the CPU build on this machine's disk; pyproject accepts a range.
@@ -48,7 +60,7 @@ demo: install
 demo-quick: install
 	$(BIN)/cover demo --preset quick
 
-test: install lerobot-venv
+test: install simpler-deps lerobot-venv
 	$(BIN)/ruff check src tests benchmarks
 	COVER_LEROBOT_PYTHON=$(CURDIR)/$(LEROBOT_VENV)/bin/python $(BIN)/python -m pytest -q
 
