@@ -166,3 +166,60 @@ def test_all_gather_loss_and_gradients_equal_full_batch(loss_name):
     torch.testing.assert_close(
         torch.tensor(dist_grads, dtype=torch.float64), ref_grads, rtol=1e-9, atol=1e-12
     )
+
+
+def _naive_info_nce_extra(ctx, act, scale, extra, keep, same=None) -> float:
+    """Loops: row i's f->a denominator holds the batch columns and the kept extra negatives of row i only."""
+    b = len(ctx)
+    total = 0.0
+    for i in range(b):
+        s_ii = scale * float(ctx[i] @ act[i])
+        den_fa = sum(
+            math.exp(scale * float(ctx[i] @ act[j])) for j in range(b) if j == i or same is None or not same[i][j]
+        )
+        den_fa += sum(math.exp(scale * float(ctx[i] @ extra[i][n])) for n in range(len(extra[i])) if keep[i][n])
+        den_af = sum(
+            math.exp(scale * float(ctx[j] @ act[i])) for j in range(b) if j == i or same is None or not same[j][i]
+        )
+        total += -(s_ii - math.log(den_fa)) - (s_ii - math.log(den_af))
+    return total / (2 * b)
+
+
+def test_info_nce_extra_negatives_match_enlarged_denominator_reference():
+    ctx, act = _embeddings(b=5, d=4, seed=3)
+    g = torch.Generator().manual_seed(9)
+    extra = F.normalize(torch.randn(5, 3, 4, generator=g, dtype=torch.float64), dim=-1)
+    keep = torch.tensor([[1, 1, 1], [0, 1, 1], [1, 0, 0], [0, 0, 0], [1, 1, 0]], dtype=torch.bool)
+    window_ids = torch.tensor([0, 1, 1, 2, 3])
+    same = (window_ids[:, None] == window_ids[None, :]).tolist()
+    got = info_nce(ctx, act, 6.0, window_ids=window_ids, extra_actions=extra, extra_mask=keep).item()
+    assert got == pytest.approx(_naive_info_nce_extra(ctx, act, 6.0, extra, keep.tolist(), same), rel=1e-10)
+    # extra negatives only ever add to the denominator: the loss grows with them
+    assert got > info_nce(ctx, act, 6.0, window_ids=window_ids).item()
+    # all extras masked out is exactly the paper's loss
+    none = info_nce(ctx, act, 6.0, window_ids=window_ids, extra_actions=extra, extra_mask=torch.zeros(5, 3, dtype=torch.bool))
+    assert none.item() == pytest.approx(info_nce(ctx, act, 6.0, window_ids=window_ids).item(), rel=1e-12)
+
+
+def test_info_nce_extra_negatives_shape_errors_name_the_problem():
+    ctx, act = _embeddings(b=4, d=5)
+    with pytest.raises(ValueError, match="extra_actions must be"):
+        info_nce(ctx, act, 5.0, extra_actions=torch.zeros(3, 2, 5, dtype=torch.float64))
+    with pytest.raises(ValueError, match="extra_mask must be"):
+        info_nce(ctx, act, 5.0, extra_actions=torch.zeros(4, 2, 5, dtype=torch.float64), extra_mask=torch.ones(4, 3, dtype=torch.bool))
+
+
+def test_near_duplicates_flags_exactly_the_close_chunks():
+    from cover.loss import near_duplicates
+
+    positive = torch.zeros(2, 3, 2)
+    mask = torch.tensor([[True, True, False], [True, True, True]])
+    extras = torch.zeros(2, 3, 3, 2)
+    extras[0, 0] = 0.05  # RMS 0.05 over real steps: a duplicate at threshold 0.1
+    extras[0, 1, :2] = 0.5  # far
+    extras[0, 2, 2] = 9.0  # differs only on the padded step: still a duplicate
+    extras[1, 0] = 0.2  # far
+    extras[1, 1, 0, 0] = math.sqrt(6 * 0.09**2)  # one entry; RMS over 6 entries = 0.09: a duplicate
+    extras[1, 2, 0, 0] = math.sqrt(6 * 0.11**2)  # RMS 0.11: not a duplicate
+    got = near_duplicates(positive, extras, mask, threshold=0.1)
+    assert got.tolist() == [[True, False, True], [False, True, False]]

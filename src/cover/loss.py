@@ -101,6 +101,31 @@ def _check(context: torch.Tensor, actions: torch.Tensor) -> None:
         )
 
 
+def _check_extra(extra: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    if extra.ndim != 3 or extra.shape[0] != context.shape[0] or extra.shape[2] != context.shape[1]:
+        raise ValueError(
+            f"extra_actions must be (B, N, D) = ({context.shape[0]}, N, {context.shape[1]}), got {tuple(extra.shape)}"
+        )
+    return extra
+
+
+def near_duplicates(
+    positive: torch.Tensor, extras: torch.Tensor, mask: torch.Tensor, threshold: float
+) -> torch.Tensor:
+    """(B, N) bool, True where extra chunk n of row b is within `threshold` of row b's true chunk.
+
+    positive (B, T, A) and extras (B, N, T, A) in the verifier's normalised action units; mask (B, T) marks the
+    real steps of the true chunk. The distance is the RMS over real steps and dimensions. Such a chunk is a
+    correct action, not a negative, so it leaves the denominator (the same reason rephrases of one window do).
+    """
+    if extras.ndim != 4 or extras.shape[0] != positive.shape[0] or extras.shape[2:] != positive.shape[1:]:
+        raise ValueError(f"extras must be (B, N, T, A) matching positive {tuple(positive.shape)}, got {tuple(extras.shape)}")
+    w = mask.to(extras.dtype)[:, None, :, None]  # (B, 1, T, 1)
+    sq = ((extras - positive[:, None]) ** 2 * w).sum(dim=(2, 3))
+    count = (w.sum(dim=(2, 3)) * extras.shape[-1]).clamp(min=1)
+    return (sq / count).sqrt() < threshold
+
+
 def info_nce(
     context: torch.Tensor,
     actions: torch.Tensor,
@@ -108,6 +133,8 @@ def info_nce(
     same_target: torch.Tensor | None = None,
     *,
     window_ids: torch.Tensor | None = None,
+    extra_actions: torch.Tensor | None = None,
+    extra_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Bidirectional InfoNCE of paper Alg. 1 (lines 11-14): mean over rows of (L^{f->a} + L^{a->f}) / 2.
 
@@ -116,6 +143,13 @@ def info_nce(
     action window under two rephrases), for the global batch G = W*B; window_ids: (B,) int, the same mask derived
     as equal ids. Those off-diagonal logits leave both softmax denominators. Returns the local-row mean (B rows vs
     G columns); its mean over ranks is the full-batch loss.
+
+    extra_actions: (B, N, D) row-specific negatives — action windows that are wrong *in row i's own scene*
+    (counterfactual, time-shifted or policy-sampled chunks, `cover.training.negatives`) — appended to row i's
+    f->a denominator beside the in-batch columns; extra_mask: (B, N) bool, False for slots that are not negatives
+    (padding, or near-duplicates of the true chunk, `near_duplicates`). In-batch negatives come from other scenes,
+    so the paper's loss never has to separate the right chunk from a plausible wrong one in the same scene; these
+    do. The a->f direction is unchanged (an extra chunk has no context of its own).
     """
     _check(context, actions)
     rank, _ = _world()
@@ -130,6 +164,13 @@ def info_nce(
         # (a -inf logit contributes exp(-inf) = 0) instead of pushing it away.
         logits_fa = logits_fa.masked_fill(excluded[0], float("-inf"))
         logits_af = logits_af.masked_fill(excluded[1], float("-inf"))
+    if extra_actions is not None:
+        extra = logit_scale * torch.einsum("bd,bnd->bn", _wide(context), _wide(_check_extra(extra_actions, context)))
+        if extra_mask is not None:
+            if extra_mask.shape != extra.shape:
+                raise ValueError(f"extra_mask must be (B, N) = {tuple(extra.shape)}, got {tuple(extra_mask.shape)}")
+            extra = extra.masked_fill(~extra_mask.to(device=extra.device, dtype=torch.bool), float("-inf"))
+        logits_fa = torch.cat([logits_fa, extra], dim=1)  # (B, G + N); the target column index is unchanged
     targets = torch.arange(batch, device=context.device) + offset
     return (F.cross_entropy(logits_fa, targets) + F.cross_entropy(logits_af, targets)) / 2
 
