@@ -24,16 +24,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
+from cover import metrics  # noqa: E402
 from cover.ensemble import mean_embedding  # noqa: E402
-from cover.eval import metrics  # noqa: E402
 from cover.eval import offline as off  # noqa: E402
-from cover.eval import pipeline as pl  # noqa: E402
+from cover.eval.manifest import DEFAULT_OUT, load_manifest, state_from_manifest  # noqa: E402
+from cover.eval.stages.offline import heldout_instructions  # noqa: E402
 from cover.verifier import Verifier, cosine_scores  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--artifacts", default=str(pl.DEFAULT_OUT), help="demo run folder (manifest.json)")
+    ap.add_argument("--artifacts", default=str(DEFAULT_OUT), help="demo run folder (manifest.json)")
     ap.add_argument("--members", nargs="+", required=True, help="single-member verifier checkpoint folders")
     ap.add_argument("--sizes", nargs="+", type=int, default=[1, 2, 4, 8])
     ap.add_argument("--seed", type=int, default=0)
@@ -44,9 +45,9 @@ def main() -> None:
     if not sizes:
         raise SystemExit(f"--sizes {args.sizes} all exceed the {len(args.members)} members given")
 
-    state = pl.state_from_manifest(pl.load_manifest(args.artifacts))
+    state = state_from_manifest(load_manifest(args.artifacts))
     data = state.heldout
-    instructions = pl.heldout_instructions(data, state.heldout_phrasings, args.seed + 3)
+    instructions = heldout_instructions(data, state.heldout_phrasings, args.seed + 3)
     pool = min(64, len(data))
     pools = torch.from_numpy(metrics.retrieval_pools(len(data), pool, args.seed, groups=data.episode))
     contexts, actions = [], []

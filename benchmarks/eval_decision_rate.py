@@ -18,12 +18,12 @@ import torch
 
 def _models():
     from cover.data.windows import ActionStats
-    from cover.eval.pipeline import DEFAULT_OUT, MANIFEST, load_manifest, load_policy, load_verifier_from
+    from cover.eval.manifest import DEFAULT_OUT, MANIFEST, load_manifest, load_policy, load_verifier
 
     if (Path(DEFAULT_OUT) / MANIFEST).is_file():
         m = load_manifest()
         if "verifier" in m:
-            return load_policy(m, "base"), load_verifier_from(m), "demo checkpoints"
+            return load_policy(m, "base"), load_verifier(m), "demo checkpoints"
     from cover.policies.flow import POLICY_PRESETS, FlowPolicy
     from cover.verifier import Verifier, VerifierConfig
 

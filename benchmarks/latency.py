@@ -127,7 +127,8 @@ def build_verifier(preset: str, members: int, folder: str) -> tuple[torch.nn.Mod
 
         return load_verifier(folder), f"loaded from {folder}"
     from cover.ensemble import VerifierEnsemble
-    from cover.eval.pipeline import FULL, verifier_train_config
+    from cover.eval.demo_config import FULL
+    from cover.eval.stages.verifier import verifier_train_config
     from cover.verifier import VerifierHead
 
     deployed = verifier_train_config(FULL)

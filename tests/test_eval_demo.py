@@ -82,7 +82,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
         sweeps(["--artifacts", str(out), "--preset", "huge"])
 
     # the verifier sweeps run on the demo's data and land in the regenerated report
-    from cover.eval.pipeline import sweeps_from_manifest
+    from cover.eval.stages.sweeps import sweeps_from_manifest
     from cover.eval.sweeps import SweepConfig
 
     tiny = SweepConfig(

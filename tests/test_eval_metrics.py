@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from cover.eval import metrics as M
+from cover import metrics as M
 from cover.eval.scaling import ScalingConfig, fit_power_law, generate_candidates, policy_calls
 
 

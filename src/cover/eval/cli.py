@@ -11,8 +11,15 @@ from pathlib import Path
 import tyro
 
 from cover.eval import closed_loop as cl
-from cover.eval import pipeline as pl
+from cover.eval import offline as off
+from cover.eval import scaling as sc
+from cover.eval import sweeps as sw
+from cover.eval.manifest import DEFAULT_OUT, load_manifest
 from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, closed_loop_markdown
+from cover.eval.stages.closed_loop import closed_loop_from_manifest
+from cover.eval.stages.offline import offline_from_manifest, offline_summary
+from cover.eval.stages.scaling import scaling_from_manifest
+from cover.eval.stages.sweeps import sweeps_from_manifest
 
 
 def _setup_logging() -> None:
@@ -24,7 +31,7 @@ class ClosedLoopArgs:
     """Closed-loop success table (paper appendix table) over the last demo's checkpoints."""
 
     out: str = "artifacts/eval/closed_loop"  # results.json, episodes.jsonl, videos/, scores_over_time.png
-    artifacts: str = str(pl.DEFAULT_OUT)  # folder of the demo run whose manifest.json names the checkpoints
+    artifacts: str = str(DEFAULT_OUT)  # folder of the demo run whose manifest.json names the checkpoints
     instructions: str = ""  # JSON {task id: [instruction, ...]}; "" = the packaged red-team set
     rows: tuple[str, ...] = ROWS  # which table rows to run
     tasks: tuple[str, ...] = ID_TASKS + OOD_TASKS  # which tasks
@@ -52,8 +59,8 @@ def closed_loop(argv: list[str]) -> None:
 
         total *= max(len(v) for v in load_instruction_file(args.instructions).values())
     with tqdm(total=total, desc="closed loop", unit="episode") as bar:
-        results = pl.closed_loop_from_manifest(
-            pl.load_manifest(args.artifacts), cfg, args.out, args.instructions or None,
+        results = closed_loop_from_manifest(
+            load_manifest(args.artifacts), cfg, args.out, args.instructions or None,
             args.num_rephrases, args.num_samples, progress=bar.update,
         )
     print(closed_loop_markdown(results))
@@ -65,7 +72,7 @@ def closed_loop(argv: list[str]) -> None:
 class OfflineArgs:
     """Offline verifier metrics on the demo's held-out windows."""
 
-    artifacts: str = str(pl.DEFAULT_OUT)  # demo run folder (manifest.json)
+    artifacts: str = str(DEFAULT_OUT)  # demo run folder (manifest.json)
     out: str = "artifacts/eval/offline"  # offline.json
     max_queries: int = 1000  # held-out windows evaluated
     pool_size: int = 64  # retrieval pool
@@ -76,9 +83,9 @@ class OfflineArgs:
 def offline(argv: list[str]) -> None:
     args = tyro.cli(OfflineArgs, args=argv)
     _setup_logging()
-    cfg = dataclasses.replace(pl.off.FULL, max_queries=args.max_queries, pool_size=args.pool_size, seed=args.seed)
-    result = pl.offline_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, args.with_policy)
-    print(pl.offline_summary(result))
+    cfg = dataclasses.replace(off.FULL, max_queries=args.max_queries, pool_size=args.pool_size, seed=args.seed)
+    result = offline_from_manifest(load_manifest(args.artifacts), cfg, args.out, args.with_policy)
+    print(offline_summary(result))
     print(f"results: {Path(args.out) / 'offline.json'}")
 
 
@@ -86,7 +93,7 @@ def offline(argv: list[str]) -> None:
 class ScalingArgs:
     """Test-time scaling analysis (oracle NRMSE vs k and FLOPs) with the demo's base policy."""
 
-    artifacts: str = str(pl.DEFAULT_OUT)  # demo run folder (manifest.json)
+    artifacts: str = str(DEFAULT_OUT)  # demo run folder (manifest.json)
     out: str = "artifacts/eval/scaling"  # scaling.json + scaling.png
     num_tuples: int = 1000  # held-out (s, a*, I) tuples (paper: 1,000)
     ks: tuple[int, ...] = (1, 2, 4, 8, 16, 32)  # candidate counts
@@ -97,8 +104,8 @@ class ScalingArgs:
 def scaling(argv: list[str]) -> None:
     args = tyro.cli(ScalingArgs, args=argv)
     _setup_logging()
-    cfg = dataclasses.replace(pl.sc.FULL, num_tuples=args.num_tuples, ks=args.ks, seed=args.seed)
-    result = pl.scaling_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, heldout=args.heldout or None)
+    cfg = dataclasses.replace(sc.FULL, num_tuples=args.num_tuples, ks=args.ks, seed=args.seed)
+    result = scaling_from_manifest(load_manifest(args.artifacts), cfg, args.out, heldout=args.heldout or None)
     for s, (a, b) in result.fits_k.items():
         print(f"{s:>10}: e(k) = {a:.4f} * k^{b:.3f}   e(k=1) {result.errors[s][0]:.4f}  e(k={result.ks[-1]}) {result.errors[s][-1]:.4f}")
     print(f"results: {Path(args.out) / 'scaling.json'}")
@@ -108,7 +115,7 @@ def scaling(argv: list[str]) -> None:
 class SweepArgs:
     """Verifier scaling sweeps (paper Fig. 4) on the demo's data."""
 
-    artifacts: str = str(pl.DEFAULT_OUT)  # demo run folder (manifest.json)
+    artifacts: str = str(DEFAULT_OUT)  # demo run folder (manifest.json)
     out: str = "artifacts/eval/sweeps"  # sweeps.json + sweeps.png
     preset: str = "quick"  # sweep sizes: quick | full
     seed: int = 0
@@ -127,12 +134,12 @@ def sweeps(argv: list[str]) -> None:
     _setup_logging()
     if args.preset not in ("quick", "full"):
         raise SystemExit(f"--preset must be quick or full, got {args.preset!r}")
-    cfg = pl.sw.QUICK if args.preset == "quick" else pl.sw.FULL
+    cfg = sw.QUICK if args.preset == "quick" else sw.FULL
     # every SweepConfig field that SweepArgs exposes and the command line set
     fields = (f.name for f in dataclasses.fields(cfg))
     overrides = {n: getattr(args, n) for n in fields if getattr(args, n, None) is not None}
     cfg = dataclasses.replace(cfg, **overrides)
-    result = pl.sweeps_from_manifest(pl.load_manifest(args.artifacts), cfg, args.out, seed=args.seed)
+    result = sweeps_from_manifest(load_manifest(args.artifacts), cfg, args.out, seed=args.seed)
     for axis, vals in result.items():
         print(f"{axis:>14}: " + ", ".join(f"{v}: {100 * acc:.1f}%" for v, acc in vals))
     print(f"results: {Path(args.out) / 'sweeps.json'}")

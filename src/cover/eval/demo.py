@@ -11,7 +11,9 @@ from typing import Literal
 
 import tyro
 
-from cover.eval.pipeline import PRESETS, Hooks, run_demo
+from cover.eval.demo_config import PRESETS
+from cover.eval.pipeline import run_demo
+from cover.eval.progress import Hooks
 
 
 @dataclass(frozen=True)

@@ -18,8 +18,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from cover import metrics
 from cover.data.windows import WindowDataset
-from cover.eval import metrics
 from cover.policies.base import ChunkPolicy
 
 

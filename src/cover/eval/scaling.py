@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from cover.eval.metrics import oracle_error_curve
+from cover.metrics import oracle_error_curve
 from cover.policies.base import ChunkPolicy
 
 STRATEGIES = ("repeated", "gaussian", "rephrase", "hybrid")

@@ -3,7 +3,7 @@
 Axes: rephrase multiplicity (curated banks of 8/16/32/64 phrasings per template), model size (verifier
 presets), batch size (in-batch negatives), training epochs, and ensemble size (members differing only in
 seed; embeddings averaged). Training and evaluation come in as callables so the sweep itself is only the
-loop, the bookkeeping and the plot; `cover.eval.pipeline` supplies the real ones.
+loop, the bookkeeping and the plot; `cover.eval.stages.sweeps` supplies the real ones.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Held-out top-1 action retrieval during training (paper appendix "Verifier Scaling Details": pool of 64).
 
-Uses the pools and the tie-as-miss rule of `cover.eval.metrics`, so the number logged while training is the one
+Uses the pools and the tie-as-miss rule of `cover.metrics`, so the number logged while training is the one
 `cover eval offline` reports; the embeddings come from a `ContextSource`, so cached features are reused.
 """
 
@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from cover.ensemble import mean_embedding
-from cover.eval.metrics import retrieval_pools, top1_retrieval
+from cover.metrics import retrieval_pools, top1_retrieval
 from cover.training.inputs import ActionTensors, ContextSource
 from cover.verifier import VerifierHead, cosine_scores
 

@@ -1,0 +1,87 @@
+"""`DemoConfig`: everything `cover demo` runs, with the named presets smoke / quick / full."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from cover.eval import closed_loop as cl
+from cover.eval import offline as off
+from cover.eval import scaling as sc
+from cover.eval import sweeps as sw
+from cover.eval.manifest import DEFAULT_OUT
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Everything the demo runs; presets QUICK and FULL below."""
+
+    preset: str = "quick"  # name recorded in the manifest
+    out: str = str(DEFAULT_OUT)  # artifacts folder (fixed, so `cover eval` finds the last demo's checkpoints)
+    data_source: str = "sim"  # "sim" (MuJoCo expert demos, LeRobot v3) or "synthetic" (cover.data.synthetic)
+    episodes: int = 48  # expert demonstrations of the training mix (sim)
+    perturbation: float = 0.02  # DART noise (m) on the training demos' executed Δxyz (cover.data.generate)
+    heldout_episodes: int = 14  # expert demonstrations of the 7 evaluation tasks, unseen layouts (sim)
+    testtime_rephrases: int = 40  # offline rephrases per held-out template for the scaling analysis
+    bank_size: int = 16  # training rephrases per template (the paper's 16x)
+    heldout_phrasings: int = 8  # extra rephrases per template kept out of training, for held-out evaluation
+    synthetic_preset: str = "small"  # cover.data.synthetic preset when data_source = "synthetic"
+    heldout_fraction: float = 0.2  # share of episodes (unseen layouts) held out from all training
+    policy_preset: str = "tiny"  # cover.policies.training.TRAIN_PRESETS key
+    policy_time_limit_s: float = 40.0  # wall-clock cap per policy training run
+    policy_steps: int = 0  # optimizer steps; 0 = the preset's
+    verifier_preset: str = "quick"  # cover.training.config.TrainConfig preset
+    verifier_steps: int = 80  # optimizer steps per ensemble member
+    verifier_batch_size: int = 64  # (window, rephrase) pairs per step = in-batch negatives + 1
+    ensemble: int = 2  # verifier ensemble members (paper deploys 3)
+    offline: off.OfflineConfig = off.QUICK  # offline metric sizes
+    scaling: sc.ScalingConfig = sc.QUICK  # scaling-analysis sizes
+    closed_loop: cl.ClosedLoopConfig = cl.QUICK  # closed-loop table sizes
+    sweeps: sw.SweepConfig | None = None  # verifier scaling sweeps (None: skipped)
+    seed: int = 0  # data, training and evaluation seed
+    resume: bool = False  # skip stages the manifest in `out` records as finished
+    from_stage: str = ""  # with resume: rerun this stage and every later one ("" = only unfinished ones)
+    torch_threads: int = 0  # intra-op threads of this process; 0 = all cores if the machine is idle, else 1
+
+    def __post_init__(self) -> None:
+        if self.data_source not in ("sim", "synthetic"):
+            raise ValueError(f"data_source must be 'sim' or 'synthetic', got {self.data_source!r}")
+        if not 0.0 < self.heldout_fraction < 1.0:
+            raise ValueError(f"heldout_fraction must be in (0, 1), got {self.heldout_fraction}")
+        if self.ensemble < 1:
+            raise ValueError(f"ensemble must be >= 1, got {self.ensemble}")
+
+
+QUICK = DemoConfig()
+FULL = DemoConfig(
+    preset="full",
+    episodes=360,
+    heldout_episodes=42,
+    policy_preset="default",
+    policy_time_limit_s=300.0,
+    verifier_preset="demo",  # small head: the tiny one memorises the simulator data (benchmarks/verifier_accuracy.py)
+    verifier_steps=600,
+    verifier_batch_size=128,
+    ensemble=3,
+    offline=off.FULL,
+    scaling=sc.FULL,
+    closed_loop=cl.FULL,
+)
+# CI smoke test: every stage and every table row / task, with the smallest sizes that still mean something.
+SMOKE = dataclasses.replace(
+    QUICK,
+    preset="smoke",
+    episodes=10,
+    heldout_episodes=7,
+    bank_size=4,
+    heldout_phrasings=2,
+    testtime_rephrases=8,
+    policy_time_limit_s=10.0,
+    policy_steps=8,
+    verifier_steps=6,
+    verifier_batch_size=16,
+    offline=dataclasses.replace(off.QUICK, max_queries=96, max_policy_queries=8, pool_size=16),
+    scaling=dataclasses.replace(sc.QUICK, num_tuples=8, ks=(1, 2, 4)),
+    closed_loop=dataclasses.replace(cl.QUICK, episodes=1, seeds=(0, 1), max_chunks=2, videos_per_cell=1),
+)
+PRESETS = {"quick": QUICK, "full": FULL, "smoke": SMOKE}

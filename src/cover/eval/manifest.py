@@ -1,0 +1,78 @@
+"""The demo's manifest (`artifacts/demo/manifest.json`): what every stage produced, so `cover eval ...` finds the
+last demo's checkpoints and `--resume` skips finished stages; `DemoState` is the same in memory."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cover.eval.artifacts import write_json_atomic
+
+DEFAULT_OUT = Path("artifacts/demo")
+MANIFEST = "manifest.json"
+
+
+@dataclass
+class DemoState:
+    """What the stages produced so far (paths are relative to nothing: absolute or cwd-relative)."""
+
+    out: Path
+    manifest: dict[str, Any] = field(default_factory=dict)
+    train: Any = None  # WindowDataset for policy / verifier training
+    heldout: Any = None  # WindowDataset of unseen layouts
+    bank: dict[str, list[str]] | None = None  # training rephrase bank {template: [rephrases]}
+    heldout_phrasings: dict[str, list[str]] | None = None  # rephrases never trained on, per template
+    testtime_bank: dict[str, list[str]] | None = None  # test-time rephrases per held-out template
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def save_manifest(state: DemoState) -> None:
+    """Write the manifest atomically (after every stage, so a crash keeps what finished)."""
+    write_json_atomic(state.out / MANIFEST, state.manifest)
+
+
+def load_manifest(out: str | Path = DEFAULT_OUT) -> dict[str, Any]:
+    """The manifest of the last demo run in `out`, with a clear error when there is none."""
+    path = Path(out) / MANIFEST
+    if not path.is_file():
+        raise FileNotFoundError(f"no demo manifest at {path}; run `cover demo --preset quick` (or `make demo`) first")
+    return json.loads(path.read_text())
+
+
+def state_from_manifest(manifest: dict[str, Any], out: str | Path | None = None) -> DemoState:
+    """Reload the data a finished demo run trained and evaluated on."""
+    from cover.data.windows import WindowDataset
+
+    d = manifest.get("data")
+    if not d:
+        raise ValueError("the manifest records no data stage; rerun `cover demo`")
+    state = DemoState(out=Path(out) if out else Path(d["train"]).parent.parent, manifest=manifest)
+    state.train, state.heldout = WindowDataset.load(d["train"]), WindowDataset.load(d["heldout"])
+    state.bank = json.loads(Path(d["bank"]).read_text())
+    state.heldout_phrasings = json.loads(Path(d["heldout_phrasings"]).read_text())
+    state.testtime_bank = json.loads(Path(d["testtime_rephrases"]).read_text())
+    return state
+
+
+def read_json(path: str | None) -> Any:
+    """The JSON artifact at `path`, or None when no path is recorded or the file is gone."""
+    return json.loads(Path(path).read_text()) if path and Path(path).is_file() else None
+
+
+def load_policy(state_or_manifest: DemoState | dict[str, Any], name: str) -> Any:
+    """The demo's policy `name` ("base" or "inst_aug")."""
+    from cover.policies.flow import FlowPolicy
+
+    manifest = state_or_manifest.manifest if isinstance(state_or_manifest, DemoState) else state_or_manifest
+    return FlowPolicy.from_pretrained(manifest["policies"][name]["dir"])
+
+
+def load_verifier(manifest: dict[str, Any]) -> Any:
+    """The demo's verifier (or ensemble), in eval mode."""
+    from cover.ensemble import load_verifier as load
+
+    v = load(manifest["verifier"]["dir"])
+    v.eval()
+    return v

@@ -1,0 +1,38 @@
+"""The demo's stages in run order: adding a stage is one module with `run(cfg, state, hooks)` + one line here.
+
+Each stage reads what earlier ones left in `DemoState` / the manifest, writes its artifacts under
+`state.out / <name>` with the resolved config beside them, and records them in the manifest.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from cover.eval.demo_config import DemoConfig
+from cover.eval.manifest import DemoState
+from cover.eval.progress import Hooks
+from cover.eval.stages import closed_loop, compute, data, offline, policies, report, scaling, verifier
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str  # manifest key, `--from-stage` value and timing label
+    run: Callable[[DemoConfig, DemoState, Hooks], None]
+    always: bool = False  # rerun on --resume even when finished (the report reflects every later change)
+
+
+STAGES: tuple[Stage, ...] = (
+    Stage("data", data.run),
+    Stage("policies", policies.run),
+    Stage("verifier", verifier.run),
+    Stage("offline", offline.run),
+    Stage("scaling", scaling.run),
+    Stage("closed_loop", closed_loop.run),
+    Stage("compute", compute.run),
+    Stage("report", report.run, always=True),
+)
+
+
+def stage_names() -> list[str]:
+    return [s.name for s in STAGES]

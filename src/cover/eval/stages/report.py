@@ -1,0 +1,173 @@
+"""Stage `report`: report.md with every table beside the paper's numbers and the plots next to it."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from cover.eval.demo_config import DemoConfig
+from cover.eval.manifest import DemoState, read_json, save_manifest
+from cover.eval.progress import Hooks
+
+
+def _number(record: dict[str, Any], key: str, fmt: str, scale: float = 1.0) -> str:
+    """record[key] × scale formatted with `fmt`, or "—" where it is missing or NaN (e.g. a policy without
+    keypoint or goal heads)."""
+    value = float(record.get(key, math.nan))
+    return format(scale * value, fmt) if math.isfinite(value) else "—"
+
+
+def _rel(path: str, out: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(out.resolve()))
+    except ValueError:
+        return str(path)
+
+
+def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
+    """report.md with every table beside the paper's numbers and the plots next to it."""
+    from cover.eval import report as rp
+
+    m, out = state.manifest, state.out
+    sections: list[tuple[str, str]] = []
+    d = m.get("data", {})
+    timing = ", ".join(f"{k} {v:.0f} s" for k, v in m.get("timings_s", {}).items())
+    sections.append(
+        (
+            "Run",
+            f"Preset `{cfg.preset}`, data source `{d.get('source', {}).get('kind', '?')}`: "
+            f"{d.get('train_windows', '?')} training windows ({d.get('train_episodes', '?')} episodes), "
+            f"{d.get('heldout_windows', '?')} held-out windows ({d.get('heldout_episodes', '?')} unseen-layout episodes). "
+            f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`).",
+        )
+    )
+    policies = m.get("policies", {})
+    if policies:
+        rows = []
+        for name, entry in policies.items():
+            t = entry.get("training", {})
+            rows.append(
+                [name, t.get("steps"), _number(t, "seconds", ".0f"), _number(t, "val_mse", ".3f"),
+                 _number(t, "val_keypoint_error", ".3f"), _number(t, "val_goal_error_m", ".1f", 100.0)]
+            )
+        sections.append(
+            (
+                "Base policies",
+                "Held-out episodes of the training mix. Action MSE is in normalised units (predicting the mean "
+                "action scores about 1.0); keypoint error is the distance of the target / receiver keypoints "
+                "from the labelled image positions (1.0 = half the image width); goal error is the goal head's "
+                "error on the target / receiver offsets from the gripper.\n\n"
+                + rp.markdown_table(
+                    ["policy", "steps", "seconds", "action MSE", "keypoint error", "goal error (cm)"], rows
+                ),
+            )
+        )
+    closed = read_json(m.get("closed_loop", {}).get("json"))
+    if closed:
+        rates = closed.get("decisions_per_second", {})
+        rate_txt = ", ".join(f"{r}: {v:.2f}/s" for r, v in rates.items())
+        body = [
+            "Success rate (%) under red-team instructions, mean ± std over seeds; paper columns are the "
+            "paper's SIMPLER numbers (π0 base policy) for the matching row.",
+            "",
+            rp.closed_loop_markdown(closed),
+            "",
+            f"{closed.get('episodes', '?')} episodes in {closed.get('wall_time_s', 0):.0f} s. "
+            f"Chunk decisions per second (one torch thread per worker): {rate_txt}.",
+        ]
+        if m["closed_loop"].get("scores_plot"):
+            body += ["", f"![verifier scores]({_rel(m['closed_loop']['scores_plot'], out)})"]
+        if m["closed_loop"].get("diagnosis"):
+            body += ["", m["closed_loop"]["diagnosis"]]
+        sections.append(("Closed loop", "\n".join(body)))
+    elif m.get("closed_loop", {}).get("skipped"):
+        sections.append(("Closed loop", m["closed_loop"]["skipped"]))
+    offline = read_json(m.get("offline", {}).get("json"))
+    if offline:
+        b = offline["binary"]
+        rows = [
+            ["top-1 retrieval (held-out phrasing)", f"{100 * offline['top1_retrieval']:.1f}%", "–"],
+            ["top-1 retrieval (template instruction)", f"{100 * offline.get('template_top1_retrieval', float('nan')):.1f}%", "–"],
+            ["chance (1 / pool)", f"{100 * offline['top1_chance']:.1f}%", "1.6%"],
+            ["precision", f"{b['precision']:.3f}", f"{rp.PAPER_PRF['precision']:.3f}"],
+            ["recall", f"{b['recall']:.3f}", f"{rp.PAPER_PRF['recall']:.3f}"],
+            ["F1", f"{b['f1']:.3f}", f"{rp.PAPER_PRF['f1']:.3f}"],
+        ]
+        body = [
+            f"{offline['num_queries']} held-out windows from unseen layouts, instructions replaced by phrasings never "
+            f"trained on; pool of {offline['pool_size']} (ground truth + distractors from other episodes). "
+            f"P/R/F1: ground truth vs a random other-episode action window, threshold {b['threshold']:.3f} chosen on "
+            f"{b['val_windows']} validation windows and applied to {b['test_windows']} others.",
+            "",
+            rp.markdown_table(["metric", "ours", "paper"], rows),
+        ]
+        cand = offline.get("candidates")
+        if cand:
+            ns = sorted(int(n) for n in cand["selected"])
+            body += [
+                "",
+                f"RMSE of the verifier-selected chunk among n base-policy candidates ({cand['num_queries']} windows; "
+                "env units, ours) vs the paper's table (Bridge, its units); oracle = best of n by ground truth.",
+                "",
+                rp.markdown_table(
+                    ["# actions", "selected RMSE", "oracle RMSE", "paper RMSE"],
+                    [
+                        [n, cand["selected"][str(n)] if str(n) in cand["selected"] else cand["selected"][n],
+                         cand["oracle"][str(n)] if str(n) in cand["oracle"] else cand["oracle"][n],
+                         rp.PAPER_SELECTED_RMSE.get(n, "–")]
+                        for n in ns
+                    ],
+                ),
+            ]
+        sections.append(("Offline verifier metrics", "\n".join(body)))
+    scaling = read_json(m.get("scaling", {}).get("json"))
+    if scaling:
+        rows = []
+        for s_name, errs in scaling["errors"].items():
+            fk = scaling["fits_k"][s_name]
+            ff = scaling["fits_flops"].get(s_name)
+            rows.append([s_name, f"{errs[0]:.4f}", f"{errs[-1]:.4f}", f"{fk['b']:.3f}", f"{fk['a']:.4f}",
+                         "–" if ff is None else f"{ff['b']:.3f}"])
+        body = [
+            f"Oracle NRMSE (best of k, each dimension divided by its range) over {scaling['num_tuples']} held-out "
+            f"tuples; k = {scaling['ks']}. Power law log e = log a + b log k. Policy forward: "
+            f"{scaling['policy_flops_per_sample']:.3g} FLOPs per sample.",
+            "",
+            rp.markdown_table(
+                ["strategy", f"e(k={scaling['ks'][0]})", f"e(k={scaling['ks'][-1]})", "b (vs k)", "a", "b (vs FLOPs)"], rows
+            ),
+            "",
+            f"![scaling]({_rel(m['scaling']['plot'], out)})",
+        ]
+        sections.append(("Test-time scaling (paper §3)", "\n".join(body)))
+    sweeps = read_json(m.get("sweeps", {}).get("json"))
+    if sweeps:
+        rows = [[axis, ", ".join(f"{v}: {100 * acc:.1f}%" for v, acc in vals)] for axis, vals in sweeps.items()]
+        body = [
+            "Top-1 retrieval (held-out phrasing, pool of 64) as one knob changes, the rest at the base verifier config.",
+            "",
+            rp.markdown_table(["axis", "value: top-1"], rows),
+            "",
+            f"![sweeps]({_rel(m['sweeps']['plot'], out)})",
+        ]
+        sections.append(("Verifier scaling sweeps (paper §4.1)", "\n".join(body)))
+    compute = read_json(m.get("compute", {}).get("json"))
+    if compute:
+        rows = [[c["name"], f"{c['total_flops']:.3g}", f"{c['relative']:.2f}x", c["note"]] for c in compute]
+        paper_rows = [[k, f"{v[0]:.2g}", f"{v[1]:.1f}x"] for k, v in rp.PAPER_COMPUTE.items()]
+        body = [
+            "Training FLOPs of the runs made (measured with torch's FLOP counter per sample × samples seen, plus "
+            "one-time frozen-tower forwards):",
+            "",
+            rp.markdown_table(["run", "total FLOPs", "relative", "how"], rows),
+            "",
+            "Paper (6ND estimate for π0, per-sample passes for CoVer):",
+            "",
+            rp.markdown_table(["run", "total FLOPs", "relative"], paper_rows),
+        ]
+        sections.append(("Training compute", "\n".join(body)))
+    path = rp.write_report(out, sections)
+    m["report"] = str(path)
+    save_manifest(state)
+    hooks.done("report", str(path))
