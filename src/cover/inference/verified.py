@@ -36,6 +36,9 @@ Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian
 MODES: tuple[str, ...] = get_args(Mode)
 VERIFIED_MODES = frozenset({"cover", "flat", "gated", "softmax", "gaussian"})  # modes that need a verifier
 NOISE_KEY = "noise"  # optional (T, A) flow noise in an observation, honoured by mode "base"
+# Optional int in an observation: how many leading steps of the previously returned chunk the robot executed
+# before this observation (openpi-style clients often run a prefix). Absent = all of them.
+EXECUTED_KEY = "executed_steps"
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,7 @@ class VerifiedPolicy:
         self._v_history = spec.history if spec is not None else 0
         self._v_chunk = spec.chunk if spec is not None else policy.chunk_size
         self._history = _History(self._v_history, policy.action_dim)
+        self._pending: np.ndarray | None = None  # last returned chunk; enters h_t once we know what ran
         self._instruction: str | None = None
         self.rephrases: list[str] = []
         self._random_k = 0
@@ -176,11 +180,13 @@ class VerifiedPolicy:
             "action_dim": self.policy.action_dim,
             "chunk_size": self.policy.chunk_size,
             "accepts_noise": self.config.mode == "base",
+            "accepts_executed_steps": True,
         }
 
     def reset(self, instruction: str | None = None, first_obs: dict[str, Any] | None = None) -> None:
         """Start an episode: clear h_t; boot now when the instruction is known, else at the first `infer`."""
         self._history.clear()
+        self._pending = None
         self._instruction = None
         self.rephrases = []
         self.policy.reset()
@@ -202,6 +208,7 @@ class VerifiedPolicy:
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         """One chunk boundary: obs {"observation/image", "observation/state", "prompt"} -> chosen chunk + trace."""
         images, states, prompt = as_batch(obs)
+        self._commit_executed(obs.get(EXECUTED_KEY))
         if prompt != self._instruction:
             if self._instruction is not None:
                 logger.info("instruction changed to %r: re-running boot (history kept)", prompt)
@@ -215,10 +222,28 @@ class VerifiedPolicy:
             out = self._gaussian(images, states, prompt)
         else:
             out = self._search(images, states, prompt)
-        self._history.push(out["actions"])
+        if not np.isfinite(out["actions"]).all():  # never hand a robot NaN / inf, nor keep it in h_t
+            raise ValueError(f"the {mode!r} policy produced non-finite actions; refusing to return them")
+        self._pending = out["actions"]
         if self.monitor is not None and out["score"] is not None:
             self.monitor.record(out["scores"], out["k"], out["j"], out["rephrase"], out["score"])
         return out
+
+    def _commit_executed(self, executed: Any | None) -> None:
+        """h_t gets the executed prefix of the last returned chunk (all of it when the robot does not say)."""
+        pending = self._pending
+        n = len(pending) if pending is not None else 0
+        if executed is not None:
+            if isinstance(executed, (bool, np.bool_)) or not isinstance(executed, (int, np.integer)):
+                raise TypeError(f"{EXECUTED_KEY!r} must be an int, got {type(executed).__name__}")
+            if not 0 <= int(executed) <= n:
+                raise ValueError(
+                    f"{EXECUTED_KEY!r} must be in [0, {n}] (the last chunk's length), got {executed}"
+                )
+            n = int(executed)
+        self._pending = None
+        if pending is not None:
+            self._history.push(pending[:n])
 
     # ----------------------------------------------------------------------------------------------- boot
 
