@@ -174,3 +174,77 @@ def test_image_keypoints_land_on_the_named_target_and_receiver():
     finally:
         seg.close()
         env.close()
+
+
+def _trace(env, actions):
+    """Everything a step exposes, plus the raw MuJoCo state and derived body poses, for bitwise comparison."""
+    out = []
+    for a in actions:
+        obs, reward, terminated, truncated, info = env.step(a)
+        d = env.scene.data
+        out.append(
+            (obs["image"], obs["state"], reward, terminated, truncated, info["grasped"], info["success"],
+             d.qpos.copy(), d.qvel.copy(), d.xpos.copy(), d.xquat.copy(), env.object_positions())
+        )
+    return out
+
+
+def _assert_same_trace(a, b):
+    assert len(a) == len(b)
+    for step, (x, y) in enumerate(zip(a, b)):
+        for i, (u, v) in enumerate(zip(x, y)):
+            assert np.array_equal(np.asarray(u), np.asarray(v)), f"step {step}, item {i} differs after restore"
+
+
+def test_restore_continues_bit_identically_across_grasp_release_and_reset():
+    """A snapshot restored after a detour (a grasp, a release, even another episode) steps exactly as if the env
+    had never left it: same images, states, events and MuJoCo state, bit for bit."""
+    import copy
+
+    from cover.sim.expert import Phase, ScriptedExpert
+
+    detour, reference = TabletopEnv("carrot_on_plate"), TabletopEnv("carrot_on_plate")
+    try:
+        for e in (detour, reference):
+            e.reset(seed=5)
+        expert = ScriptedExpert()
+        while detour.grasped is None:  # the expert until it holds the carrot, both envs in step
+            if expert.phase == Phase.DESCEND:  # the last of these snapshots is the step before the gripper closes
+                before_grasp, expert_before = detour.snapshot(), copy.deepcopy(expert)
+                reference_before = reference.snapshot()
+            a = expert.act(detour)
+            detour.step(a)
+            reference.step(a)
+        assert detour.grasped == "carrot"
+        holding, expert_holding = detour.snapshot(), copy.deepcopy(expert)
+
+        # detour 1: open (the weld goes), wander, then come back to the held state
+        rng = np.random.default_rng(0)
+        _trace(detour, rng.uniform(detour.action_space.low, detour.action_space.high, size=(4, 7)))
+        assert detour.grasped is None
+        detour.restore(holding)
+        assert detour.grasped == "carrot" and detour.scene.data.eq_active[detour.scene.weld_id["carrot"]] == 1
+        moves = [copy.deepcopy(expert_holding).act(detour)] + [np.array([0.01, 0, 0.02, 0, 0, 0.05, 0.0])] * 3
+        _assert_same_trace(_trace(detour, moves), _trace(reference, moves))
+
+        # detour 2: another episode altogether, then back to before the grasp (restore twice from one snapshot)
+        detour.reset(seed=99)
+        for _ in range(2):
+            detour.restore(before_grasp)
+            reference.restore(reference_before)
+            e1, e2 = copy.deepcopy(expert_before), copy.deepcopy(expert_before)
+            a, b = [], []
+            for _ in range(6):
+                a += _trace(detour, [e1.act(detour)])
+                b += _trace(reference, [e2.act(reference)])
+            _assert_same_trace(a, b)
+            assert detour.grasped == "carrot"
+    finally:
+        detour.close()
+        reference.close()
+
+
+def test_restore_rejects_what_is_not_a_snapshot(env):
+    env.reset(seed=0)
+    with pytest.raises(TypeError, match="EnvSnapshot"):
+        env.restore({"qpos": 0})

@@ -20,14 +20,15 @@ relative pose) and follows it, colliding with the world as usual; opening the gr
 Closing away from every object grasps nothing; a closed gripper moved into an object does not pick it up.
 
 Layouts are drawn from the episode seed (`reset(seed=...)`); the same seed gives bitwise-identical
-observations. `env.unwrapped` exposes privileged state (object poses, grasp) for the scripted expert and tests.
+observations. `env.unwrapped` exposes privileged state (object poses, grasp, `scene_objects`) for the scripted
+expert, data labels and tests, and `snapshot()` / `restore()` for imagining futures from the current state.
 """
 
 from __future__ import annotations
 
 import math
 import weakref
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gymnasium as gym
@@ -78,6 +79,30 @@ class EnvConfig:
 
 DEFAULT = EnvConfig()
 BLIND = EnvConfig(render_observations=False)  # scripted-expert statistics without the rendering cost
+
+
+# model fields the env and its scene change at run time (the rest of MjModel is fixed once compiled): the grasp
+# welds' relative poses (`Scene.attach`), finger positions (`set_fingers`), gravity compensation of parked or
+# teleported bodies, and what `Scene.reset` lays out (receptacle poses, hidden geoms, sleep policies)
+MUTABLE_MODEL_FIELDS = ("eq_data", "geom_pos", "body_gravcomp", "body_pos", "body_quat", "geom_group", "tree_sleep_policy")
+
+
+@dataclass
+class EnvSnapshot:
+    """Everything `TabletopEnv.step` depends on, copied: restore it and stepping continues bit-identically.
+
+    `state` is MuJoCo's full integration state (`mj_getState` with `mjSTATE_INTEGRATION`: time, qpos, qvel,
+    warm start, mocap pose, active welds, ...), a compact record to compare snapshots by. `restore` copies
+    back the whole MjData (`data`) instead of calling `mj_setState`, because the env and the expert read
+    quantities derived from the state *before* the last substep's integration (body poses `xpos`, `xquat`):
+    `mj_setState` + `mj_forward` would recompute them one substep later, close but not bit-identical.
+    """
+
+    state: np.ndarray  # (mj_stateSize(mjSTATE_INTEGRATION),) float64
+    data: Any  # mujoco.MjData copy
+    model: dict[str, np.ndarray]  # copies of MUTABLE_MODEL_FIELDS
+    env: dict[str, Any] = field(default_factory=dict)  # task, grasped, ee_pos, ee_rpy, opening, _steps, _success
+    active: tuple[str, ...] = ()  # the scene's laid-out objects
 
 
 def validate_action(action: Any) -> np.ndarray:
@@ -281,6 +306,51 @@ class TabletopEnv(gym.Env):
             self.grasped = None
         self.scene.set_object_pose(name, np.asarray(pos, float), None if quat is None else np.asarray(quat, float))
         self._success = task_success(self.task, self.scene, self.grasped)
+
+    # ---- snapshot / restore (privileged: imagined rollouts, counterfactual labels, oracle diagnostics) ----
+    def snapshot(self, reuse: EnvSnapshot | None = None) -> EnvSnapshot:
+        """A copy of the full simulation state; `restore` it to continue exactly from here.
+
+        `reuse`: an earlier snapshot of this env to overwrite instead of allocating a new MjData (about 1 ms,
+        more than a step), for loops that snapshot again and again.
+        """
+        m, d = self.scene.model, self.scene.data
+        size = mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION)
+        fresh = reuse is None or reuse.state.shape != (size,)
+        state = np.empty(size) if fresh else reuse.state
+        mujoco.mj_getState(m, d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        data = mujoco.MjData(m) if fresh else reuse.data
+        mujoco.mj_copyData(data, m, d)
+        attrs = {
+            "task": self.task,
+            "grasped": self.grasped,
+            "ee_pos": self.ee_pos.copy(),
+            "ee_rpy": self.ee_rpy.copy(),
+            "opening": self.opening,
+            "_steps": self._steps,
+            "_success": self._success,
+        }
+        model = {name: getattr(m, name).copy() for name in MUTABLE_MODEL_FIELDS}
+        return EnvSnapshot(state=state, data=data, model=model, env=attrs, active=self.scene.active)
+
+    def restore(self, snap: EnvSnapshot) -> None:
+        """Put the simulation back to `snap` (taken from this env); the snapshot stays valid for further restores."""
+        if not isinstance(snap, EnvSnapshot):
+            raise TypeError(f"restore needs an EnvSnapshot from TabletopEnv.snapshot(), got {type(snap).__name__}")
+        m, d = self.scene.model, self.scene.data
+        if snap.state.shape != (mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_INTEGRATION),):
+            raise ValueError("the snapshot was taken from another model; restore it into the env it came from")
+        for name, value in snap.model.items():
+            getattr(m, name)[...] = value
+        mujoco.mj_copyData(d, m, snap.data)
+        self.task = snap.env["task"]
+        self.grasped = snap.env["grasped"]
+        self.ee_pos = snap.env["ee_pos"].copy()
+        self.ee_rpy = snap.env["ee_rpy"].copy()
+        self.opening = snap.env["opening"]
+        self._steps = snap.env["_steps"]
+        self._success = snap.env["_success"]
+        self.scene.active = snap.active
 
     # ---- internals ----
     def _graspable(self) -> str | None:
