@@ -12,7 +12,6 @@ import pytest
 import torch
 
 from cover.inference.monitor import ScoreMonitor
-from cover.inference.selection import select_flat, select_hierarchical
 from cover.inference.verified import VerifiedPolicy, VerifyConfig
 from cover.policies.base import Agent
 from cover.rephrase.boot import FixedRephrases
@@ -154,17 +153,53 @@ def test_one_batched_call_of_k_times_m_per_chunk_boundary():
     )
 
 
+def _expected_grid(policy: FakePolicy, call: int, k: int, m: int) -> np.ndarray:
+    """FakeVerifier's rule applied by hand to the chunks the policy returned: -|mean(chunk) - TARGET|."""
+    chunks = policy.calls[call]["out"].numpy()
+    return -np.abs(chunks.mean(axis=(1, 2)) - TARGET).reshape(k, m)
+
+
 def test_scores_use_the_original_instruction_and_select_hierarchically():
     agent, policy, verifier = make(k=4, m=3)
     agent.reset()
     out = agent.infer(obs())
     assert [c["instructions"] for c in verifier.context_calls] == [[ORIGINAL]]
     assert verifier.context_calls[0]["shape"] == (1, 8, 8, 3)
-    grid = out["scores"]
-    assert (out["k"], out["j"]) == select_hierarchical(torch.from_numpy(grid))
-    assert out["k"] == 2 and out["rephrase"] == REPHRASES[2]  # the rephrase whose chunks sit at TARGET
-    chosen = policy.calls[0]["out"][out["k"] * 3 + out["j"]]
-    assert np.array_equal(out["actions"], chosen.numpy()) and out["score"] == pytest.approx(grid[2, out["j"]])
+    grid = _expected_grid(policy, 0, 4, 3)
+    np.testing.assert_allclose(out["scores"], grid, rtol=0, atol=1e-5)
+    k = int(np.argmax(grid.mean(axis=1)))  # naive reference of Alg. 2: best mean row, then its best chunk
+    j = int(np.argmax(grid[k]))
+    assert (out["k"], out["j"]) == (k, j) and k == 2  # the rephrase whose chunks sit at TARGET
+    assert out["rephrase"] == REPHRASES[2]
+    chosen = policy.calls[0]["out"][k * 3 + j]
+    assert np.array_equal(out["actions"], chosen.numpy()) and out["score"] == pytest.approx(grid[k, j], abs=1e-5)
+
+
+class FrameVerifier(FakeVerifier):
+    """Context = the frame's mean pixel value, so a stale frame gives different scores; records every frame."""
+
+    def __init__(self):
+        super().__init__()
+        self.frames: list[torch.Tensor] = []
+
+    def encode_context(self, images, instructions):
+        self.frames.append(images.clone())
+        return torch.stack([images.float().mean(), torch.tensor(0.0)])[None]
+
+
+def test_each_step_scores_against_the_context_of_its_own_frame():
+    verifier = FrameVerifier()
+    agent, policy, _ = make(k=2, m=3, policy=FakePolicy(scale=2.0), verifier=verifier)
+    agent.reset()
+    frames = [np.full((8, 8, 3), value, np.uint8) for value in (0, 2, 4)]  # o_t differs at every boundary
+    for t, frame in enumerate(frames):
+        out = agent.infer({**obs(seed=t), "observation/image": frame})
+        np.testing.assert_array_equal(verifier.frames[t].numpy()[0], frame)
+        chunks = policy.calls[t]["out"].numpy()
+        expected = -np.abs(chunks.mean(axis=(1, 2)) - float(frame.mean())).reshape(2, 3)
+        np.testing.assert_allclose(out["scores"], expected, rtol=0, atol=1e-5)
+    assert len(verifier.frames) == 3
+    agent.close()
 
 
 def test_history_holds_the_last_c_executed_actions_with_a_real_mask():
@@ -193,37 +228,62 @@ def test_policy_chunk_is_fit_to_the_verifier_window():
     assert call["chunks"].shape == (2, 5, 2) and call["cmask"][0].tolist() == [True] * 3 + [False] * 2
 
 
+class MeetingPolicy(FakePolicy):
+    """Samples only after the context encoding has started too: proves the two run at the same time."""
+
+    def __init__(self, meet: threading.Barrier, hold_s: float):
+        super().__init__()
+        self.meet, self.hold_s = meet, hold_s
+
+    def sample_chunks(self, images, states, instructions, noise=None, generator=None):
+        self.meet.wait()  # raises BrokenBarrierError after its timeout unless encode_context is running
+        time.sleep(self.hold_s)
+        return super().sample_chunks(images, states, instructions, noise, generator)
+
+
+class MeetingVerifier(FakeVerifier):
+    def __init__(self, meet: threading.Barrier, hold_s: float):
+        super().__init__()
+        self.meet, self.hold_s = meet, hold_s
+
+    def encode_context(self, images, instructions):
+        self.meet.wait()
+        time.sleep(self.hold_s)
+        return super().encode_context(images, instructions)
+
+
 def test_context_is_encoded_on_a_worker_concurrently_with_sampling():
     threads_before = torch.get_num_threads()
-    agent, _, verifier = make(k=2, m=2, policy=FakePolicy(delay_s=0.15), verifier=FakeVerifier(delay_s=0.1))
+    meet = threading.Barrier(2, timeout=20)
+    agent, _, verifier = make(
+        k=2, m=2, policy=MeetingPolicy(meet, 0.1), verifier=MeetingVerifier(meet, 0.1)
+    )
     agent.reset()
-    out = agent.infer(obs())
+    out = agent.infer(obs())  # would raise BrokenBarrierError if the context ran after the policy
     assert verifier.context_calls[0]["thread"].startswith("cover-context")
     t = out["timing"]
-    assert t["overlap"] > 0.8 and t["overlap_ms"] > 80
-    assert t["total_ms"] < 0.15e3 + 0.1e3 - 50  # strictly less than running the two one after the other
+    # both sides sleep 0.1 s after meeting, so most of the context time is hidden (generous: load can delay a side)
+    assert t["overlap"] > 0.3 and t["overlap_ms"] > 0
     assert t["verify_ms"] == pytest.approx(t["total_ms"] - t["policy_ms"])
     sequential, _, v2 = make(
-        k=2,
-        m=2,
-        policy=FakePolicy(delay_s=0.15),
-        verifier=FakeVerifier(delay_s=0.1),
-        concurrent_context=False,
+        k=2, m=2, policy=FakePolicy(delay_s=0.05), verifier=FakeVerifier(delay_s=0.05), concurrent_context=False
     )
     sequential.reset()
     seq = sequential.infer(obs())
-    assert seq["timing"]["overlap_ms"] == 0 and seq["timing"]["total_ms"] > 240
+    assert seq["timing"]["overlap_ms"] == 0 and seq["timing"]["overlap"] == 0
     assert v2.context_calls[0]["thread"] == threading.current_thread().name
     assert torch.get_num_threads() == threads_before  # the worker's thread budget never leaks into the caller
     agent.close()
 
 
 def test_flat_mode_is_best_of_n():
-    agent, _, _ = make("flat", k=4, m=3, policy=FakePolicy(scale=2.0))
+    agent, policy, _ = make("flat", k=4, m=3, policy=FakePolicy(scale=2.0))
     agent.reset()
     for s in range(3):
         out = agent.infer(obs(seed=s))
-        assert (out["k"], out["j"]) == select_flat(torch.from_numpy(out["scores"]))
+        grid = _expected_grid(policy, s, 4, 3)
+        np.testing.assert_allclose(out["scores"], grid, rtol=0, atol=1e-5)
+        assert (out["k"], out["j"]) == np.unravel_index(int(np.argmax(grid)), grid.shape)
 
 
 def test_gated_mode_keeps_the_first_candidate_when_confident():
