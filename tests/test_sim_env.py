@@ -248,3 +248,46 @@ def test_restore_rejects_what_is_not_a_snapshot(env):
     env.reset(seed=0)
     with pytest.raises(TypeError, match="EnvSnapshot"):
         env.restore({"qpos": 0})
+
+
+def test_scene_objects_rows_match_the_keypoint_labels_and_the_rendered_objects():
+    """Rows follow the OBJECTS order; the target and receiver rows equal the (separately tested) keypoint and
+    position labels; every present object's image point lands on that object's pixels (segmentation)."""
+    import mujoco
+
+    from cover.sim.tasks import EVAL_TASKS
+
+    size = 128
+    env = TabletopEnv("carrot_on_plate", image_size=size)
+    seg = mujoco.Renderer(env.scene.model, size, size)
+    seg.enable_segmentation_rendering()
+    names = list(OBJECTS)
+    try:
+        for seed, task in enumerate(EVAL_TASKS):
+            env.reset(seed=seed, options={"task": task.id})
+            rows = env.scene_objects()
+            assert rows.shape == (len(OBJECTS) + 1, 6) and rows.dtype == np.float32
+            present = {names[i] for i in np.flatnonzero(rows[:-1, 0] == 1)}
+            assert present == set(task.objects)
+            assert np.all(rows[[i for i, n in enumerate(names) if n not in present]] == 0)
+            kp, pos = env.image_keypoints().reshape(2, 2), env.object_positions().reshape(2, 3)
+            t = names.index(task.target)
+            np.testing.assert_allclose(rows[t, 1:3], kp[0], atol=1e-6)
+            np.testing.assert_allclose(rows[t, 3:6], pos[0], atol=1e-6)
+            if task.relation != "stack":  # a block receiver is labelled by its grasp point here, its top there
+                r = names.index(task.receptacle)
+                np.testing.assert_allclose(rows[r, 1:3], kp[1], atol=1e-6)
+                np.testing.assert_allclose(rows[r, 3:6], pos[1], atol=1e-6)
+            np.testing.assert_allclose(rows[-1, [0, 3, 4, 5]], [1.0, *env.ee_pos], atol=1e-6)
+            seg.update_scene(env.scene.data, camera="front", scene_option=env.scene.render_options())
+            geom_ids = seg.render()[..., 0]
+            gripper_geoms = np.flatnonzero(env.scene.model.geom_bodyid == env.scene.ee_body)
+            for row, name, geoms in [(names.index(n), n, env.scene.geoms[n]) for n in task.objects] + [
+                (-1, "the gripper", gripper_geoms)
+            ]:
+                x, y = rows[row, 1:3]
+                hit = geom_ids[int((y + 1) / 2 * size), int((x + 1) / 2 * size)]
+                assert hit in geoms, f"{task.id}: the image point of {name} hits geom {hit}"
+    finally:
+        seg.close()
+        env.close()

@@ -297,6 +297,33 @@ class TabletopEnv(gym.Env):
         points = self.object_positions() if positions is None else np.asarray(positions)
         return self.scene.project(points.reshape(2, 3)).reshape(-1).astype(np.float32)
 
+    def scene_objects(self) -> np.ndarray:
+        """(len(OBJECTS) + 1, 6) float32 privileged scene label: one row per `OBJECTS` entry in catalogue order,
+        then the gripper TCP; each row [present (1/0), image x, image y, world x, y, z].
+
+        The point is the grasp point of a graspable object (kind "object", blocks included), the support
+        centre of a receptacle, `ee_pos` for the gripper; image x, y in [-1, 1] (x right, y down) in the
+        observation camera (`Scene.project`). Objects not in the scene are all-zero rows. A training label
+        like `object_positions`, never an observation.
+        """
+        present = [i for i, name in enumerate(OBJECTS) if name in self.task.objects]
+        names = list(OBJECTS)
+        points = [self._label_point(names[i]) for i in present] + [self.ee_pos]
+        world = np.asarray(points, np.float64)  # (P + 1, 3)
+        out = np.zeros((len(OBJECTS) + 1, 6), np.float32)
+        rows = present + [len(OBJECTS)]
+        out[rows, 0] = 1.0
+        out[rows, 1:3] = self.scene.project(world)
+        out[rows, 3:6] = world
+        return out
+
+    def _label_point(self, name: str) -> np.ndarray:
+        """The labelled point of an object: grasp point if graspable, else the receptacle's support centre."""
+        spec = OBJECTS[name]
+        if spec.kind == "object":
+            return self.scene.grasp_point(name)
+        return self.scene.object_pos(name) + np.array([0.0, 0.0, spec.support_height])
+
     def set_object_pose(self, name: str, pos: Any, quat: Any | None = None) -> None:
         """Teleport a free object in the current episode (tests, hand-made scenarios); releases it if held."""
         if name not in self.task.objects or OBJECTS[name].kind != "object":
