@@ -32,6 +32,8 @@ class BackboneConfig:
     max_text_tokens: int = 32  # instructions are truncated to this many tokens (incl. special tokens)
     dtype: Literal["auto", "float32", "bfloat16"] = "auto"  # auto = bf16 on CUDA devices that support it
     seed: int = 0  # init seed of the (random-init) convnet, so its frozen features are reproducible
+    # kind="minilm_convnet": folder of a pretrained image tower (`cover train tower`); "" = the random init
+    image_weights: str = ""
 
     def __post_init__(self) -> None:
         if self.kind not in ("hf", "minilm_convnet"):

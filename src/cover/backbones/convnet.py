@@ -1,4 +1,5 @@
-"""The offline default backbone: pretrained MiniLM-L6 text tower + a small seeded conv net giving patch tokens."""
+"""The offline default backbone: pretrained MiniLM-L6 text tower + a small conv net giving patch tokens (seeded random
+init, or pretrained on the training mix by `cover.backbones.tower`)."""
 
 from __future__ import annotations
 
@@ -81,6 +82,12 @@ class MiniLMConvNetBackbone(Backbone):
             self.image_tower = PatchConvNet(config.image_size, config.image_width)
         finally:
             torch.random.set_rng_state(gen_state)
+        self.image_weights_sha = ""
+        if config.image_weights:  # a pretrained tower (cover.backbones.tower) replaces the random init
+            from cover.backbones.tower import load_tower_state
+
+            state, self.image_weights_sha = load_tower_state(config.image_weights, config.image_size, config.image_width)
+            self.image_tower.load_state_dict(state)
         self.image_dim = config.image_width
         self.text_dim = self.text_tower.dim
 
@@ -104,6 +111,7 @@ class MiniLMConvNetBackbone(Backbone):
             "kind": cfg.kind,
             "arch": CONVNET_ARCH,
             "seed": cfg.seed,
+            "image_weights_sha": self.image_weights_sha,  # the pretrained tower's weights, not its path
             "image_size": cfg.image_size,
             "image_width": cfg.image_width,
             "text_config_sha": hashlib.sha256(config_file.read_bytes()).hexdigest(),

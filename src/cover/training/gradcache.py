@@ -18,10 +18,10 @@ from typing import TypeVar
 import torch
 
 MicroBatch = TypeVar("MicroBatch")
-Embed = Callable[
-    [MicroBatch], tuple[torch.Tensor, torch.Tensor]
-]  # micro-batch -> (context (b, D), actions (b, D))
-LossFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (context (B, D), actions (B, D)) -> scalar
+# micro-batch -> embeddings, e.g. (context (b, D), actions (b, D)) or (context, actions, extra (b, N, D)); every
+# tensor's first dimension is the micro-batch's rows
+Embed = Callable[[MicroBatch], tuple[torch.Tensor, ...]]
+LossFn = Callable[..., torch.Tensor]  # the full batch's embeddings, in Embed's order -> scalar
 
 
 def _rng_state(device: torch.device | None) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -40,40 +40,36 @@ def grad_cache_step(
     micro_batches: Sequence[MicroBatch],
     loss_fn: LossFn,
     device: torch.device | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Accumulate full-batch parameter gradients in .grad; returns (loss, context (B, D), actions (B, D)) detached."""
+) -> tuple[torch.Tensor, ...]:
+    """Accumulate full-batch parameter gradients in .grad; returns (loss, *embeddings of the full batch) detached."""
     if not micro_batches:
         raise ValueError("grad_cache_step needs at least one micro-batch")
     if len(micro_batches) == 1:  # nothing to cache: one ordinary forward/backward
-        context, actions = embed(micro_batches[0])
-        loss = loss_fn(context, actions)
+        parts = embed(micro_batches[0])
+        loss = loss_fn(*parts)
         loss.backward()
-        return loss.detach(), context.detach(), actions.detach()
+        return (loss.detach(), *(p.detach() for p in parts))
 
     # 1. no-grad embeddings, remembering the RNG state each micro-batch started from
-    states, contexts, actions = [], [], []
+    states, outputs = [], []
     with torch.no_grad():
         for mb in micro_batches:
             states.append(_rng_state(device))
-            c, a = embed(mb)
-            contexts.append(c)
-            actions.append(a)
+            outputs.append(embed(mb))
     after = _rng_state(device)
 
     # 2. full-batch loss; gradients stop at the embeddings (and the loss's own parameters, e.g. logit scale)
-    context = torch.cat(contexts).requires_grad_()
-    action = torch.cat(actions).requires_grad_()
-    loss = loss_fn(context, action)
+    full = [torch.cat(group).requires_grad_() for group in zip(*outputs)]
+    loss = loss_fn(*full)
     loss.backward()
-    assert context.grad is not None and action.grad is not None
-    sizes = [c.shape[0] for c in contexts]
-    context_grads = context.grad.split(sizes)
-    action_grads = action.grad.split(sizes)
+    sizes = [out[0].shape[0] for out in outputs]
+    grads = [t.grad.split(sizes) if t.grad is not None else [None] * len(sizes) for t in full]
 
     # 3. re-forward with grad and push the cached embedding gradients through each micro-batch
-    for mb, state, g_c, g_a in zip(micro_batches, states, context_grads, action_grads):
+    for i, (mb, state) in enumerate(zip(micro_batches, states)):
         _set_rng_state(state, device)
-        c, a = embed(mb)
-        torch.autograd.backward([c, a], [g_c.to(c.dtype), g_a.to(a.dtype)])
+        parts = embed(mb)
+        pairs = [(p, g[i].to(p.dtype)) for p, g in zip(parts, grads) if g[i] is not None]
+        torch.autograd.backward([p for p, _ in pairs], [g for _, g in pairs])
     _set_rng_state(after, device)  # continue as if only the first pass had drawn random numbers
-    return loss.detach(), context.detach(), action.detach()
+    return (loss.detach(), *(t.detach() for t in full))
