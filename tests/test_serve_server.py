@@ -78,6 +78,8 @@ def test_stock_openpi_client_round_trip(server):
         "action_dim": 2,
         "chunk_size": 4,
         "accepts_reset": True,
+        "max_image_side": 1024,
+        "max_prompt_chars": 1000,
     }
     out = client.infer(good_obs(2.0))
     assert out["actions"].shape == (4, 2) and out["actions"].dtype == np.float32

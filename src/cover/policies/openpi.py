@@ -1,6 +1,11 @@
 """A remote openpi policy as a ChunkPolicy, so CoVer can verify π0 / π0.5 served by `openpi` (or by `cover serve`).
 
-Requests go through the unmodified `openpi_client.websocket_client_policy.WebsocketClientPolicy`.
+Requests go through `SafeWebsocketClient`, which speaks the protocol of
+`openpi_client.websocket_client_policy.WebsocketClientPolicy` (same connect, metadata frame, msgpack frames and
+text error frames) but decodes replies with `cover.serving.wire`: a reply holding an object, void or complex
+array, or an array whose byte length does not match its shape, raises `WireError` instead of reaching numpy
+(openpi's decoder would build an object array from the server's bytes). Replies are also capped in size, and
+returned actions must be finite.
 
 Batching: openpi's stock server answers ONE observation per request, so by default B candidates cost B
 sequential round trips (the latency the paper avoids by batching in-process, §4.5). A server that accepts
@@ -29,6 +34,64 @@ from cover.policies.base import ACTIONS_KEY, IMAGE_KEY, PROMPT_KEY, STATE_KEY
 logger = logging.getLogger(__name__)
 
 AUTO = "auto"
+MAX_REPLY_BYTES = 64 * 2**20  # largest reply frame accepted from a server
+
+
+class SafeWebsocketClient:
+    """openpi's websocket client protocol with safe decoding (`infer`, `reset`, `get_server_metadata`)."""
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int | None = 8000,
+        api_key: str | None = None,
+        max_reply_bytes: int = MAX_REPLY_BYTES,
+        open_timeout_s: float = 10.0,
+    ) -> None:
+        try:
+            import websockets.sync.client
+
+            from cover.serving import wire
+        except ImportError as err:
+            raise ImportError(
+                "OpenPIChunkPolicy needs websockets and msgpack: pip install 'cover[openpi]'"
+            ) from err
+        self._wire = wire
+        uri = host if host.startswith("ws") else f"ws://{host}"
+        self.uri = uri if port is None else f"{uri}:{port}"
+        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        self._ws = websockets.sync.client.connect(
+            self.uri,
+            compression=None,
+            max_size=max_reply_bytes,
+            additional_headers=headers,
+            open_timeout=open_timeout_s,
+        )
+        metadata = self._decode(self._ws.recv())
+        if not isinstance(metadata, dict):
+            raise ValueError(f"{self.uri} sent metadata of type {type(metadata).__name__}, expected a map")
+        self._metadata = metadata
+
+    def _decode(self, frame: Any) -> Any:
+        if isinstance(frame, str):  # openpi's convention: a text frame is the server's error traceback
+            raise RuntimeError(f"Error in inference server:\n{frame}")
+        return self._wire.unpackb(frame)
+
+    def get_server_metadata(self) -> dict[str, Any]:
+        return self._metadata
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        self._ws.send(self._wire.packb(obs))
+        reply = self._decode(self._ws.recv())
+        if not isinstance(reply, dict):
+            raise ValueError(f"{self.uri} replied with a {type(reply).__name__}, expected a map")
+        return reply
+
+    def reset(self) -> None:
+        """Nothing client-side (openpi's client resets nothing either)."""
+
+    def close(self) -> None:
+        self._ws.close()
 
 
 class OpenPIChunkPolicy:
@@ -49,13 +112,7 @@ class OpenPIChunkPolicy:
         client: Any | None = None,
     ) -> None:
         if client is None:
-            try:
-                from openpi_client.websocket_client_policy import WebsocketClientPolicy
-            except ImportError as err:
-                raise ImportError(
-                    "OpenPIChunkPolicy needs the openpi client: pip install 'cover[openpi]'"
-                ) from err
-            client = WebsocketClientPolicy(host=host, port=port, api_key=api_key)
+            client = SafeWebsocketClient(host=host, port=port, api_key=api_key)
         self._client = client
         meta = dict(client.get_server_metadata() or {}) if hasattr(client, "get_server_metadata") else {}
         self.metadata = meta
@@ -87,7 +144,12 @@ class OpenPIChunkPolicy:
         return self._client.infer(obs)
 
     def _chunk(self, actions: Any, batch: int | None) -> np.ndarray:
-        arr = np.asarray(actions, dtype=np.float32)
+        arr = np.asarray(actions)
+        if arr.dtype.kind not in "biuf":
+            raise ValueError(f"server returned actions of dtype {arr.dtype}; expected a numeric array")
+        arr = arr.astype(np.float32)
+        if not np.isfinite(arr).all():
+            raise ValueError("server returned non-finite actions; refusing to use them as candidates")
         expected_ndim = 2 if batch is None else 3
         if arr.ndim != expected_ndim or arr.shape[-1] != self.action_dim or arr.shape[-2] < self.chunk_size:
             want = "(T, A)" if batch is None else f"(B={batch}, T, A)"

@@ -1,4 +1,4 @@
-"""`cover serve --policy DIR [--verifier DIR] [--mode cover] [--host 127.0.0.1] [--port 8000]`."""
+"""`cover serve --policy DIR [--verifier DIR] [--mode cover] [--host 127.0.0.1] [--port 8000] [limits, VLM bounds]`."""
 
 from __future__ import annotations
 
