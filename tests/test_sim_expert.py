@@ -113,3 +113,74 @@ def test_expert_retries_when_the_placed_object_is_moved_away():
         assert env.success and expert.phase == Phase.RETREAT
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("task", ["carrot_on_plate", "stack_green_on_yellow", "tennis_in_basket"])
+def test_imagined_chunks_equal_what_the_expert_then_does(task):
+    """From every state of a noise-free expert episode, a fresh imagined expert (phase inferred from the state:
+    approach, descent, lift, lowering, retreat) emits exactly the next T actions the episode's expert took; and
+    imagining leaves no trace, since the episode rolled with imagining in between matches one rolled without."""
+    from cover.sim.expert import expert_chunk
+
+    chunk = 4
+    plain = TabletopEnv(task, config=EnvConfig(render_observations=False))
+    env = TabletopEnv(task)
+    try:
+        episode = run_expert_episode(plain, ScriptedExpert(), seed=3)
+        assert episode.success
+        env.reset(seed=3)
+        expert, states = ScriptedExpert(), []
+        for t in range(episode.steps):
+            imagined = expert_chunk(env, chunk)
+            assert imagined.shape == (chunk, 7) and imagined.dtype == np.float32
+            n = min(chunk, episode.steps - t)
+            np.testing.assert_array_equal(imagined[:n], episode.actions[t : t + n], err_msg=f"from step {t}")
+            obs, *_ = env.step(expert.act(env))
+            states.append(obs["state"])
+        np.testing.assert_array_equal(np.stack(states), episode.states[1:])
+    finally:
+        plain.close()
+        env.close()
+
+
+def test_imagining_another_target_heads_for_that_object():
+    """A counterfactual chunk (the distractor onto the same receiver) differs from the expert's and, executed,
+    brings the gripper closer to the distractor than it brings it to the true target."""
+    from cover.sim.expert import expert_chunk, imagine_chunk
+    from cover.sim.tasks import TaskSpec
+
+    env = TabletopEnv("redbull_on_plate", config=EnvConfig(render_observations=False))
+    other = TaskSpec("coke_on_plate", "coke_can", "plate", "on")
+    try:
+        for seed in range(4):
+            env.reset(seed=seed)
+            for _ in range(seed % 3):  # from a state a few expert steps in, too
+                env.step(expert_chunk(env, 1)[0])
+            true, counterfactual = expert_chunk(env, 4), imagine_chunk(env, other, 4)
+            assert not np.allclose(true, counterfactual)
+
+            def distances():
+                return [np.linalg.norm(env.scene.grasp_point(n) - env.ee_pos) for n in ("coke_can", "redbull_can")]
+
+            before = distances()
+            for a in counterfactual:
+                env.step(a)
+            after = distances()
+            assert before[0] - after[0] > before[1] - after[1] + 0.01, f"seed {seed}: {before} -> {after}"
+    finally:
+        env.close()
+
+
+def test_imagining_an_absent_object_is_refused_and_steps_must_be_positive():
+    from cover.sim.expert import imagine_chunk
+    from cover.sim.tasks import TaskSpec
+
+    env = TabletopEnv("carrot_on_plate", config=EnvConfig(render_observations=False))
+    try:
+        env.reset(seed=0)
+        with pytest.raises(ValueError, match="not in the scene"):
+            imagine_chunk(env, TaskSpec("x", "coke_can", "plate", "on"), 4)
+        with pytest.raises(ValueError, match="steps must be >= 1"):
+            imagine_chunk(env, env.task, 0)
+    finally:
+        env.close()

@@ -11,16 +11,17 @@ corrected on the following steps, and a grasp that misses sends it back to the a
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
-from cover.sim.env import EnvConfig, TabletopEnv, wrap_angle
+from cover.sim.env import EnvConfig, EnvSnapshot, TabletopEnv, wrap_angle
 from cover.sim.objects import OBJECTS
-from cover.sim.success import task_success
+from cover.sim.success import rests_on, task_success
 from cover.sim.tasks import TaskSpec
 
 HOVER = 0.06  # height above the grasp point the approach aims at (m)
@@ -72,12 +73,41 @@ class ScriptedExpert:
     def reset(self) -> None:
         self.phase = Phase.APPROACH
 
+    def resume(self, env: Any) -> None:
+        """Infer the phase from the env's current state, so a fresh expert takes over mid-episode.
+
+        Holding the target: LOWER when already over the place point (aligned, at or below the carry height),
+        else LIFT (carry height computed for this scene). Not holding: RETREAT when the target already rests on
+        its receiver; DESCEND when the open gripper is aligned over the grasp point within the hover height;
+        else APPROACH (which opens a closed gripper first). The phases the expert passes in one step (CLOSE,
+        RELEASE) are never inferred.
+        """
+        e: TabletopEnv = env.unwrapped
+        task, sc = self._task_in(e), e.scene
+        pos, yaw = e.ee_pos, float(e.ee_rpy[2])
+        self.phase = Phase.APPROACH
+        if e.grasped == task.target:
+            self._carry_z = self._carry_height(e, task)
+            place = self._place_point(e, task)
+            over = self._reached(np.array([*pos[:2], place[2]]), place, yaw, self._place_yaw(e, task, yaw))
+            self.phase = Phase.LOWER if over and pos[2] <= self._carry_z + REACHED else Phase.LIFT
+        elif e.grasped is None and e.opening >= 0.5:
+            receiver, target = OBJECTS[task.receptacle], OBJECTS[task.target]
+            rot = sc.object_rotation(task.receptacle)
+            if rests_on(receiver, sc.object_pos(task.receptacle), rot, target, sc.object_com(task.target)):
+                self.phase = Phase.RETREAT
+                # the expert released about RELEASE_GAP above where the object's grasp point now rests
+                self._retreat_z = min(float(sc.grasp_point(task.target)[2]) + RELEASE_GAP + 0.08, 0.28)
+                return
+            grasp = sc.grasp_point(task.target)
+            goal_yaw = _nearest_equivalent(_yaw(sc.object_quat(task.target)), yaw, target.yaw_symmetry)
+            aligned = self._reached(np.array([*pos[:2], grasp[2]]), grasp, yaw, goal_yaw)
+            if aligned and pos[2] < grasp[2] + HOVER:  # at the hover height APPROACH starts the descent itself
+                self.phase = Phase.DESCEND
+
     def act(self, env: Any) -> np.ndarray:
         e: TabletopEnv = env.unwrapped
-        task, cfg = self.task or e.task, e.config
-        missing = [n for n in (task.target, task.receptacle) if n not in e.task.objects]
-        if missing:
-            raise ValueError(f"the expert's task needs {missing}, which are not in the scene {e.task.objects}")
+        task, cfg = self._task_in(e), e.config
         if e.elapsed_steps == 0:  # a fresh episode: start from the top even if reset() was not called
             self.reset()
         sc = e.scene
@@ -130,6 +160,14 @@ class ScriptedExpert:
                 self.phase = Phase.APPROACH
         return self._action(pos, goal, yaw, goal_yaw, gripper, cfg, noisy=True)
 
+    def _task_in(self, e: TabletopEnv) -> TaskSpec:
+        """The task pursued, checked against the scene."""
+        task = self.task or e.task
+        missing = [n for n in (task.target, task.receptacle) if n not in e.task.objects]
+        if missing:
+            raise ValueError(f"the expert's task needs {missing}, which are not in the scene {e.task.objects}")
+        return task
+
     # ---- goals ----
     @staticmethod
     def _reached(pos: np.ndarray, goal: np.ndarray, yaw: float, goal_yaw: float) -> bool:
@@ -171,6 +209,41 @@ class ScriptedExpert:
             a[0:3] = np.clip(a[0:3] + self._rng.normal(0.0, self.noise * scale, 3), -cfg.max_delta_pos, cfg.max_delta_pos)
         a[6] = gripper
         return a.astype(np.float32)
+
+
+# one reusable snapshot per env: allocating MjData costs more than an imagined step
+_SCRATCH: weakref.WeakKeyDictionary[TabletopEnv, EnvSnapshot] = weakref.WeakKeyDictionary()
+
+
+def imagine_chunk(env: Any, task: TaskSpec, steps: int) -> np.ndarray:
+    """(steps, 7) float32: what a fresh noise-free expert pursuing `task` would do from the env's current state.
+
+    The expert takes over mid-episode (`ScriptedExpert.resume` infers its phase), its actions are simulated
+    for `steps` steps without rendering, and the env is then restored exactly (`TabletopEnv.snapshot`), so the
+    call leaves no trace. Privileged: counterfactual data labels and diagnostic oracles only.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    e: TabletopEnv = env.unwrapped
+    expert = ScriptedExpert(task=task)
+    expert.resume(e)
+    snap = _SCRATCH[e] = e.snapshot(reuse=_SCRATCH.get(e))
+    config = e.config
+    e.config = replace(config, render_observations=False)
+    actions = np.zeros((steps, 7), np.float32)
+    try:
+        for t in range(steps):
+            actions[t] = expert.act(e)
+            e.step(actions[t])
+    finally:
+        e.config = config
+        e.restore(snap)
+    return actions
+
+
+def expert_chunk(env: Any, steps: int) -> np.ndarray:
+    """(steps, 7) float32: `imagine_chunk` for the env's own task (the privileged reference of the oracle row)."""
+    return imagine_chunk(env, env.unwrapped.task, steps)
 
 
 @dataclass
