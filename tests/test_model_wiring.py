@@ -46,7 +46,9 @@ def test_cached_text_features_are_the_text_towers_own(backbone):
 def test_encode_context_fuses_exactly_the_tower_features(backbone):
     torch.manual_seed(0)
     verifier = Verifier(CFG, backbone=backbone).eval()
-    images = torch.randint(0, 256, (3, 32, 32, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    images = torch.randint(
+        0, 256, (3, 32, 32, 3), dtype=torch.uint8, generator=torch.Generator().manual_seed(1)
+    )
     with torch.no_grad():
         expected = verifier.head.fuse(*backbone.encode_images(images), *backbone.encode_texts(TEXTS))
         online = verifier.encode_context(images, TEXTS)
