@@ -162,3 +162,15 @@ def test_text_cache_keys_on_the_instruction_list(tmp_path):
     assert hit  # duplicates do not change the unique list
     _, _, hit = text_features(bb, ["a b", "c", "d e f"], cfg)
     assert not hit
+
+
+def test_split_by_template_shares_no_template_or_episode():
+    from cover.data.synthetic import SyntheticConfig, make_synthetic
+
+    data = make_synthetic(SyntheticConfig(episodes=60, seed=3))
+    train, val = data.split_by_template(0.25, seed=1)
+    train_templates = {train.instruction(i) for i in range(len(train))}
+    val_templates = {val.instruction(i) for i in range(len(val))}
+    assert val_templates and train_templates and not train_templates & val_templates
+    assert not set(train.episode.tolist()) & set(val.episode.tolist())
+    assert len(train) + len(val) == len(data)

@@ -195,3 +195,56 @@ def test_training_beats_chance_fivefold_on_heldout_synthetic_episodes(tmp_path):
 @pytest.mark.slow
 def test_training_reaches_high_heldout_retrieval_on_synthetic_episodes(tmp_path):
     assert _synthetic_run(tmp_path, "small", steps=600, batch_size=256).val_top1 >= 0.30  # 19x chance
+
+
+def test_train_and_val_sharing_an_episode_is_an_error(tmp_path, tiny_split):
+    train, _ = tiny_split
+    with pytest.raises(ValueError, match="share .* episode"):
+        train_verifier(_cfg(tmp_path), train, train.subset(np.arange(8)), None, tmp_path / "out")
+
+
+def test_same_scene_negatives_reach_the_loss_with_their_mask(tmp_path, tiny_split, monkeypatch):
+    from cover.training import trainer as trainer_module
+    from cover.training.negatives import NegativesConfig
+
+    train, val = tiny_split
+    seen = []
+    real = trainer_module.info_nce
+
+    def spy(context, actions, scale, **kw):
+        seen.append((context.shape[0], kw.get("extra_actions"), kw.get("extra_mask")))
+        return real(context, actions, scale, **kw)
+
+    monkeypatch.setattr(trainer_module, "info_nce", spy)
+    policy = np.random.default_rng(0).normal(size=(len(train), 3, *train.chunks.shape[1:])).astype(np.float32)
+    policy[:, 0] = train.chunks  # a sample equal to the expert chunk is a near-duplicate, never a negative
+    cfg = _cfg(tmp_path, negatives=NegativesConfig(time_shift=2, policy=2))
+    train_verifier(cfg, train, val, None, tmp_path / "out", policy_samples=policy)
+    assert seen and all(extra is not None and extra.shape[:2] == (b, 4) for b, extra, _ in seen)
+    assert all(mask is not None and mask.shape == (b, 4) for b, _, mask in seen)
+    # GradCache micro-batches (debug preset: 4 per micro-batch) embed the same extras as one pass would
+    cfg_gc = _cfg(tmp_path, negatives=NegativesConfig(time_shift=2, policy=2), micro_batch_size=4)
+    seen.clear()
+    train_verifier(cfg_gc, train, val, None, tmp_path / "out_gc", policy_samples=policy)
+    assert all(extra.shape[:2] == (b, 4) for b, extra, _ in seen)
+
+
+def test_negative_bank_masks_duplicates_and_orders_policy_samples():
+    from cover.training.negatives import NegativesConfig, build_negative_bank
+
+    data = make_synthetic(preset("tiny"))
+    stats = data.action_stats()
+    n, t, a = data.chunks.shape
+    far = data.chunks + 5 * stats.std  # far from the expert chunk
+    near = data.chunks + 0.3 * stats.std  # RMS 0.3 normalised: a hard negative
+    dup = data.chunks + 0.01 * stats.std  # a near-duplicate
+    samples = np.stack([far, dup, near], axis=1).astype(np.float32)
+    bank = build_negative_bank(data, NegativesConfig(policy=2, duplicate_threshold=0.1), stats, samples)
+    # the closest non-duplicate first, then the duplicate is skipped in favour of the far one
+    np.testing.assert_allclose(bank.chunks[:, 0][data.chunk_mask], near[data.chunk_mask], rtol=1e-6)
+    np.testing.assert_allclose(bank.chunks[:, 1][data.chunk_mask], far[data.chunk_mask], rtol=1e-6)
+    assert bank.valid.all()
+    only_dups = build_negative_bank(data, NegativesConfig(policy=1, duplicate_threshold=0.1), stats, np.stack([dup], 1))
+    assert not only_dups.valid.any()
+    with pytest.raises(ValueError, match="counterfactual chunks"):
+        build_negative_bank(data, NegativesConfig(counterfactual=1), stats)

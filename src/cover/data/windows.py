@@ -36,7 +36,8 @@ class ActionStats:
         return cls(np.asarray(d["mean"], dtype=np.float32), np.asarray(d["std"], dtype=np.float32))
 
 
-OPTIONAL_ARRAYS = ("keypoints", "positions")  # privileged per-frame labels some datasets carry
+# privileged per-frame labels some datasets carry (None when absent)
+OPTIONAL_ARRAYS = ("keypoints", "positions", "objects", "counterfactuals", "counterfactual_mask")
 
 
 @dataclass
@@ -58,6 +59,15 @@ class WindowDataset:
     keypoints: np.ndarray | None = None
     # (N, 3·P) float32 privileged world positions (m) of the same points; None when the dataset has none
     positions: np.ndarray | None = None
+    # (N, O+1, 6) float32 privileged scene label (`TabletopEnv.scene_objects`): per catalogue object, then the
+    # gripper, [present, image x, image y, world x, y, z]; None when the dataset has none
+    objects: np.ndarray | None = None
+    # (N, NC, T, A) float32 what the expert would do for another task from the same state (imagined
+    # counterfactual chunks, hard negatives); zero where `chunk_mask` is False, so the window's chunk_mask
+    # applies to them as to `chunks`; None when the dataset has none
+    counterfactuals: np.ndarray | None = None
+    # (N, NC) bool: counterfactual c exists and covers every real step of the window's chunk
+    counterfactual_mask: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -92,13 +102,28 @@ class WindowDataset:
             raise ValueError(f"keypoints must be (N, 2·P) (x, y per point), got {self.keypoints.shape}")
         if self.positions is not None and (self.positions.ndim != 2 or self.positions.shape[1] % 3):
             raise ValueError(f"positions must be (N, 3·P) (x, y, z per point), got {self.positions.shape}")
-        for name in ("histories", "chunks", "states", *OPTIONAL_ARRAYS):
+        self._validate_scene_labels()
+        for name in ("histories", "chunks", "states", "keypoints", "positions", "objects", "counterfactuals"):
             if getattr(self, name) is not None and not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"WindowDataset.{name} contains NaN or Inf values")
         if n and (self.task_index.min() < 0 or self.task_index.max() >= len(self.tasks)):
             raise ValueError(f"task_index out of range for {len(self.tasks)} tasks")
         if any(not t.strip() for t in self.tasks):
             raise ValueError("WindowDataset.tasks contains an empty instruction")
+
+    def _validate_scene_labels(self) -> None:
+        if self.objects is not None and (self.objects.ndim != 3 or self.objects.shape[2] != 6):
+            raise ValueError(f"objects must be (N, O+1, 6) (present, image x, y, world x, y, z), got {self.objects.shape}")
+        cf, mask = self.counterfactuals, self.counterfactual_mask
+        if (cf is None) != (mask is None):
+            raise ValueError("counterfactuals and counterfactual_mask come together: set both or neither")
+        if cf is None or mask is None:
+            return
+        n, t, a = self.chunks.shape
+        if cf.ndim != 4 or cf.shape[2:] != (t, a):
+            raise ValueError(f"counterfactuals must be (N, NC, T, A) = (N, NC, {t}, {a}) like chunks, got {cf.shape}")
+        if mask.shape != cf.shape[:2] or mask.dtype != np.bool_:
+            raise ValueError(f"counterfactual_mask must be (N, NC) = {cf.shape[:2]} bool, got {mask.shape} {mask.dtype}")
 
     def instruction(self, i: int) -> str:
         return self.tasks[int(self.task_index[i])]
@@ -124,6 +149,19 @@ class WindowDataset:
         n_val = min(len(episodes) - 1, max(1, round(len(episodes) * val_fraction)))
         val_eps = rng.choice(episodes, size=n_val, replace=False)
         is_val = np.isin(self.episode, val_eps)
+        return self.subset(np.flatnonzero(~is_val)), self.subset(np.flatnonzero(is_val))
+
+    def split_by_template(self, val_fraction: float, seed: int = 0) -> tuple[WindowDataset, WindowDataset]:
+        """Train/val split by whole instruction templates: no val template (nor any rephrase of it, since a bank
+        pairs rephrases with their own template's windows only) is trained on. Episodes follow their template."""
+        if not 0.0 < val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+        used = np.unique(self.task_index)
+        if len(used) < 2:
+            raise ValueError("a template-wise split needs windows of at least 2 templates")
+        rng = np.random.default_rng(seed)
+        n_val = min(len(used) - 1, max(1, round(len(used) * val_fraction)))
+        is_val = np.isin(self.task_index, rng.choice(used, size=n_val, replace=False))
         return self.subset(np.flatnonzero(~is_val)), self.subset(np.flatnonzero(is_val))
 
     def action_stats(self) -> ActionStats:
@@ -178,3 +216,25 @@ def build_windows(
     hist_idx = t + np.arange(history)[None, :]  # padded index of steps t-C..t-1
     chunk_idx = t + history + np.arange(chunk)[None, :]  # padded index of steps t..t+T-1
     return padded[hist_idx], valid[hist_idx], padded[chunk_idx], valid[chunk_idx]
+
+
+def fit_counterfactuals(
+    counterfactuals: np.ndarray, mask: np.ndarray, chunk_mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stored counterfactual chunks (L, NC, Ts, A) + mask (L, NC) -> (L, NC, T, A) + mask for windows whose
+    chunks have T steps (`chunk_mask` (L, T)).
+
+    Longer chunks are cut to T; shorter ones are zero-padded, and a counterfactual then stays valid only where
+    the window's chunk has no real step beyond Ts. Steps where `chunk_mask` is False (past the episode's end)
+    are zeroed, so one chunk_mask serves the true chunk and its counterfactuals alike.
+    """
+    n, nc, stored, a = counterfactuals.shape
+    t = chunk_mask.shape[1]
+    out = np.zeros((n, nc, t, a), np.float32)
+    keep = min(t, stored)
+    out[:, :, :keep] = counterfactuals[:, :, :keep]
+    mask = np.asarray(mask, bool).copy()
+    if t > stored:
+        mask &= ~chunk_mask[:, stored:].any(axis=1, keepdims=True)
+    out *= (chunk_mask[:, None, :, None] & mask[:, :, None, None]).astype(np.float32)
+    return out, mask

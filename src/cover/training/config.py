@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from cover.data.features import FeatureCacheConfig
+from cover.training.negatives import NegativesConfig
 from cover.verifier import VerifierConfig
 
 TrainMode = Literal["cached", "online", "end_to_end"]
@@ -52,6 +53,8 @@ class TrainConfig:
     )
     wandb_project: str = ""  # non-empty: also log to this Weights & Biases project (needs the `wandb` extra)
     cache: FeatureCacheConfig = field(default_factory=FeatureCacheConfig)  # frozen-feature cache location
+    # same-scene negatives beside the in-batch ones (cover.training.negatives); all 0 = the paper's recipe
+    negatives: NegativesConfig = field(default_factory=NegativesConfig)
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: cuda:<local rank> when available
 
     def __post_init__(self) -> None:
@@ -82,6 +85,8 @@ class TrainConfig:
                 "mode='end_to_end' trains the image tower: set verifier.backbone.train_image_encoder=True "
                 "(or use TrainConfig.preset(..., mode='end_to_end'), which does)"
             )
+        if self.negatives.total and self.loss != "info_nce":
+            raise ValueError(f"same-scene negatives enter the InfoNCE denominator; loss={self.loss!r} has none")
         if self.mode != "end_to_end" and self.verifier.backbone.train_image_encoder:
             raise ValueError(
                 f"verifier.backbone.train_image_encoder=True only makes sense with mode='end_to_end', got {self.mode!r}"

@@ -42,6 +42,7 @@ from cover.training import distributed
 from cover.training.config import TrainConfig
 from cover.training.gradcache import grad_cache_step
 from cover.training.inputs import ActionTensors, ContextSource
+from cover.training.negatives import NegativeBank, build_negative_bank
 from cover.training.validate import heldout_top1
 from cover.types import ActionSpec
 from cover.verifier import Verifier, VerifierHead
@@ -276,6 +277,23 @@ def _write_json(path: Path, payload: dict[str, Any]) -> None:
 
 # -- the run -------------------------------------------------------------------------------------------------
 @dataclass
+class NegativeTensors:
+    """A `NegativeBank` on the training device."""
+
+    chunks: torch.Tensor  # (N, Q, T, A)
+    chunk_mask: torch.Tensor  # (N, Q, T)
+    valid: torch.Tensor  # (N, Q)
+
+    @classmethod
+    def of(cls, bank: NegativeBank, device: torch.device) -> NegativeTensors:
+        return cls(
+            torch.from_numpy(bank.chunks).float().to(device),
+            torch.from_numpy(bank.chunk_mask).bool().to(device),
+            torch.from_numpy(bank.valid).bool().to(device),
+        )
+
+
+@dataclass
 class _Run:
     """Everything shared by the members of one `train_verifier` call."""
 
@@ -290,6 +308,7 @@ class _Run:
     val_source: ContextSource | None
     val_actions: ActionTensors | None
     on_step: Callable[[StepInfo], None] | None
+    negatives: NegativeTensors | None = None
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
         cfg = self.cfg
@@ -298,15 +317,28 @@ class _Run:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
-    def embed(self, head: VerifierHead, pair_index: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """Pairs (b,) -> (context (b, D), actions (b, D)) float32; grad follows the ambient grad mode."""
+    def embed(self, head: VerifierHead, pair_index: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """Pairs (b,) -> (context (b, D), actions (b, D)[, extra negatives (b, Q, D)]) float32; grad follows the
+        ambient grad mode."""
         windows = self.pairs.window[pair_index]
         texts = [self.pairs.texts[t] for t in self.pairs.text[pair_index]]
         rows = torch.from_numpy(windows).to(self.device)
         with self.autocast():
             context = head.fuse(*self.train_source.context(windows, texts))
-            actions = head.encode_actions(*self.train_actions.rows(rows))
-        return context.float(), actions.float()
+            histories, chunks, history_mask, chunk_mask = self.train_actions.rows(rows)
+            actions = head.encode_actions(histories, chunks, history_mask, chunk_mask)
+            if self.negatives is None:
+                return context.float(), actions.float()
+            # each extra chunk is scored with its own row's history: same scene, same past, wrong future
+            neg = self.negatives
+            q = neg.chunks.shape[1]
+            extra = head.encode_actions(
+                histories.repeat_interleave(q, 0),
+                neg.chunks[rows].flatten(0, 1),
+                history_mask.repeat_interleave(q, 0),
+                neg.chunk_mask[rows].flatten(0, 1),
+            ).reshape(len(rows), q, -1)
+        return context.float(), actions.float(), extra.float()
 
     def step(self, member: _Member, sampler: PairSampler) -> StepInfo:
         cfg, world = self.cfg, self.world
@@ -316,14 +348,18 @@ class _Run:
         size = cfg.micro_batch_size if 0 < cfg.micro_batch_size < len(local) else len(local)
         micro = [local[i : i + size] for i in range(0, len(local), size)]
 
-        def loss_fn(context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        extra_mask = None
+        if self.negatives is not None:
+            extra_mask = self.negatives.valid[torch.from_numpy(self.pairs.window[local]).to(self.device)]
+
+        def loss_fn(context: torch.Tensor, actions: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
             scale = member.head.logit_scale()
             if member.logit_bias is not None:
                 return sigmoid_loss(context, actions, scale, member.logit_bias, window_ids=window_ids)
-            return info_nce(context, actions, scale, window_ids=window_ids)
+            return info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra, extra_mask=extra_mask)
 
         member.optimizer.zero_grad(set_to_none=True)
-        loss, context, actions = grad_cache_step(
+        loss, context, actions, *_ = grad_cache_step(
             lambda idx: self.embed(member.head, idx), micro, loss_fn, self.device
         )
         trainable = member.trainable()
@@ -460,21 +496,27 @@ def train_verifier(
     bank: dict[str, list[str]] | None,
     out_dir: str | Path,
     on_step: Callable[[StepInfo], None] | None = None,
+    policy_samples: np.ndarray | None = None,
 ) -> TrainResult:
     """Train a verifier (or an E-member ensemble) and save it under `out_dir/verifier`.
 
-    train / val: windows split by episode (`WindowDataset.split_by_episode`); bank: {template: [rephrases]}
-    or None (templates only). Runs as one process or under torchrun (every rank calls this with the same
-    arguments). Returns the held-out top-1 retrieval of the saved verifier when `val` is given.
+    train / val: windows split by episode or template (`WindowDataset.split_by_episode` / `split_by_template`);
+    bank: {template: [rephrases]} or None (templates only); policy_samples: (N, S, T, A) base-policy chunks at
+    the training windows, for `cfg.negatives.policy` (`cover.training.negatives.sample_policy_chunks`). Runs as
+    one process or under torchrun (every rank calls this with the same arguments). Returns the held-out top-1
+    retrieval of the saved verifier when `val` is given.
     """
     if cfg.ensemble > 1 and cfg.mode == "end_to_end":
         raise ValueError(
             "ensemble members share one frozen backbone pass; end_to_end mode trains one per member"
         )
-    if val is not None and set(np.unique(val.episode)) & set(np.unique(train.episode)):
-        log.warning(
-            "train and val share episode ids: split with WindowDataset.split_by_episode to avoid leaks"
-        )
+    if val is not None:
+        shared = sorted(set(np.unique(val.episode).tolist()) & set(np.unique(train.episode).tolist()))
+        if shared:
+            raise ValueError(
+                f"train and val share {len(shared)} episode(s) (e.g. {shared[0]}): validation would score windows "
+                "whose neighbours were trained on; split with WindowDataset.split_by_episode or split_by_template"
+            )
     cfg = _resolve_actions(cfg, train)
     bank = validate_bank(bank) if bank is not None else None
     out = Path(out_dir)
@@ -500,12 +542,16 @@ def train_verifier(
                         backbone, val.images if cfg.mode == "cached" else None, texts, cfg.cache
                     )
         online = backbone if cfg.mode != "cached" else None
+        negatives = build_negative_bank(train, cfg.negatives, train.action_stats(), policy_samples)
+        if negatives is not None:
+            log.info("same-scene negatives per row: %d slots, valid share %s", negatives.chunks.shape[1], negatives.share())
         run = _Run(
             cfg, out, world, device, backbone, pairs,
             ContextSource(train, device, online, train_cache), ActionTensors.of(train, device),
             None if val is None else ContextSource(val, device, online, val_cache),
             None if val is None else ActionTensors.of(val, device),
             on_step,
+            None if negatives is None else NegativeTensors.of(negatives, device),
         )  # fmt: skip
         log.info(
             "training on %d pairs (%d windows x rephrases), %d process(es)",

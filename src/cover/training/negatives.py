@@ -1,0 +1,183 @@
+"""Negatives that teach the verifier to rank one scene's candidates (beside the paper's in-batch ones, §3.2).
+
+In-batch negatives come from other windows, almost always other scenes: the context alone tells them apart,
+so the paper's loss never has to separate the right chunk from a plausible wrong one *in the same scene* —
+which is exactly what test-time selection among K×M candidates asks (§3.3). Each training window therefore
+gets a fixed bank of same-scene wrong chunks, each scored against the window's own context and history:
+
+- counterfactual: the scripted expert's chunk from the same state toward another object or receiver of the
+  scene (`WindowDataset.counterfactuals`, recorded by `cover data generate`);
+- time-shifted: the chunk of the same episode `>= min_shift` steps earlier or later;
+- policy: the base policy's own samples at the window's state, ordered by distance to the expert chunk so the
+  closest ones that are not near-duplicates come first (preference data is built this way in RoboMonkey).
+
+A slot within `duplicate_threshold` (RMS, normalised action units) of the true chunk is a correct action, not a
+negative, and is masked out (`cover.loss.near_duplicates`), like a rephrase of the same window.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cover.data.windows import ActionStats, WindowDataset
+from cover.loss import near_duplicates
+
+KINDS = ("counterfactual", "time_shift", "policy")
+
+
+@dataclass(frozen=True)
+class NegativesConfig:
+    """How many same-scene negatives each training row adds to its InfoNCE denominator (0 = the paper's recipe)."""
+
+    counterfactual: int = 0  # counterfactual expert chunks per row (at most the dataset's NC)
+    time_shift: int = 0  # time-shifted chunks of the same episode per row
+    min_shift: int = 2  # |Δt| of a time-shifted chunk, at least
+    policy: int = 0  # base-policy samples per row (needs a policy-sample table)
+    duplicate_threshold: float = 0.15  # RMS distance (normalised units) under which a slot is masked out
+    seed: int = 0  # which shifts are drawn
+
+    def __post_init__(self) -> None:
+        for name in ("counterfactual", "time_shift", "policy"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"NegativesConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.min_shift < 1 or self.duplicate_threshold < 0:
+            raise ValueError("NegativesConfig needs min_shift >= 1 and duplicate_threshold >= 0")
+
+    @property
+    def total(self) -> int:
+        return self.counterfactual + self.time_shift + self.policy
+
+
+@dataclass
+class NegativeBank:
+    """Per-window negative chunks: chunks (N, Q, T, A), chunk_mask (N, Q, T), valid (N, Q), kind (Q,) index into KINDS."""
+
+    chunks: np.ndarray
+    chunk_mask: np.ndarray
+    valid: np.ndarray
+    kind: np.ndarray
+
+    def share(self) -> dict[str, float]:
+        """Share of valid slots per kind (what actually enters the denominators)."""
+        return {KINDS[k]: float(self.valid[:, self.kind == k].mean()) for k in np.unique(self.kind)}
+
+
+def time_shift_rows(data: WindowDataset, count: int, min_shift: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows (N, count) into `data`, valid (N, count)): for each window, other windows of its episode >= min_shift apart."""
+    rng = np.random.default_rng([seed, 7])
+    n = len(data)
+    rows = np.zeros((n, count), np.int64)
+    valid = np.zeros((n, count), bool)
+    by_episode: dict[int, np.ndarray] = {}
+    for ep in np.unique(data.episode):
+        by_episode[int(ep)] = np.flatnonzero(data.episode == ep)
+    for i in range(n):
+        same = by_episode[int(data.episode[i])]
+        far = same[np.abs(data.timestep[same] - data.timestep[i]) >= min_shift]
+        if len(far) == 0 or count == 0:
+            continue
+        pick = rng.choice(far, size=count, replace=len(far) < count)
+        rows[i], valid[i] = pick, True
+    return rows, valid
+
+
+def build_negative_bank(
+    data: WindowDataset,
+    cfg: NegativesConfig,
+    stats: ActionStats,
+    policy_samples: np.ndarray | None = None,
+) -> NegativeBank | None:
+    """The negatives `cfg` asks for, for every window of `data`; None when it asks for none.
+
+    policy_samples: (N, S, T, A) base-policy chunks at each window's observation (`sample_policy_chunks`).
+    """
+    if cfg.total == 0:
+        return None
+    n, t, a = data.chunks.shape
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []  # chunks, chunk_mask, valid, kind
+    if cfg.counterfactual:
+        if getattr(data, "counterfactuals", None) is None:
+            raise ValueError(
+                "counterfactual negatives need the dataset's counterfactual chunks (LeRobot feature "
+                "action.counterfactual); regenerate the data with `cover data generate`, or set counterfactual=0"
+            )
+        nc = data.counterfactuals.shape[1]
+        if cfg.counterfactual > nc:
+            raise ValueError(f"counterfactual={cfg.counterfactual} but the dataset holds {nc} per frame")
+        cf = data.counterfactuals[:, : cfg.counterfactual]
+        parts.append((cf, np.ones(cf.shape[:3], bool), data.counterfactual_mask[:, : cfg.counterfactual].copy(), 0))
+    if cfg.time_shift:
+        rows, valid = time_shift_rows(data, cfg.time_shift, cfg.min_shift, cfg.seed)
+        parts.append((data.chunks[rows], data.chunk_mask[rows], valid, 1))
+    if cfg.policy:
+        if policy_samples is None:
+            raise ValueError("policy negatives need a policy-sample table (sample_policy_chunks), or set policy=0")
+        if policy_samples.shape[0] != n or policy_samples.shape[2:] != (t, a) or policy_samples.shape[1] < cfg.policy:
+            raise ValueError(
+                f"policy_samples must be (N={n}, S>={cfg.policy}, T={t}, A={a}), got {policy_samples.shape}"
+            )
+        order = np.argsort(_distance(policy_samples, data.chunks, data.chunk_mask, stats), axis=1)
+        ranked = np.take_along_axis(policy_samples, order[:, :, None, None], axis=1)
+        # the closest samples first: after the near-duplicates are masked, they are the hardest negatives
+        dup = _duplicates(ranked, data, stats, cfg.duplicate_threshold)
+        first = np.argsort(dup, axis=1, kind="stable")[:, : cfg.policy]  # non-duplicates first, in distance order
+        chosen = np.take_along_axis(ranked, first[:, :, None, None], axis=1)
+        parts.append((chosen, np.ones(chosen.shape[:3], bool), np.ones(chosen.shape[:2], bool), 2))
+    chunks = np.concatenate([p[0] for p in parts], axis=1).astype(np.float32)
+    chunk_mask = np.concatenate([p[1] for p in parts], axis=1)
+    valid = np.concatenate([p[2] for p in parts], axis=1)
+    kind = np.concatenate([np.full(p[0].shape[1], p[3]) for p in parts])
+    chunks = np.where(chunk_mask[..., None], chunks, 0.0).astype(np.float32)
+    valid &= ~_duplicates(chunks, data, stats, cfg.duplicate_threshold)
+    return NegativeBank(chunks, chunk_mask, valid, kind)
+
+
+def _normalise(x: np.ndarray, stats: ActionStats) -> torch.Tensor:
+    return torch.from_numpy((x - stats.mean) / stats.std).float()
+
+
+def _distance(samples: np.ndarray, chunks: np.ndarray, mask: np.ndarray, stats: ActionStats) -> np.ndarray:
+    """(N, S) RMS distance over the true chunk's real steps, in normalised units."""
+    d = (_normalise(samples, stats) - _normalise(chunks, stats)[:, None]) ** 2
+    w = torch.from_numpy(mask).float()[:, None, :, None]
+    return ((d * w).sum((2, 3)) / (w.sum((2, 3)) * samples.shape[-1]).clamp(min=1)).sqrt().numpy()
+
+
+def _duplicates(extras: np.ndarray, data: WindowDataset, stats: ActionStats, threshold: float) -> np.ndarray:
+    return near_duplicates(
+        _normalise(data.chunks, stats), _normalise(extras, stats), torch.from_numpy(data.chunk_mask), threshold
+    ).numpy()
+
+
+@torch.no_grad()
+def sample_policy_chunks(
+    policy: object,
+    data: WindowDataset,
+    samples: int,
+    seed: int = 0,
+    batch_windows: int = 64,
+    progress: Callable[[int], None] | None = None,
+) -> np.ndarray:
+    """(N, samples, T, A) chunks of a `ChunkPolicy` at every window's frame and state under its template, with
+    seeded noise; the chunks are cut or zero-padded to the windows' T."""
+    n, t, a = data.chunks.shape
+    out = np.zeros((n, samples, t, a), np.float32)
+    gen = torch.Generator().manual_seed(seed)
+    horizon = int(getattr(policy, "chunk_size", t))
+    for start in range(0, n, batch_windows):
+        rows = np.arange(start, min(n, start + batch_windows))
+        rep = np.repeat(rows, samples)
+        images = torch.from_numpy(np.ascontiguousarray(data.images[rep]))
+        states = torch.from_numpy(np.ascontiguousarray(data.states[rep])).float()
+        noise = torch.randn(len(rep), horizon, a, generator=gen)
+        texts = [data.instruction(int(i)) for i in rep]
+        chunks = policy.sample_chunks(images, states, texts, noise=noise)  # type: ignore[attr-defined]
+        chunks = torch.as_tensor(chunks).float().cpu().numpy()[:, :t]
+        out[rows, :, : chunks.shape[1]] = chunks.reshape(len(rows), samples, -1, a)
+        if progress is not None:
+            progress(len(rows))
+    return out
