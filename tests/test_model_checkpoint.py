@@ -145,6 +145,9 @@ def test_keys_or_shapes_that_do_not_match(saved: tuple[Path, Verifier], backbone
     path, _ = saved
     weights = path / "model.safetensors"
     tensors = load_file(str(weights))
+    meta = json.loads((path / "config.json").read_text())
+    del meta["sha256"]  # a checkpoint without digests, so the key checks below are what fires
+    (path / "config.json").write_text(json.dumps(meta))
     missing = {k: v for k, v in tensors.items() if k != "head.action_out.weight"}
     save_file(missing, str(weights))
     with pytest.raises(CheckpointError, match=r"key head.action_out.weight is missing"):

@@ -14,6 +14,8 @@ import math
 import os
 import shutil
 import tempfile
+import threading
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,7 @@ from torch import nn
 from cover.backbones import Backbone, BackboneConfig, build_backbone
 from cover.backbones.base import check_images, check_texts
 from cover.data.windows import ActionStats
+from cover.integrity import SHA256_KEY, check_finite, file_sha256, verify_sha256
 from cover.types import ActionSpec
 
 log = logging.getLogger(__name__)
@@ -408,11 +411,17 @@ class TextFeatureCache:
     """Per-instruction text-tower features kept from boot time (paper §3.3: embeddings cached before the robot moves).
 
     Features are stored trimmed to each instruction's own tokens, so a cached and a freshly computed
-    instruction give identical context embeddings regardless of what else was in the batch.
+    instruction give identical context embeddings regardless of what else was in the batch. At most
+    `max_entries` instructions are kept, least recently used evicted first, so a server fed ever-new prompts
+    stays bounded; an evicted instruction is simply recomputed (same features) when it comes back.
     """
 
-    def __init__(self) -> None:
-        self._store: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+    def __init__(self, max_entries: int = 1024) -> None:
+        if max_entries < 1:
+            raise ValueError(f"max_entries must be >= 1, got {max_entries}")
+        self.max_entries = max_entries
+        self._store: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self._lock = threading.Lock()  # a context worker may look up while another thread adds
 
     def __len__(self) -> int:
         return len(self._store)
@@ -421,7 +430,16 @@ class TextFeatureCache:
         return text in self._store
 
     def clear(self) -> None:
-        self._store.clear()
+        with self._lock:
+            self._store.clear()
+
+    def _get(self, texts: list[str]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """The cached entries among `texts`, each marked as just used."""
+        with self._lock:
+            hits = {t: self._store[t] for t in dict.fromkeys(texts) if t in self._store}
+            for t in hits:
+                self._store.move_to_end(t)
+        return hits
 
     @staticmethod
     def _compute(backbone: Backbone, texts: list[str]) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -434,17 +452,22 @@ class TextFeatureCache:
 
     def add(self, backbone: Backbone, texts: list[str]) -> None:
         check_texts(texts)
-        todo = [t for t in dict.fromkeys(texts) if t not in self._store]
-        if todo:
-            self._store.update(zip(todo, self._compute(backbone, todo)))
+        hits = self._get(texts)
+        todo = [t for t in dict.fromkeys(texts) if t not in hits]
+        fresh = self._compute(backbone, todo) if todo else []  # outside the lock: the text tower is slow
+        with self._lock:
+            self._store.update(zip(todo, fresh))
+            while len(self._store) > self.max_entries:
+                self._store.popitem(last=False)
 
     def lookup(self, backbone: Backbone, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """B instructions -> (B, L, Dt), (B, L); misses are computed now but not stored (memory stays bounded)."""
         check_texts(texts)
-        misses = [t for t in dict.fromkeys(texts) if t not in self._store]
-        fresh = dict(zip(misses, self._compute(backbone, misses))) if misses else {}
+        found = self._get(texts)
+        misses = [t for t in dict.fromkeys(texts) if t not in found]
+        found.update(zip(misses, self._compute(backbone, misses)) if misses else {})
         device = backbone.device
-        items = [self._store[t] if t in self._store else fresh[t] for t in texts]
+        items = [found[t] for t in texts]
         tokens, mask = pad_tokens([(t.to(device), m.to(device)) for t, m in items])
         return tokens, mask
 
@@ -460,8 +483,9 @@ def write_checkpoint(directory: str | Path, meta: dict[str, Any], tensors: dict[
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
     try:
-        (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         save_file({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(tmp / WEIGHTS_FILE))
+        meta = {**meta, SHA256_KEY: {WEIGHTS_FILE: file_sha256(tmp / WEIGHTS_FILE)}}  # checked on load
+        (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         old = None
         if directory.exists():
             old = directory.with_name(f".{directory.name}.old.{os.getpid()}")
@@ -494,11 +518,14 @@ def read_checkpoint(
             f"{weights} is missing; a checkpoint folder needs {CONFIG_FILE} and {WEIGHTS_FILE}"
         )
     try:
-        tensors = load_file(str(weights))
+        tensors = load_file(str(weights))  # parsing untrusted bytes is safe with safetensors
     except Exception as e:  # safetensors raises its own error type for truncated or corrupt files
         raise CheckpointError(
             f"{weights} is corrupt or truncated ({type(e).__name__}: {e}); re-save the model"
         ) from e
+    # A flipped bit inside a tensor still parses: only the digest recorded at save time catches it.
+    verify_sha256(weights, meta.get(SHA256_KEY, {}).get(WEIGHTS_FILE), CheckpointError)
+    check_finite(tensors, weights, CheckpointError)
     return meta, tensors
 
 
@@ -523,6 +550,9 @@ def read_checkpoint_meta(directory: str | Path) -> dict[str, Any]:
         )
     if meta.get("type") not in ("verifier", "ensemble"):
         raise CheckpointError(f"{path} has unknown checkpoint type {meta.get('type')!r}")
+    digests = meta.get(SHA256_KEY, {})  # absent in checkpoints written before digests were recorded
+    if not isinstance(digests, dict) or not all(isinstance(v, str) for v in digests.values()):
+        raise CheckpointError(f"{path} has a malformed {SHA256_KEY!r} field (expected {{file: hex digest}})")
     try:
         meta["config"] = VerifierConfig.from_dict(meta["config"])
     except (TypeError, ValueError) as e:
