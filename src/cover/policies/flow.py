@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cover.data.windows import ActionStats
+from cover.integrity import SHA256_KEY, check_finite, file_sha256, verify_sha256
 
 logger = logging.getLogger(__name__)
 
@@ -652,6 +653,7 @@ class FlowPolicy:
         _atomic_write(
             out / WEIGHTS_FILE, lambda p: save_file(weights, str(p), metadata={"format": CHECKPOINT_FORMAT})
         )
+        meta[SHA256_KEY] = {WEIGHTS_FILE: file_sha256(out / WEIGHTS_FILE)}  # checked by from_pretrained
         _atomic_write(out / CONFIG_FILE, lambda p: Path(p).write_text(json.dumps(meta, indent=2)))
         return out
 
@@ -701,6 +703,13 @@ class FlowPolicy:
             state_stats = ActionStats.from_dict(meta["state_stats"])
         except (TypeError, KeyError, ValueError) as e:
             raise ValueError(f"{path / CONFIG_FILE} has an invalid policy_config or stats: {e}") from e
+        for name, stats in (("action_stats", action_stats), ("state_stats", state_stats)):
+            # std <= 0 turns normalisation into a division by zero: NaN actions at the first step
+            if not (np.isfinite(stats.mean).all() and np.isfinite(stats.std).all() and (stats.std > 0).all()):
+                raise ValueError(
+                    f"{path / CONFIG_FILE} has {name} with a non-finite mean or a std <= 0 "
+                    f"(std = {stats.std.tolist()}); recompute the statistics from the training data"
+                )
         weights_path = path / WEIGHTS_FILE
         if not weights_path.is_file():
             raise FileNotFoundError(
@@ -712,6 +721,9 @@ class FlowPolicy:
             raise ValueError(
                 f"{weights_path} is corrupt or not a safetensors file ({e}); re-train the policy"
             ) from e
+        # A flipped bit inside a tensor still parses: only the digest recorded at save time catches it.
+        verify_sha256(weights_path, (meta.get(SHA256_KEY) or {}).get(WEIGHTS_FILE))
+        check_finite(state, weights_path)
         net = FlowNet(config)
         expected = net.state_dict()
         missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
