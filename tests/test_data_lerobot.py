@@ -23,7 +23,21 @@ from cover.data.lerobot import (
     read_meta,
     write_dataset,
 )
-from cover.data.windows import build_windows
+
+
+def _naive_windows(actions: np.ndarray, history: int, chunk: int):
+    """Window t by hand: slot i of the history holds step t - C + i, slot i of the chunk step t + i, if in the episode."""
+    length, dim = actions.shape
+    h, hm = np.zeros((length, history, dim), np.float32), np.zeros((length, history), bool)
+    c, cm = np.zeros((length, chunk, dim), np.float32), np.zeros((length, chunk), bool)
+    for t in range(length):
+        for i in range(history):
+            if t - history + i >= 0:
+                h[t, i], hm[t, i] = actions[t - history + i], True
+        for i in range(chunk):
+            if t + i < length:
+                c[t, i], cm[t, i] = actions[t + i], True
+    return h, hm, c, cm
 
 
 def _episodes(n=3, size=16, seed=0, smooth=False):
@@ -66,7 +80,7 @@ def test_round_trip_gives_identical_windows(dataset):
         sl = slice(start, start + n)
         np.testing.assert_array_equal(w.images[sl], ep[IMAGE_KEY])  # PNG is lossless
         np.testing.assert_array_equal(w.states[sl], ep[STATE_KEY])
-        h, hm, c, cm = build_windows(ep[ACTION_KEY], 6, 4)
+        h, hm, c, cm = _naive_windows(ep[ACTION_KEY], 6, 4)
         np.testing.assert_array_equal(w.histories[sl], h)
         np.testing.assert_array_equal(w.history_mask[sl], hm)
         np.testing.assert_array_equal(w.chunks[sl], c)
