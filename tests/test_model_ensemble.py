@@ -121,3 +121,25 @@ def test_from_verifiers_and_bad_members(backbone: Backbone) -> None:
         VerifierEnsemble(
             backbone, [vs[0].head, VerifierHead(other, backbone.image_dim, backbone.text_dim)], CFG
         )
+
+
+def test_score_combination_equals_the_mean_of_member_cosines(backbone: Backbone, tmp_path: Path) -> None:
+    members = heads(backbone, 3)
+    ens = VerifierEnsemble(backbone, members, CFG, combine="scores").eval()
+    images, h, c = batch()
+    with torch.no_grad():
+        scores = ens.score(ens.encode_context(images, TASKS), ens.encode_actions(h, c).reshape(3, 5, -1))
+        # naive reference: each member alone, its own cosines, then the plain mean
+        singles = [Verifier(CFG, backbone, m).eval() for m in members]
+        ref = torch.stack(
+            [v.score(v.encode_context(images, TASKS), v.encode_actions(h, c).reshape(3, 5, -1)) for v in singles]
+        ).mean(0)
+        paper = VerifierEnsemble(backbone, members, CFG).eval()
+        by_embeddings = paper.score(paper.encode_context(images, TASKS), paper.encode_actions(h, c).reshape(3, 5, -1))
+    torch.testing.assert_close(scores, ref, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(by_embeddings, ref, atol=1e-3)  # the paper's rule is a different number
+    ens.save_pretrained(tmp_path / "ens")
+    assert load_verifier(tmp_path / "ens").combine == "scores"
+    assert load_verifier(tmp_path / "ens", combine="embeddings").combine == "embeddings"
+    with pytest.raises(ValueError, match="combine rule"):
+        VerifierEnsemble(backbone, members, CFG, combine="max")

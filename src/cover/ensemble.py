@@ -1,10 +1,18 @@
 """Test-time ensembling (paper §4.1): E verifiers with one architecture, differing only in their seeds, share
-ONE backbone pass; their context and action embeddings are averaged, re-normalised, then compared by cosine.
+ONE backbone pass. Two rules combine them (`combine`):
+
+- "embeddings" (the paper's): context and action embeddings are averaged, re-normalised, then compared by
+  cosine. Independently trained heads do not share an embedding space, so the m(m-1) cross-member products
+  c_i·a_j in that cosine are noise, and retrieval falls past two members (docs/results.md).
+- "scores": the mean of the members' own cosines. It is computed as one cosine too: the members' unit
+  embeddings concatenated and scaled by 1/sqrt(E) are unit vectors whose dot product is (1/E) Σ c_i·a_i, so
+  the critical path still scores one (E·D) action embedding per candidate.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -31,19 +39,40 @@ from cover.verifier import (
     write_checkpoint,
 )
 
+Combine = Literal["embeddings", "scores"]
+COMBINE_RULES = ("embeddings", "scores")
+
 
 def mean_embedding(embeddings: list[torch.Tensor]) -> torch.Tensor:
     """E tensors (..., D), each L2-normalised -> their mean, re-normalised (..., D)."""
     return F.normalize(torch.stack(embeddings).mean(0), dim=-1)
 
 
+def score_embedding(embeddings: list[torch.Tensor]) -> torch.Tensor:
+    """E tensors (..., D), each L2-normalised -> (..., E·D) unit vectors whose dot product is the mean member cosine."""
+    return torch.cat(embeddings, dim=-1) / len(embeddings) ** 0.5
+
+
+def combine_embeddings(embeddings: list[torch.Tensor], combine: Combine) -> torch.Tensor:
+    if combine == "embeddings":
+        return mean_embedding(embeddings)
+    if combine == "scores":
+        return score_embedding(embeddings)
+    raise ValueError(f"unknown ensemble combine rule {combine!r}; expected one of {COMBINE_RULES}")
+
+
 class VerifierEnsemble(VerifierScoring, nn.Module):
     """E verifier heads over one shared frozen backbone; the same methods as `Verifier`."""
 
-    def __init__(self, backbone: Backbone, heads: list[VerifierHead], config: VerifierConfig) -> None:
+    def __init__(
+        self, backbone: Backbone, heads: list[VerifierHead], config: VerifierConfig, combine: Combine = "embeddings"
+    ) -> None:
         super().__init__()
         if not heads:
             raise ValueError("an ensemble needs at least one verifier head")
+        if combine not in COMBINE_RULES:
+            raise ValueError(f"unknown ensemble combine rule {combine!r}; expected one of {COMBINE_RULES}")
+        self.combine: Combine = combine
         for i, head in enumerate(heads):
             if head.config != config:
                 raise ValueError(f"ensemble member {i} has a different architecture than the ensemble config")
@@ -54,7 +83,7 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
         self.text_cache = TextFeatureCache()
 
     @classmethod
-    def from_verifiers(cls, verifiers: list[Verifier]) -> VerifierEnsemble:
+    def from_verifiers(cls, verifiers: list[Verifier], combine: Combine = "embeddings") -> VerifierEnsemble:
         """Combine separately trained verifiers; the first one's backbone serves all members."""
         if not verifiers:
             raise ValueError("from_verifiers needs at least one verifier")
@@ -63,7 +92,7 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
             raise ValueError("ensemble members must share one backbone (same towers and preprocessing)")
         if any(v.backbone.image_trainable for v in verifiers[1:]):
             raise ValueError("members with end-to-end trained image towers cannot share one backbone pass")
-        return cls(verifiers[0].backbone, [v.head for v in verifiers], verifiers[0].config)
+        return cls(verifiers[0].backbone, [v.head for v in verifiers], verifiers[0].config, combine)
 
     def __len__(self) -> int:
         return len(self.heads)
@@ -88,8 +117,10 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
         text_tokens: torch.Tensor,
         text_mask: torch.Tensor,
     ) -> torch.Tensor:
-        """Precomputed tower features -> averaged, re-normalised f (B, D)."""
-        return mean_embedding([h.fuse(image_tokens, image_mask, text_tokens, text_mask) for h in self.heads])
+        """Precomputed tower features -> combined f (B, D), or (B, E·D) with combine="scores"."""
+        return combine_embeddings(
+            [h.fuse(image_tokens, image_mask, text_tokens, text_mask) for h in self.heads], self.combine
+        )
 
     # -- actions and scores ------------------------------------------------------------------------------------
     def encode_actions(
@@ -99,9 +130,9 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
         history_mask: torch.Tensor | None = None,
         chunk_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """histories (B,C,A), chunks (B,T,A) -> averaged, re-normalised a (B, D)."""
-        return mean_embedding(
-            [h.encode_actions(histories, chunks, history_mask, chunk_mask) for h in self.heads]
+        """histories (B,C,A), chunks (B,T,A) -> combined a (B, D), or (B, E·D) with combine="scores"."""
+        return combine_embeddings(
+            [h.encode_actions(histories, chunks, history_mask, chunk_mask) for h in self.heads], self.combine
         )
 
     def set_action_stats(self, stats: ActionStats) -> None:
@@ -112,13 +143,19 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
     def save_pretrained(self, directory: str | Path) -> Path:
         """config.json (type "ensemble", E members) + model.safetensors with keys members.<i>.*, atomically."""
         meta = checkpoint_meta("ensemble", self.config, self.backbone, members=len(self.heads))
+        meta["combine"] = self.combine
         heads = {f"members.{i}.": h for i, h in enumerate(self.heads)}
         return write_checkpoint(directory, meta, checkpoint_tensors(self.backbone, heads))
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | Path, backbone: Backbone | None = None, device: str | torch.device = "cpu"
+        cls,
+        directory: str | Path,
+        backbone: Backbone | None = None,
+        device: str | torch.device = "cpu",
+        combine: Combine | None = None,
     ) -> VerifierEnsemble:
+        """Load a `save_pretrained` folder; `combine` overrides the rule it was saved with."""
         directory = Path(directory)
         meta, tensors = read_checkpoint(directory, expected_type="ensemble")
         members = meta.get("members")
@@ -139,7 +176,10 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
             head = VerifierHead(config, backbone.image_dim, backbone.text_dim)
             load_module_strict(head, tensors, f"members.{i}.", directory)
             heads.append(head)
-        model = cls(backbone, heads, config).to(device)
+        rule = combine or meta.get("combine", "embeddings")
+        if rule not in COMBINE_RULES:
+            raise read_error(directory, f"'combine' must be one of {COMBINE_RULES}, got {rule!r}")
+        model = cls(backbone, heads, config, rule).to(device)
         (model.heads if shared else model).eval()  # a shared backbone keeps its owner's mode
         return model
 
@@ -149,13 +189,17 @@ def read_error(directory: Path, message: str) -> CheckpointError:
 
 
 def load_verifier(
-    directory: str | Path, backbone: Backbone | None = None, device: str | torch.device = "cpu"
+    directory: str | Path,
+    backbone: Backbone | None = None,
+    device: str | torch.device = "cpu",
+    combine: Combine | None = None,
 ) -> Verifier | VerifierEnsemble:
-    """Load whichever was saved in `directory`: a single `Verifier` or a `VerifierEnsemble`."""
+    """Load whichever was saved in `directory`: a single `Verifier` or a `VerifierEnsemble` (`combine` overrides
+    an ensemble's rule)."""
     meta = read_checkpoint_meta(directory)
     if meta["type"] == "ensemble":
-        return VerifierEnsemble.from_pretrained(directory, backbone=backbone, device=device)
+        return VerifierEnsemble.from_pretrained(directory, backbone=backbone, device=device, combine=combine)
     return Verifier.from_pretrained(directory, backbone=backbone, device=device)
 
 
-__all__ = ["VerifierEnsemble", "load_verifier", "mean_embedding"]
+__all__ = ["COMBINE_RULES", "VerifierEnsemble", "combine_embeddings", "load_verifier", "mean_embedding", "score_embedding"]

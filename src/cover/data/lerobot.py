@@ -21,8 +21,10 @@ import io
 import json
 import logging
 import os
+import re
 import shutil
 import tempfile
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +49,9 @@ VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.m
 DEFAULT_CHUNKS_SIZE = 1000  # files per chunk folder (LeRobot default)
 DEFAULT_DATA_FILE_SIZE_MB = 100  # a data file is closed once its frames reach this many MB
 DEFAULT_VIDEO_FILE_SIZE_MB = 200
+STAGE_SUFFIX = ".partial"  # staging folders: .<root name>.<writer pid>.<random>.partial next to root
+_STAGE = re.compile(r"^\..+?(?:\.(?P<pid>\d+))?\.[^.]+\.partial$")
+LEGACY_STAGE_AGE_S = 3600.0  # a staging folder without a pid in its name is stale after this long untouched
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # stats keys q01 q10 q50 q90 q99, as LeRobot writes them
 
 # Columns every LeRobot frame carries; LeRobot lists them in info.json with shape (1,) and no names.
@@ -298,6 +303,41 @@ class _Episode:
     tasks: list[str] = field(default_factory=list)
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_stages(parent: Path) -> list[Path]:
+    """Delete staging folders under `parent` whose writer died (its pid is gone); returns what was removed.
+
+    A killed writer never reaches `abort()`, so its `.partial` folder would stay forever; the next writer in
+    the same folder cleans it. Folders of live writers are kept; so are pid-less ones (written by older
+    versions) until untouched for LEGACY_STAGE_AGE_S.
+    """
+    removed = []
+    for path in Path(parent).iterdir() if Path(parent).is_dir() else []:
+        match = _STAGE.match(path.name)
+        if match is None or not path.is_dir():
+            continue
+        pid = match.group("pid")
+        stale = (
+            not _alive(int(pid))
+            if pid is not None
+            else time.time() - path.stat().st_mtime > LEGACY_STAGE_AGE_S
+        )
+        if stale:
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+            logger.info("removed %s, left by a dataset writer that did not finish", path)
+    return removed
+
+
 class LeRobotWriter:
     """Write a LeRobot v3.0 dataset frame by frame; nothing appears at `root` until `finalize()`.
 
@@ -335,7 +375,10 @@ class LeRobotWriter:
         self.video_files_size_in_mb = video_files_size_in_mb
         self.png_compress_level = png_compress_level
         self.root.parent.mkdir(parents=True, exist_ok=True)
-        self._stage = Path(tempfile.mkdtemp(prefix=f".{self.root.name}.", suffix=".partial", dir=self.root.parent))
+        remove_stale_stages(self.root.parent)
+        self._stage = Path(
+            tempfile.mkdtemp(prefix=f".{self.root.name}.{os.getpid()}.", suffix=STAGE_SUFFIX, dir=self.root.parent)
+        )
         self._schema = pa.schema(
             [(k, _arrow_type(ft)) for k, ft in self.features.items() if ft["dtype"] != "video"]
             + [(k, _arrow_type(ft)) for k, ft in BOOKKEEPING_FEATURES.items()]

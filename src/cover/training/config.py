@@ -40,6 +40,8 @@ class TrainConfig:
     sigmoid_bias_init: float = -10.0  # initial learnable bias of the sigmoid loss (SigLIP)
     seed: int = 0  # member e uses seed + e for its init, data order and dropout
     ensemble: int = 1  # E members differing only in seed, sharing the feature cache (paper §4.1)
+    # how the saved ensemble combines its members: "embeddings" (the paper's averaged embeddings) or "scores"
+    ensemble_combine: Literal["embeddings", "scores"] = "embeddings"
     checkpoint_every: int = 500  # steps between resumable checkpoints; 0 = only the final one
     keep_checkpoints: int = 2  # newest resumable checkpoints kept per member
     resume: bool = True  # continue from the newest checkpoint found in the output folder

@@ -392,6 +392,7 @@ class _Run:
                 self.cfg.val_pool,
                 self.cfg.seed,
                 self.cfg.val_batch_size,
+                self.cfg.ensemble_combine,
             )
         finally:
             self.backbone.train(mode)
@@ -572,7 +573,7 @@ def train_verifier(
             if len(heads) == 1:
                 model = Verifier(cfg.verifier, backbone, heads[0])
             else:
-                model = VerifierEnsemble(backbone, heads, cfg.verifier)
+                model = VerifierEnsemble(backbone, heads, cfg.verifier, cfg.ensemble_combine)
             model.save_pretrained(verifier_dir)
         result = TrainResult(
             out_dir=str(out),

@@ -11,7 +11,7 @@ import logging
 import numpy as np
 import torch
 
-from cover.ensemble import mean_embedding
+from cover.ensemble import Combine, combine_embeddings
 from cover.metrics import retrieval_pools, top1_retrieval
 from cover.training.inputs import ActionTensors, ContextSource
 from cover.verifier import VerifierHead, cosine_scores
@@ -33,8 +33,10 @@ def heldout_top1(
     pool: int = 64,
     seed: int = 0,
     batch_size: int = 256,
+    combine: Combine = "embeddings",
 ) -> tuple[float, int]:
-    """(top-1 retrieval of the heads' averaged embeddings, pool used) over every window of `source.data`.
+    """(top-1 retrieval of the heads' combined embeddings (`cover.ensemble`), pool used) over every window of
+    `source.data`.
 
     Each window's context (its frame + template instruction) scores its own action window against pool-1
     windows from other episodes; a smaller pool is used (and logged) when the held-out set is too small.
@@ -54,8 +56,8 @@ def heldout_top1(
             rows = np.arange(start, min(len(data), start + batch_size))
             inputs = source.context(rows, [data.instruction(i) for i in rows])
             index = torch.from_numpy(rows).to(actions.histories.device)
-            contexts.append(mean_embedding([h.fuse(*inputs) for h in heads]).float())
-            acts.append(mean_embedding([h.encode_actions(*actions.rows(index)) for h in heads]).float())
+            contexts.append(combine_embeddings([h.fuse(*inputs) for h in heads], combine).float())
+            acts.append(combine_embeddings([h.encode_actions(*actions.rows(index)) for h in heads], combine).float())
         context, action = torch.cat(contexts), torch.cat(acts)
         pools = torch.from_numpy(retrieval_pools(len(data), used, seed, groups=data.episode)).to(
             action.device
