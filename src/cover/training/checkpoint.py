@@ -4,6 +4,9 @@ A checkpoint folder `step-XXXXXXXX/` holds config.json + model.safetensors (a lo
 trainer_state.safetensors (optimizer moments, RNG states, loss parameters) + trainer_state.json (step, optimizer
 hyper-parameters, resolved config). Nothing is pickled. The folder is assembled under a temporary name and
 renamed into place, so an interrupted save leaves the previous checkpoint as the newest complete one.
+trainer_state.json records the sha256 of trainer_state.safetensors (config.json that of model.safetensors);
+`latest_checkpoint` returns the newest folder whose files all match, so a checkpoint damaged after it was
+written (truncated by a full disk, a flipped bit) is skipped, with a warning, for the one before it.
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
+
+from cover.integrity import SHA256_KEY, file_sha256, verify_sha256
+from cover.verifier import read_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -56,9 +62,28 @@ def list_checkpoints(root: Path) -> list[Path]:
     return sorted(found, key=lambda p: p.name)
 
 
+def checkpoint_damage(folder: Path) -> str | None:
+    """Why `folder` cannot be resumed from (a file missing, unreadable or not matching its sha256), or None."""
+    folder = Path(folder)
+    try:
+        meta = json.loads((folder / STATE_JSON).read_text())
+        verify_sha256(folder / STATE_TENSORS, meta.get(SHA256_KEY, {}).get(STATE_TENSORS), ResumeError)
+        if SHA256_KEY not in meta:  # written before digests were recorded: at least it must parse
+            load_file(str(folder / STATE_TENSORS))
+        read_checkpoint(folder)  # the model: sha256 of model.safetensors, finite weights, config
+    except Exception as e:  # any failure means: not this one
+        return f"{type(e).__name__}: {e}"
+    return None
+
+
 def latest_checkpoint(root: Path) -> Path | None:
-    found = list_checkpoints(root)
-    return found[-1] if found else None
+    """The newest intact checkpoint under `root` (damaged newer ones are logged and skipped), or None."""
+    for folder in reversed(list_checkpoints(root)):
+        damage = checkpoint_damage(folder)
+        if damage is None:
+            return folder
+        log.warning("skipping damaged checkpoint %s (%s); trying the one before it", folder, damage)
+    return None
 
 
 # -- optimizer and RNG state as flat tensors + JSON -------------------------------------------------------------
@@ -125,8 +150,9 @@ def save_checkpoint(root: Path, model: Any, state: TrainerState, keep: int) -> P
         save_file(
             {k: v.detach().cpu().contiguous() for k, v in state.tensors.items()}, str(tmp / STATE_TENSORS)
         )
+        digests = {STATE_TENSORS: file_sha256(tmp / STATE_TENSORS)}
         (tmp / STATE_JSON).write_text(
-            json.dumps({**state.meta, "step": state.step}, indent=1, default=str) + "\n"
+            json.dumps({**state.meta, "step": state.step, SHA256_KEY: digests}, indent=1, default=str) + "\n"
         )
         if final.exists():  # a re-run of the same step: replace it
             shutil.rmtree(final)
