@@ -88,3 +88,30 @@ def test_offline_rejects_single_episode():
     data = _data(n_eps=1, per=70)
     with pytest.raises(ValueError, match="at least 2 episodes"):
         evaluate_offline(_OracleVerifier(data.chunks), data, OfflineConfig())
+
+
+def test_gap_closure_by_hand():
+    from cover.eval.offline import gap_closure
+
+    assert gap_closure(0.2, 0.15, 0.1) == pytest.approx(0.5)
+    assert gap_closure(0.2, 0.1, 0.1) == pytest.approx(1.0)
+    assert gap_closure(0.2, 0.25, 0.1) == pytest.approx(-0.5)
+    assert np.isnan(gap_closure(0.1, 0.1, 0.1))
+
+
+def test_perfect_verifier_closes_the_gap_and_wins_same_scene_pools():
+    from cover.training.negatives import NegativesConfig
+
+    data = _data()
+    cfg = OfflineConfig(max_queries=240, max_policy_queries=40)
+    policy = _NoisyPolicy(data.chunks)
+    same = NegativesConfig(time_shift=3, policy=2)
+    good = evaluate_offline(_OracleVerifier(data.chunks), data, cfg, policy=policy, same_scene=same)
+    # the oracle verifier scores by cosine to the true chunk, the RMSE oracle by distance: close, not identical
+    assert good["candidates"]["gap_closure"][16] > 0.6
+    assert good["same_scene"]["top1"] == 1.0 and good["same_scene"]["mean_pool"] > 3
+    assert set(good["same_scene"]["pairwise"]) == {"time_shift", "policy"}
+    bad = evaluate_offline(_RandomVerifier(data.chunks), data, cfg, policy=policy, same_scene=same)
+    assert abs(bad["candidates"]["gap_closure"][16]) < 0.35
+    # a random verifier beats 5 same-scene negatives about 1 time in 6
+    assert bad["same_scene"]["top1"] < 0.4

@@ -6,11 +6,14 @@ held-out phrasings where given), computes:
   P / R / F1       ground-truth vs random (other-episode) action windows, threshold fixed on a validation
                    half of the episodes and reported on the other half;
   selected RMSE    RMSE of the verifier's pick among n policy candidates, n in (1, 2, 4, 16), with the
-                   oracle (best of n) beside it.
+                   oracle (best of n) beside it, and the gap closure G = (RMSE_1 - RMSE_sel) / (RMSE_1 - RMSE_oracle);
+  same-scene top-1 the true chunk against wrong chunks of the SAME scene (counterfactual, time-shifted, policy
+                   samples): what test-time selection among one scene's candidates needs (§3.3).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -132,7 +135,60 @@ def policy_candidate_table(
         err = ((cands[:, :n] - target[:, None]) ** 2 * mask[:, None, :, None]).sum((-2, -1))
         pick = err.argmin(1)
         oracle[int(n)] = metrics.rmse(cands[np.arange(len(cands)), pick], target, mask)
-    return {"selected": selected, "oracle": oracle}
+    closure = {int(n): gap_closure(selected[1], selected[int(n)], oracle[int(n)]) for n in ns if n > 1}
+    return {"selected": selected, "oracle": oracle, "gap_closure": closure}
+
+
+def gap_closure(rmse_one: float, rmse_selected: float, rmse_oracle: float) -> float:
+    """G = (RMSE_1 - RMSE_selected) / (RMSE_1 - RMSE_oracle): the share of the best-of-n gain the verifier gets
+    (1 = it always picks the best candidate, 0 = no better than one sample, < 0 = worse); NaN without a gap."""
+    gap = rmse_one - rmse_oracle
+    return float((rmse_one - rmse_selected) / gap) if gap > 0 else float("nan")
+
+
+@torch.no_grad()
+def same_scene_retrieval(
+    verifier: VerifierLike,
+    data: WindowDataset,
+    instructions: Sequence[str],
+    bank: Any,
+    batch_size: int = 64,
+) -> dict[str, Any]:
+    """Top-1 of the true chunk among same-scene wrong chunks (`cover.training.negatives.NegativeBank`:
+    counterfactual, time-shifted, policy samples; near-duplicates excluded), each scored with the window's own
+    context and history, plus the pairwise accuracy against each kind. Ties count as misses."""
+    from cover.training.negatives import KINDS
+
+    true_scores, extra_scores = [], []
+    q = bank.chunks.shape[1]
+    for sl in _batches(len(data), batch_size):
+        b = sl.stop - sl.start
+        ctx = verifier.encode_context(torch.from_numpy(data.images[sl]), list(instructions[sl]))
+        hist, hmask = torch.from_numpy(data.histories[sl]), torch.from_numpy(data.history_mask[sl])
+        act = verifier.encode_actions(hist, torch.from_numpy(data.chunks[sl]), hmask, torch.from_numpy(data.chunk_mask[sl]))
+        extra = verifier.encode_actions(
+            hist.repeat_interleave(q, 0),
+            torch.from_numpy(bank.chunks[sl]).flatten(0, 1),
+            hmask.repeat_interleave(q, 0),
+            torch.from_numpy(bank.chunk_mask[sl]).flatten(0, 1),
+        )
+        true_scores.append(verifier.score(ctx, act[:, None]).squeeze(1).numpy())
+        extra_scores.append(verifier.score(ctx, extra.reshape(b, q, -1)).numpy())
+    pos, neg = np.concatenate(true_scores), np.concatenate(extra_scores)
+    valid = bank.valid
+    beaten = (neg >= pos[:, None]) & valid  # ties are misses
+    rows = valid.any(1)
+    out: dict[str, Any] = {
+        "top1": float((~beaten.any(1))[rows].mean()) if rows.any() else float("nan"),
+        "windows": int(rows.sum()),
+        "mean_pool": float(valid.sum(1)[rows].mean() + 1) if rows.any() else 0.0,
+        "pairwise": {},
+    }
+    for k in np.unique(bank.kind):
+        cols = bank.kind == k
+        v = valid[:, cols]
+        out["pairwise"][KINDS[int(k)]] = float((~beaten[:, cols])[v].mean()) if v.any() else float("nan")
+    return out
 
 
 def _split_episodes(data: WindowDataset, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -178,8 +234,10 @@ def evaluate_offline(
     instructions: Sequence[str] | None = None,
     policy: ChunkPolicy | None = None,
     progress: Callable[[str], None] | None = None,
+    same_scene: Any = None,
 ) -> dict[str, Any]:
-    """All offline metrics on held-out `data`; `instructions` (N) replaces the templates (held-out phrasings)."""
+    """All offline metrics on held-out `data`; `instructions` (N) replaces the templates (held-out phrasings);
+    `same_scene`: a `NegativesConfig` for the same-scene pool (None: skipped), its policy samples from `policy`."""
     if len(np.unique(data.episode)) < 2:
         raise ValueError("offline evaluation needs held-out windows from at least 2 episodes")
     ins_all = list(instructions) if instructions is not None else [data.instruction(i) for i in range(len(data))]
@@ -204,4 +262,21 @@ def evaluate_offline(
         out["candidates"]["num_queries"] = len(psub)
         if progress:
             progress("policy candidates")
+    if same_scene is not None and same_scene.total:
+        from cover.training.negatives import build_negative_bank, sample_policy_chunks
+
+        ssub, sidx = subsample(sub, cfg.max_policy_queries, cfg.seed + 3)
+        samples = None
+        if same_scene.policy and policy is not None:
+            samples = sample_policy_chunks(policy, ssub, same_scene.policy * 2, seed=cfg.seed + 4)
+        elif same_scene.policy:
+            same_scene = dataclasses.replace(same_scene, policy=0)
+        if same_scene.counterfactual and getattr(ssub, "counterfactuals", None) is None:
+            same_scene = dataclasses.replace(same_scene, counterfactual=0)
+        bank = build_negative_bank(ssub, same_scene, ssub.action_stats(), samples)
+        if bank is not None:
+            out["same_scene"] = same_scene_retrieval(verifier, ssub, [ins[i] for i in sidx], bank, cfg.batch_size)
+            out["same_scene"]["config"] = dataclasses.asdict(same_scene)
+        if progress:
+            progress("same-scene retrieval")
     return out
