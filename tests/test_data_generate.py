@@ -54,7 +54,7 @@ def test_perturbed_rollouts_record_the_expert_command_not_the_executed_action():
     env = TabletopEnv("train", image_size=32)
     drift = {}
     for perturbation in (0.0, 0.02):
-        episode = rollout((11, 32, None, 0.0, perturbation))
+        episode = rollout((11, 32, None, 0.0, perturbation, False))
         assert episode is not None  # the expert still succeeds under perturbation
         env.reset(seed=11, options={"task": "train"})
         replayed = [env.step(a)[0]["state"] for a in episode.actions[:-1]]
@@ -62,3 +62,81 @@ def test_perturbed_rollouts_record_the_expert_command_not_the_executed_action():
     env.close()
     assert drift[0.0] < 1e-6, drift
     assert drift[0.02] > 0.01, drift  # centimetres off the recorded path
+
+
+def test_counterfactual_tasks_pick_another_target_and_another_receiver():
+    from cover.data.generate import counterfactual_tasks
+    from cover.sim.tasks import TaskSpec, get_task
+
+    rng = np.random.default_rng(0)
+    assert counterfactual_tasks(get_task("carrot_on_plate"), rng) == [None, None]  # nothing else in the scene
+    other, none = counterfactual_tasks(get_task("redbull_on_plate"), rng)
+    assert (other.target, other.receptacle, other.relation) == ("coke_can", "plate", "on") and none is None
+    # a fitting second receiver: c = 1 puts the same target there; the block distractor is not a receiver of it
+    task = TaskSpec("t", "carrot", "plate", "on", distractors=("green_block", "towel"))
+    first, second = counterfactual_tasks(task, rng)
+    assert (first.target, first.receptacle) == ("green_block", "plate")
+    assert (second.target, second.receptacle, second.relation) == ("carrot", "towel", "on")
+    # stacking: another block and the basket both receive the target (seeded choice); the basket is not graspable
+    task = TaskSpec("s", "green_block", "yellow_block", "stack", distractors=("red_block", "yellow_basket"))
+    pairs = {tuple(counterfactual_tasks(task, np.random.default_rng(s))) for s in range(8)}
+    assert {(a.target, a.receptacle, a.relation) for a, _ in pairs} == {("red_block", "yellow_block", "stack")}
+    assert {(b.target, b.receptacle, b.relation) for _, b in pairs} == {
+        ("green_block", "red_block", "stack"), ("green_block", "yellow_basket", "in")
+    }
+    # no second receiver: c = 1 falls back to the graspable distractor c = 0 did not take
+    task = TaskSpec("u", "tennis_ball", "yellow_basket", "in", distractors=("pingpong_ball", "orange"))
+    picks = {tuple(t.target for t in counterfactual_tasks(task, np.random.default_rng(s))) for s in range(8)}
+    assert picks == {("pingpong_ball", "orange"), ("orange", "pingpong_ball")}
+
+
+def test_scene_labels_leave_the_rollout_unchanged_and_hold_imagined_chunks():
+    """With labels on, the recorded episode (DART-perturbed here) is bit-identical to one without; every
+    frame's counterfactual is what a fresh expert for the other task does from that frame's state."""
+    from cover.data.generate import counterfactual_tasks, rollout
+    from cover.sim.env import TabletopEnv
+    from cover.sim.expert import expert_chunk, imagine_chunk
+    from cover.sim.objects import OBJECTS
+
+    job = (5, 32, "redbull_on_plate", 0.0, 0.02)
+    plain, labelled = rollout((*job, False)), rollout((*job, True))
+    assert plain is not None and labelled is not None and plain.objects is None
+    for name in ("images", "states", "actions", "keypoints", "positions"):
+        np.testing.assert_array_equal(getattr(plain, name), getattr(labelled, name), err_msg=name)
+    length = len(labelled.actions)
+    assert labelled.objects.shape == (length, len(OBJECTS) + 1, 6)
+    assert labelled.counterfactuals.shape == (length, 2, 4, 7)
+    assert labelled.counterfactual_mask.tolist() == [[True, False]] * length  # coke can: yes; other receiver: none
+    assert np.all(labelled.counterfactuals[:, 1] == 0)
+    # replay the executed actions (recorded states are the ground truth) and imagine independently per frame
+    env = TabletopEnv("redbull_on_plate", render_observations=False)
+    env.reset(seed=5)
+    other = counterfactual_tasks(env.task, np.random.default_rng([5, 2]))[0]
+    assert other.target == "coke_can"
+    for t in range(3):
+        np.testing.assert_array_equal(env.scene_objects(), labelled.objects[t])
+        np.testing.assert_array_equal(imagine_chunk(env, other, 4), labelled.counterfactuals[t, 0])
+        assert not np.allclose(expert_chunk(env, 4), labelled.counterfactuals[t, 0])
+        np.testing.assert_array_equal(env.step(labelled.actions[t])[0]["state"], labelled.states[t + 1])
+    env.close()
+
+
+def test_generated_scene_labels_round_trip_through_lerobot(tmp_path):
+    from cover.data.lerobot import COUNTERFACTUAL_KEY, COUNTERFACTUAL_MASK_KEY, OBJECTS_KEY
+    from cover.sim.objects import OBJECTS
+
+    summary = generate_dataset(tmp_path / "ds", episodes=2, seed=2, image_size=32, split="eval")
+    feats = read_meta(summary.root).features
+    assert feats[OBJECTS_KEY]["shape"] == [(len(OBJECTS) + 1) * 6] and feats[OBJECTS_KEY]["names"][-1] == "gripper_z"
+    assert feats[COUNTERFACTUAL_KEY]["shape"] == [2 * 4 * 7] and feats[COUNTERFACTUAL_MASK_KEY]["dtype"] == "bool"
+    w = load_windows(summary.root, history=6, chunk=4)
+    assert w.objects.shape == (len(w), len(OBJECTS) + 1, 6) and w.counterfactuals.shape == (len(w), 2, 4, 7)
+    # the eval split starts with carrot_on_plate (no alternatives) and eggplant_in_basket (none either)
+    assert not w.counterfactual_mask.any() and not w.counterfactuals.any()
+    np.testing.assert_array_equal(w.objects[:, -1, 3:6], w.states[:, :3])  # the gripper row is the TCP
+    names = list(OBJECTS)
+    np.testing.assert_allclose(w.objects[w.episode == 0, names.index("carrot"), 1:3], w.keypoints[w.episode == 0, :2], atol=1e-6)
+    without = generate_dataset(tmp_path / "plain", episodes=1, seed=2, image_size=32, split="eval", scene_labels=False)
+    assert OBJECTS_KEY not in read_meta(without.root).features
+    plain = load_windows(without.root)
+    assert plain.objects is None and plain.counterfactuals is None and plain.counterfactual_mask is None

@@ -230,3 +230,87 @@ def test_not_a_folder(tmp_path):
     with pytest.raises(DatasetFormatError, match="not a folder"):
         load_windows(tmp_path / "nope")
     assert isinstance(Path(tmp_path), Path)
+
+
+def _labelled_episodes(stored_t=3):
+    """Episodes with the scene labels: objects (2 objects + gripper) and NC = 2 counterfactuals of `stored_t`."""
+    from cover.data.lerobot import COUNTERFACTUAL_KEY, COUNTERFACTUAL_MASK_KEY, OBJECTS_KEY
+
+    rng = np.random.default_rng(1)
+    eps = _episodes(n=2)
+    for i, ep in enumerate(eps):
+        length = len(ep[ACTION_KEY])
+        ep[OBJECTS_KEY] = rng.normal(size=(length, 3 * 6)).astype(np.float32)
+        cf = rng.normal(size=(length, 2, stored_t, 7)).astype(np.float32)
+        mask = np.array([True, i == 1])
+        cf[:, ~mask] = 0.0
+        ep[COUNTERFACTUAL_KEY] = cf.reshape(length, -1)
+        ep[COUNTERFACTUAL_MASK_KEY] = np.broadcast_to(mask, (length, 2)).copy()
+    features = default_features(16, 5, object_names=["carrot", "plate", "gripper"], counterfactual_chunk=stored_t)
+    return eps, features
+
+
+@pytest.mark.parametrize("chunk", [3, 2, 5])
+def test_scene_labels_round_trip_and_counterfactuals_fit_the_chunk(tmp_path, chunk):
+    """Stored T = 3 read as windows of T = 3 (as stored), 2 (cut) and 5 (zero-padded: a counterfactual that
+    would miss a real step of the window's chunk is masked out); steps past the episode end are zero."""
+    from cover.data.lerobot import COUNTERFACTUAL_KEY, OBJECTS_KEY
+
+    eps, features = _labelled_episodes(stored_t=3)
+    root = write_dataset(tmp_path / "ds", eps, fps=5, features=features)
+    w = load_windows(root, history=2, chunk=chunk)
+    assert w.objects.shape == (len(w), 3, 6) and w.counterfactuals.shape == (len(w), 2, chunk, 7)
+    assert w.counterfactual_mask.dtype == np.bool_
+    start = 0
+    for i, ep in enumerate(eps):
+        length = len(ep[ACTION_KEY])
+        sl = slice(start, start + length)
+        np.testing.assert_array_equal(w.objects[sl], ep[OBJECTS_KEY].reshape(length, 3, 6))
+        stored = ep[COUNTERFACTUAL_KEY].reshape(length, 2, 3, 7)
+        for t in range(length):
+            real = min(chunk, length - t)  # real steps of this window's chunk
+            for c, exists in enumerate([True, i == 1]):
+                valid = exists and real <= 3  # a stored chunk of 3 covers the window's real steps
+                assert w.counterfactual_mask[start + t, c] == valid, (i, t, c)
+                expected = np.zeros((chunk, 7), np.float32)
+                if valid:
+                    expected[:real] = stored[t, c, :real]
+                np.testing.assert_array_equal(w.counterfactuals[start + t, c], expected, err_msg=f"{i} {t} {c}")
+        start += length
+
+
+def test_window_dataset_keeps_scene_labels_through_subset_and_save(tmp_path):
+    from cover.data.windows import WindowDataset
+
+    eps, features = _labelled_episodes()
+    w = load_windows(write_dataset(tmp_path / "ds", eps, fps=5, features=features), history=2, chunk=3)
+    idx = np.array([5, 0, 7])
+    sub = w.subset(idx)
+    for name in ("objects", "counterfactuals", "counterfactual_mask"):
+        np.testing.assert_array_equal(getattr(sub, name), getattr(w, name)[idx])
+    sub.save(tmp_path / "w.npz")
+    back = WindowDataset.load(tmp_path / "w.npz")
+    for name in ("objects", "counterfactuals", "counterfactual_mask", "chunks"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(sub, name))
+    assert back.counterfactual_mask.dtype == np.bool_
+    # bad shapes are named
+    with pytest.raises(ValueError, match="objects must be"):
+        WindowDataset(**{**sub._arrays(), "objects": sub.objects[:, :, :5]}, tasks=sub.tasks)
+    with pytest.raises(ValueError, match="like chunks"):
+        WindowDataset(**{**sub._arrays(), "counterfactuals": sub.counterfactuals[:, :, :2]}, tasks=sub.tasks)
+    with pytest.raises(ValueError, match="come together"):
+        WindowDataset(**{**sub._arrays(), "counterfactual_mask": None}, tasks=sub.tasks)
+    with pytest.raises(ValueError, match="bool"):
+        WindowDataset(**{**sub._arrays(), "counterfactual_mask": sub.counterfactual_mask.astype(np.float32)}, tasks=sub.tasks)
+
+
+def test_a_dataset_with_half_the_counterfactual_features_is_refused(tmp_path):
+    from cover.data.lerobot import COUNTERFACTUAL_MASK_KEY
+
+    eps, features = _labelled_episodes()
+    del features[COUNTERFACTUAL_MASK_KEY]
+    for ep in eps:
+        del ep[COUNTERFACTUAL_MASK_KEY]
+    root = write_dataset(tmp_path / "ds", eps, fps=5, features=features)
+    with pytest.raises(DatasetFormatError, match="come together"):
+        load_windows(root)

@@ -24,6 +24,7 @@ class GenerateConfig:
     perturbation: float = 0.0  # std (m) of DART noise on the executed Δxyz; the recorded action stays clean
     video: bool = False  # store the camera as mp4 (lossy) instead of PNG frames
     overwrite: bool = False  # replace an existing dataset at --out
+    scene_labels: bool = True  # record every object's position and two counterfactual expert chunks per frame
 
 
 def generate(argv: list[str]) -> None:

@@ -3,6 +3,12 @@
 The training split samples the training distribution (`cover.sim.tasks.sample_training_task`, through the
 env's "train" task); the eval split cycles through the SIMPLER-mirroring evaluation tasks. Every frame's
 task string is the template instruction, as Bridge V2 labels its data (paper §3.2).
+
+Besides the camera, state and action, every frame carries privileged labels (training signals, never
+observations): the target's and receiver's image and world positions, the scene label of every object
+(`TabletopEnv.scene_objects`) and, with `scene_labels`, NC = 2 counterfactual chunks — what the expert would
+do from the frame's state (before its action) for another task of the same scene (`counterfactual_tasks`),
+imagined with `cover.sim.expert.imagine_chunk` — hard negatives showing what the right chunk is *not*.
 """
 
 from __future__ import annotations
@@ -19,14 +25,18 @@ import numpy as np
 
 from cover.data.lerobot import (
     ACTION_KEY,
+    COUNTERFACTUAL_KEY,
+    COUNTERFACTUAL_MASK_KEY,
+    COUNTERFACTUAL_NAMES,
     IMAGE_KEY,
     KEYPOINTS_KEY,
+    OBJECTS_KEY,
     POSITIONS_KEY,
     STATE_KEY,
     LeRobotWriter,
     default_features,
 )
-from cover.types import CONTROL_HZ
+from cover.types import CONTROL_HZ, DEFAULT_CHUNK
 
 logger = logging.getLogger(__name__)
 
@@ -44,6 +54,9 @@ class Rollout:
     positions: np.ndarray  # (L, 6) float32 the same points in the world frame (`TabletopEnv.object_positions`)
     instruction: str  # the template instruction
     task_id: str
+    objects: np.ndarray | None = None  # (L, O + 1, 6) float32 `TabletopEnv.scene_objects` (with scene labels)
+    counterfactuals: np.ndarray | None = None  # (L, NC, T, 7) float32 imagined chunks of `counterfactual_tasks`
+    counterfactual_mask: np.ndarray | None = None  # (L, NC) bool, False where the scene offers no alternative
 
 
 @dataclass(frozen=True)
@@ -78,28 +91,62 @@ def _env(image_size: int) -> Any:
 
 
 PERTURBED_SHARE = 1 / 3  # share of moving steps whose executed Δxyz is perturbed (`perturbation` > 0)
-Job = tuple[int, int, str | None, float, float]  # seed, image size, eval task id or None, noise, perturbation
+# seed, image size, eval task id or None, noise, perturbation, scene labels (objects + counterfactuals)
+Job = tuple[int, int, str | None, float, float, bool]
+
+
+def counterfactual_tasks(task: Any, rng: np.random.Generator) -> list[Any]:
+    """The NC = 2 alternative tasks of a scene (TaskSpecs, None where the scene offers none):
+
+    c = 0  another graspable object of the scene onto the same receiver (a seeded choice among the
+           graspable distractors);
+    c = 1  the same target onto another receiver of the scene that it fits (`cover.sim.tasks._fits`), else
+           another graspable distractor (not c = 0's) onto the same receiver.
+    """
+    from cover.sim.objects import OBJECTS
+    from cover.sim.tasks import TaskSpec, _fits
+
+    def pick(names: list[str]) -> str | None:
+        return names[int(rng.integers(len(names)))] if names else None
+
+    graspable = [n for n in task.distractors if OBJECTS[n].kind == "object"]
+    other_target = pick(graspable)
+    other_receiver = pick(
+        [n for n in task.distractors if OBJECTS[n].is_receiver and n != task.target and _fits(task.target, n)]
+    )
+    out = [None if other_target is None else TaskSpec(f"{task.id}/target={other_target}", other_target, task.receptacle, task.relation)]
+    if other_receiver is not None:
+        relation = OBJECTS[other_receiver].relation
+        out.append(TaskSpec(f"{task.id}/receiver={other_receiver}", task.target, other_receiver, relation))
+    else:
+        second = pick([n for n in graspable if n != other_target])
+        out.append(None if second is None else TaskSpec(f"{task.id}/target={second}", second, task.receptacle, task.relation))
+    assert len(out) == len(COUNTERFACTUAL_NAMES)
+    return out
 
 
 def rollout(job: Job) -> Rollout | None:
-    """Run the expert once: (episode seed, image size, eval task id or None, action noise, perturbation) ->
-    Rollout, or None when the expert failed (the episode is then not written).
+    """Run the expert once: (episode seed, image size, eval task id or None, action noise, perturbation, scene
+    labels) -> Rollout, or None when the expert failed (the episode is then not written).
 
     `perturbation` > 0 is DART-style noise injection (Laskey et al., 2017): the executed Δxyz gets Gaussian
     noise of that std (m) on a random `PERTURBED_SHARE` of the moving steps, while the recorded action stays
     the expert's command at the recorded state. The data then shows states off the expert's own path — a gripper a few centimetres beside
     the object — labelled with the correction, which a cloned policy needs once its own errors take it there.
     """
-    from cover.sim.expert import ScriptedExpert
+    from cover.sim.expert import ScriptedExpert, imagine_chunk
 
-    seed, image_size, task_id, noise, perturbation = job
+    seed, image_size, task_id, noise, perturbation, scene_labels = job
     perturb_rng = np.random.default_rng([seed, 1])
     env = _env(image_size)
     expert = ScriptedExpert(noise=noise, seed=seed)
     options = {"task": task_id} if task_id is not None else {"task": "train"}
     obs, info = env.reset(seed=seed, options=options)
     expert.reset()
+    # its own stream, so the expert noise and the DART perturbation are the same with or without these labels
+    alternatives = counterfactual_tasks(env.unwrapped.task, np.random.default_rng([seed, 2])) if scene_labels else []
     images, states, actions, keypoints, positions = [], [], [], [], []
+    objects, counterfactuals = [], []
     success = False
     while True:
         action = np.asarray(expert.act(env), dtype=np.float32)
@@ -108,6 +155,11 @@ def rollout(job: Job) -> Rollout | None:
         positions.append(env.unwrapped.object_positions())
         keypoints.append(env.unwrapped.image_keypoints(positions[-1]))
         actions.append(action)
+        if scene_labels:  # from the frame's state, before its action (imagining leaves the env untouched)
+            objects.append(env.unwrapped.scene_objects())
+            counterfactuals.append(
+                [np.zeros((DEFAULT_CHUNK, 7), np.float32) if t is None else imagine_chunk(env, t, DEFAULT_CHUNK) for t in alternatives]
+            )
         executed = action
         # gripper-only steps (close, open) stay exact; unperturbed steps let the expert reach its 4 mm tolerance
         if perturbation > 0 and np.any(action[:3] != 0) and perturb_rng.random() < PERTURBED_SHARE:
@@ -120,6 +172,14 @@ def rollout(job: Job) -> Rollout | None:
     if not success:
         return None
     task = env.unwrapped.task
+    labels = {}
+    if scene_labels:
+        mask = np.array([t is not None for t in alternatives])
+        labels = {
+            "objects": np.stack(objects),
+            "counterfactuals": np.asarray(counterfactuals, np.float32),
+            "counterfactual_mask": np.broadcast_to(mask, (len(actions), len(mask))).copy(),
+        }
     return Rollout(
         np.stack(images),
         np.stack(states),
@@ -128,15 +188,16 @@ def rollout(job: Job) -> Rollout | None:
         np.stack(positions),
         task.instruction,
         task.id,
+        **labels,
     )
 
 
-def _jobs(seed: int, image_size: int, split: Split, noise: float, perturbation: float) -> Iterator[Job]:
+def _jobs(seed: int, image_size: int, split: Split, noise: float, perturbation: float, scene_labels: bool) -> Iterator[Job]:
     eval_ids = _eval_task_ids() if split == "eval" else None
     i = 0
     while True:
         task_id = eval_ids[i % len(eval_ids)] if eval_ids else None
-        yield (seed * 1_000_003 + i, image_size, task_id, noise, perturbation)
+        yield (seed * 1_000_003 + i, image_size, task_id, noise, perturbation, scene_labels)
         i += 1
 
 
@@ -153,8 +214,12 @@ def generate_dataset(
     overwrite: bool = False,
     max_attempts_factor: int = 10,
     progress: Callable[[int], None] | None = None,
+    scene_labels: bool = True,
 ) -> GenerateSummary:
     """Write `episodes` successful expert episodes to a LeRobot v3.0 dataset at `out`.
+
+    `scene_labels` adds `OBJECTS_KEY` and the counterfactual chunks (`COUNTERFACTUAL_KEY`, T = DEFAULT_CHUNK)
+    with their mask; they cost two imagined chunks per frame.
 
     `workers` > 1 rolls episodes in spawned processes (rendering dominates); the order of episodes is the
     order of their seeds either way, so the dataset does not depend on `workers`. `progress` is called with
@@ -165,15 +230,25 @@ def generate_dataset(
     if split not in ("train", "eval"):
         raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
     from cover.sim.env import STATE_DIM
+    from cover.sim.objects import OBJECTS
 
     t0 = time.perf_counter()
-    features = default_features(image_size, STATE_DIM, 7, video=video, fps=CONTROL_HZ, keypoints=True)
+    features = default_features(
+        image_size,
+        STATE_DIM,
+        7,
+        video=video,
+        fps=CONTROL_HZ,
+        keypoints=True,
+        object_names=[*OBJECTS, "gripper"] if scene_labels else None,
+        counterfactual_chunk=DEFAULT_CHUNK if scene_labels else 0,
+    )
     max_attempts = max_attempts_factor * episodes
     attempts = 0
     writer = LeRobotWriter(out, CONTROL_HZ, features, robot_type="cover_tabletop_widowx", split=split, overwrite=overwrite)
     pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
     try:
-        jobs = _jobs(seed, image_size, split, expert_noise, perturbation)
+        jobs = _jobs(seed, image_size, split, expert_noise, perturbation, scene_labels)
         bounded = (next(jobs) for _ in range(max_attempts))
         results = pool.imap(rollout, bounded, chunksize=1) if pool else map(rollout, bounded)
         for result in results:
@@ -181,16 +256,18 @@ def generate_dataset(
             if result is None:
                 continue
             for t in range(len(result.actions)):
-                writer.add_frame(
-                    {
-                        IMAGE_KEY: result.images[t],
-                        STATE_KEY: result.states[t],
-                        ACTION_KEY: result.actions[t],
-                        KEYPOINTS_KEY: result.keypoints[t],
-                        POSITIONS_KEY: result.positions[t],
-                    },
-                    result.instruction,
-                )
+                frame = {
+                    IMAGE_KEY: result.images[t],
+                    STATE_KEY: result.states[t],
+                    ACTION_KEY: result.actions[t],
+                    KEYPOINTS_KEY: result.keypoints[t],
+                    POSITIONS_KEY: result.positions[t],
+                }
+                if result.objects is not None and result.counterfactuals is not None:
+                    frame[OBJECTS_KEY] = result.objects[t].reshape(-1)
+                    frame[COUNTERFACTUAL_KEY] = result.counterfactuals[t].reshape(-1)
+                    frame[COUNTERFACTUAL_MASK_KEY] = result.counterfactual_mask[t]
+                writer.add_frame(frame, result.instruction)
             writer.save_episode()
             if progress is not None:
                 progress(writer.num_episodes)

@@ -34,7 +34,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from cover.data.windows import OPTIONAL_ARRAYS, WindowDataset, build_windows
+from cover.data.windows import OPTIONAL_ARRAYS, WindowDataset, build_windows, fit_counterfactuals
 from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
 
 logger = logging.getLogger(__name__)
@@ -76,6 +76,15 @@ KEYPOINT_NAMES = ("target_x", "target_y", "receiver_x", "receiver_y")
 # the same points in the world frame (m), LeRobot's name for privileged simulator state
 POSITIONS_KEY = "observation.environment_state"
 POSITION_NAMES = tuple(f"{who}_{axis}" for who in ("target", "receiver") for axis in "xyz")
+# privileged scene label of generated data (`TabletopEnv.scene_objects`): a row per catalogue object, then the
+# gripper, of OBJECT_FIELDS, flattened to ((O + 1)·6,); a training signal, never an observation
+OBJECTS_KEY = "observation.objects"
+OBJECT_FIELDS = ("present", "image_x", "image_y", "x", "y", "z")
+# what the expert would do from the same state for another task (`cover.sim.expert.imagine_chunk`): NC chunks
+# of T actions flattened to (NC·T·A,), and a (NC,) bool mask of which exist (see `cover.data.generate`)
+COUNTERFACTUAL_KEY = "action.counterfactual"
+COUNTERFACTUAL_MASK_KEY = "action.counterfactual_mask"
+COUNTERFACTUAL_NAMES = ("other_target", "other_receiver")  # c = 0, 1
 
 
 class DatasetFormatError(ValueError):
@@ -123,10 +132,14 @@ def default_features(
     video: bool = False,
     fps: int = 5,
     keypoints: bool = False,
+    object_names: Sequence[str] | None = None,
+    counterfactual_chunk: int = 0,
 ) -> dict[str, dict[str, Any]]:
     """Features of our generated datasets: one square camera, the proprio state and the Bridge action, plus
     (`keypoints`) the target's and receiver's image positions under `KEYPOINTS_KEY` and their world positions
-    under `POSITIONS_KEY`."""
+    under `POSITIONS_KEY`; (`object_names`, the rows of the scene label: catalogue objects then "gripper") the
+    scene label under `OBJECTS_KEY`; (`counterfactual_chunk` = T > 0) len(COUNTERFACTUAL_NAMES) counterfactual
+    chunks of T actions under `COUNTERFACTUAL_KEY` and their mask under `COUNTERFACTUAL_MASK_KEY`."""
     action_names = BRIDGE_ACTION_NAMES if action_dim == len(BRIDGE_ACTION_NAMES) else None
     features = {
         IMAGE_KEY: camera_feature(image_size, image_size, video=video, fps=fps),
@@ -136,6 +149,14 @@ def default_features(
     if keypoints:
         features[KEYPOINTS_KEY] = vector_feature(len(KEYPOINT_NAMES), KEYPOINT_NAMES)
         features[POSITIONS_KEY] = vector_feature(len(POSITION_NAMES), POSITION_NAMES)
+    if object_names is not None:
+        names = [f"{obj}_{f}" for obj in object_names for f in OBJECT_FIELDS]
+        features[OBJECTS_KEY] = vector_feature(len(names), names)
+    if counterfactual_chunk > 0:
+        dim_names = action_names or [f"a{i}" for i in range(action_dim)]
+        names = [f"{c}_t{t}_{d}" for c in COUNTERFACTUAL_NAMES for t in range(counterfactual_chunk) for d in dim_names]
+        features[COUNTERFACTUAL_KEY] = vector_feature(len(names), names)
+        features[COUNTERFACTUAL_MASK_KEY] = vector_feature(len(COUNTERFACTUAL_NAMES), COUNTERFACTUAL_NAMES, dtype="bool")
     return features
 
 
@@ -617,6 +638,9 @@ class FeatureKeys:
     action: str = ACTION_KEY  # the action vector (A,)
     keypoints: str | None = KEYPOINTS_KEY  # privileged image keypoints, read when the dataset has them
     positions: str | None = POSITIONS_KEY  # privileged world positions of the same points, likewise
+    objects: str | None = OBJECTS_KEY  # privileged scene label ((O + 1)·6,), likewise
+    counterfactual: str | None = COUNTERFACTUAL_KEY  # imagined counterfactual chunks (NC·T·A,), likewise
+    counterfactual_mask: str | None = COUNTERFACTUAL_MASK_KEY  # their (NC,) bool mask, read with them
 
 
 @dataclass
@@ -790,6 +814,9 @@ class EpisodeFrames:
     task_index: np.ndarray  # (L,) int64
     keypoints: np.ndarray | None = None  # (L, 2·P) float32 when the dataset has `FeatureKeys.keypoints`
     positions: np.ndarray | None = None  # (L, 3·P) float32 when the dataset has `FeatureKeys.positions`
+    objects: np.ndarray | None = None  # (L, O + 1, 6) float32 when the dataset has `FeatureKeys.objects`
+    counterfactuals: np.ndarray | None = None  # (L, NC, T, A) float32, T as stored, with the mask feature
+    counterfactual_mask: np.ndarray | None = None  # (L, NC) bool
 
 
 def read_episodes(
@@ -814,10 +841,11 @@ def read_episodes(
     state_dim = int(feats[keys.state]["shape"][0]) if keys.state else 0
     # optional privileged labels, absent in most datasets: {EpisodeFrames field: column}
     labels = {f: k for f, k in (("keypoints", keys.keypoints), ("positions", keys.positions)) if k in feats}
+    scene = _scene_label_keys(feats, keys, meta.root / INFO_PATH)
     is_video = images and feats[image_key]["dtype"] == "video"
     columns = ["episode_index", "frame_index", "task_index", keys.action]
     columns += [keys.state] if keys.state else []
-    columns += list(labels.values())
+    columns += list(labels.values()) + list(scene.values())
     columns += [image_key] if images and not is_video else []
     out: dict[int, EpisodeFrames] = {}
     for (chunk_index, file_index), file_rows in by_file.items():
@@ -863,8 +891,46 @@ def read_episodes(
                 actions=_column_to_numpy(part, keys.action, action_dim, path),
                 task_index=part.column("task_index").to_numpy().astype(np.int64),
                 **{f: _column_to_numpy(part, k, int(feats[k]["shape"][0]), path) for f, k in labels.items()},
+                **_scene_labels(part, scene, feats, action_dim, path),
             )
     return meta, [out[e] for e in wanted]
+
+
+def _scene_label_keys(feats: Mapping[str, Any], keys: FeatureKeys, info_path: Path) -> dict[str, str]:
+    """{"objects" | "counterfactual" | "counterfactual_mask": column} of the scene labels the dataset has."""
+    out = {}
+    if keys.objects in feats:
+        if int(feats[keys.objects]["shape"][0]) % len(OBJECT_FIELDS):
+            raise _fail(f"{info_path}: `{keys.objects}` must hold {len(OBJECT_FIELDS)} values per object row")
+        out["objects"] = keys.objects
+    has = [k in feats for k in (keys.counterfactual, keys.counterfactual_mask)]
+    if any(has) and not all(has):
+        raise _fail(
+            f"{info_path} has only one of `{keys.counterfactual}` and `{keys.counterfactual_mask}`; they come "
+            "together: regenerate the dataset"
+        )
+    if all(has):
+        assert keys.counterfactual is not None and keys.counterfactual_mask is not None
+        out["counterfactual"], out["counterfactual_mask"] = keys.counterfactual, keys.counterfactual_mask
+    return out
+
+
+def _scene_labels(
+    part: pa.Table, scene: Mapping[str, str], feats: Mapping[str, Any], action_dim: int, path: Path
+) -> dict[str, np.ndarray]:
+    """The scene-label columns of one episode, reshaped: objects (L, O+1, 6), counterfactuals (L, NC, T, A)."""
+    length, out = len(part), {}
+    if "objects" in scene:
+        key = scene["objects"]
+        out["objects"] = _column_to_numpy(part, key, int(feats[key]["shape"][0]), path).reshape(length, -1, 6)
+    if "counterfactual" in scene:
+        key, mask_key = scene["counterfactual"], scene["counterfactual_mask"]
+        nc, dim = int(feats[mask_key]["shape"][0]), int(feats[key]["shape"][0])
+        if dim % (nc * action_dim):
+            raise _fail(f"{path}: `{key}` holds {dim} values, not NC·T·A with NC = {nc} and A = {action_dim}")
+        out["counterfactuals"] = _column_to_numpy(part, key, dim, path).reshape(length, nc, -1, action_dim)
+        out["counterfactual_mask"] = _column_to_numpy(part, mask_key, nc, path) > 0.5
+    return out
 
 
 def load_windows(
@@ -877,7 +943,9 @@ def load_windows(
     """Verifier windows (paper §3.2: (o_t, h_t, l, a_t)) from a LeRobot v3.0 dataset, one per frame.
 
     Histories and chunks are cut per episode, so windows never cross an episode boundary: steps
-    outside the episode are zero with mask False. Instructions come from meta/tasks.parquet.
+    outside the episode are zero with mask False. Instructions come from meta/tasks.parquet. Privileged labels
+    are read when the dataset has them; stored counterfactual chunks are fitted to `chunk`
+    (`fit_counterfactuals`: cut, or zero-padded with the mask False where they would miss a real step).
     """
     meta, eps = read_episodes(root, episodes, keys)
     if not eps:
@@ -889,6 +957,8 @@ def load_windows(
         parts["hmask"].append(hm)
         parts["chunk"].append(c)
         parts["cmask"].append(cm)
+        if ep.counterfactuals is not None and ep.counterfactual_mask is not None:
+            ep.counterfactuals, ep.counterfactual_mask = fit_counterfactuals(ep.counterfactuals, ep.counterfactual_mask, cm)
     return WindowDataset(
         images=np.concatenate([ep.images for ep in eps]),
         states=np.concatenate([ep.states for ep in eps]).astype(np.float32),
@@ -905,7 +975,8 @@ def load_windows(
 
 
 def _optional_labels(parts: list[np.ndarray | None]) -> np.ndarray | None:
-    """Per-episode optional label arrays -> one float32 array, or None unless every episode has them."""
+    """Per-episode optional label arrays -> one array (float32, masks bool), or None unless every episode has them."""
     if any(p is None for p in parts):
         return None
-    return np.concatenate(parts).astype(np.float32)
+    out = np.concatenate(parts)
+    return out if out.dtype == np.bool_ else out.astype(np.float32)

@@ -236,5 +236,5 @@ def fit_counterfactuals(
     mask = np.asarray(mask, bool).copy()
     if t > stored:
         mask &= ~chunk_mask[:, stored:].any(axis=1, keepdims=True)
-    out *= (chunk_mask[:, None, :, None] & mask[:, :, None, None]).astype(np.float32)
+    out[~(chunk_mask[:, None, :] & mask[:, :, None])] = 0.0  # (L, NC, T) steps that are not real
     return out, mask
