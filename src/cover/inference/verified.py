@@ -18,6 +18,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
@@ -207,12 +208,7 @@ class VerifiedPolicy:
     @torch.inference_mode()
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         """One chunk boundary: obs {"observation/image", "observation/state", "prompt"} -> chosen chunk + trace."""
-        images, states, prompt = as_batch(obs)
-        self._commit_executed(obs.get(EXECUTED_KEY))
-        if prompt != self._instruction:
-            if self._instruction is not None:
-                logger.info("instruction changed to %r: re-running boot (history kept)", prompt)
-            self._boot(prompt, np.asarray(obs[IMAGE_KEY]))
+        images, states, prompt = self._begin(obs)
         mode = self.config.mode
         if mode == "base":
             out = self._unverified(images, states, prompt, 0, obs.get(NOISE_KEY))
@@ -222,8 +218,21 @@ class VerifiedPolicy:
             out = self._gaussian(images, states, prompt)
         else:
             out = self._search(images, states, prompt)
+        return self._end(out)
+
+    def _begin(self, obs: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, str]:
+        """Commit the executed steps to h_t and boot on a new instruction; the observation as a batch of one."""
+        images, states, prompt = as_batch(obs)
+        self._commit_executed(obs.get(EXECUTED_KEY))
+        if prompt != self._instruction:
+            if self._instruction is not None:
+                logger.info("instruction changed to %r: re-running boot (history kept)", prompt)
+            self._boot(prompt, np.asarray(obs[IMAGE_KEY]))
+        return images, states, prompt
+
+    def _end(self, out: dict[str, Any]) -> dict[str, Any]:
         if not np.isfinite(out["actions"]).all():  # never hand a robot NaN / inf, nor keep it in h_t
-            raise ValueError(f"the {mode!r} policy produced non-finite actions; refusing to return them")
+            raise ValueError(f"the {self.config.mode!r} policy produced non-finite actions; refusing to return them")
         self._pending = out["actions"]
         if self.monitor is not None and out["score"] is not None:
             self.monitor.record(out["scores"], out["k"], out["j"], out["rephrase"], out["score"])
@@ -267,6 +276,16 @@ class VerifiedPolicy:
 
     def _noise(self, n: int) -> torch.Tensor:
         return torch.randn(n, self.policy.chunk_size, self.policy.action_dim, generator=self._generator)
+
+    def _given_noise(self, noise: Any | None) -> torch.Tensor:
+        """(1, T, A): the observation's own "noise" (mode "base", validated), else a draw from the generator."""
+        if noise is None:
+            return self._noise(1)
+        shape = (self.policy.chunk_size, self.policy.action_dim)
+        noise = torch.tensor(np.asarray(noise, dtype=np.float32))
+        if tuple(noise.shape) != shape or not torch.isfinite(noise).all():
+            raise ValueError(f"{NOISE_KEY!r} must be a finite (T, A) = {shape} array, got {tuple(noise.shape)}")
+        return noise[None]
 
     def _context_job(
         self, images: torch.Tensor, instruction: str, on_worker: bool = True
@@ -328,11 +347,15 @@ class VerifiedPolicy:
         mask[:, : min(t, tp)] = True
         return out, mask
 
-    def _score(self, ctx: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:
-        """s_j = V(o_t, h_t, l', a_j) for chunks (N, Tp, A) -> (N,) float32 cosine scores."""
+    def _action_inputs(self, chunks: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """encode_actions' inputs for chunks (N, Tp, A): h_t (N, C, A), chunks (N, T, A), their masks."""
         hist, hmask = self._history.batch(len(chunks))
         vchunks, cmask = self._fit_chunks(chunks)
-        actions = self.verifier.encode_actions(hist, vchunks, hmask, cmask)  # (N, D)
+        return hist, vchunks, hmask, cmask
+
+    def _score(self, ctx: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:
+        """s_j = V(o_t, h_t, l', a_j) for chunks (N, Tp, A) -> (N,) float32 cosine scores."""
+        actions = self.verifier.encode_actions(*self._action_inputs(chunks))  # (N, D)
         context = ctx.reshape(1, -1).to(actions.device)
         return torch.as_tensor(self.verifier.score(context, actions[None])).reshape(-1).float().cpu()
 
@@ -367,16 +390,7 @@ class VerifiedPolicy:
         self, images: torch.Tensor, states: torch.Tensor, instruction: str, k: int, noise: Any | None
     ) -> dict[str, Any]:
         """Modes "base" and "random_rephrase": one sample, no verifier."""
-        shape = (self.policy.chunk_size, self.policy.action_dim)
-        if noise is not None:
-            noise = torch.tensor(np.asarray(noise, dtype=np.float32))
-            if tuple(noise.shape) != shape or not torch.isfinite(noise).all():
-                raise ValueError(
-                    f"{NOISE_KEY!r} must be a finite (T, A) = {shape} array, got {tuple(noise.shape)}"
-                )
-            noise = noise[None]
-        else:
-            noise = self._noise(1)
+        noise = self._given_noise(noise)
         start = time.perf_counter()
         chunks = self.policy.sample_chunks(images, states, [instruction], noise=noise)
         policy_ms = 1e3 * (time.perf_counter() - start)
@@ -408,14 +422,25 @@ class VerifiedPolicy:
                 k, j = select_hierarchical(grid)
         else:
             grid = self._score(ctx, chunks).reshape(kk, m)  # every candidate vs the ORIGINAL l'
-            if cfg.mode == "cover":
-                k, j = select_hierarchical(grid)
-            elif cfg.mode == "flat":
-                k, j = select_flat(grid)
-            else:
-                k, j = select_softmax(grid, cfg.temperature, self._generator)
+            k, j = self._pick(grid)
         timing["actions_ms"] = 1e3 * (time.perf_counter() - t0)
         return self._finish(chunks[k * m + j], self.rephrases[k], k, j, grid, timing)
+
+    def _pick(self, grid: torch.Tensor) -> tuple[int, int]:
+        """(k*, j*) on a scored (K, M) grid under modes "cover" (Alg. 2 step 4), "flat" and "softmax"."""
+        if self.config.mode == "flat":
+            return select_flat(grid)
+        if self.config.mode == "softmax":
+            return select_softmax(grid, self.config.temperature, self._generator)
+        return select_hierarchical(grid)
+
+    def _gaussian_draws(self, samples: torch.Tensor) -> torch.Tensor:
+        """(F, T, A) policy samples -> (N, T, A) draws of the per-step/dim Gaussian fitted to them."""
+        cfg = self.config
+        mean = samples.mean(dim=0)
+        std = samples.std(dim=0, unbiased=False).clamp_min(cfg.gaussian_min_std)
+        eps = torch.randn((cfg.gaussian_candidates, *mean.shape), generator=self._generator)
+        return mean + std * eps
 
     def _gaussian(self, images: torch.Tensor, states: torch.Tensor, prompt: str) -> dict[str, Any]:
         """RoboMonkey-style: fit N(μ, σ²) per step/dim to a few samples under l', verify N draws from it."""
@@ -424,11 +449,97 @@ class VerifiedPolicy:
             images, states, [prompt] * cfg.gaussian_fit_samples, prompt
         )
         t0 = time.perf_counter()
-        mean = samples.mean(dim=0)
-        std = samples.std(dim=0, unbiased=False).clamp_min(cfg.gaussian_min_std)
-        eps = torch.randn((cfg.gaussian_candidates, *mean.shape), generator=self._generator)
-        candidates = mean + std * eps  # (N, T, A)
+        candidates = self._gaussian_draws(samples)  # (N, T, A)
         grid = self._score(ctx, candidates).reshape(1, -1)
         k, j = select_flat(grid)
         timing["actions_ms"] = 1e3 * (time.perf_counter() - t0)
         return self._finish(candidates[j], prompt, k, j, grid, timing)
+
+
+# ----------------------------------------------------------------------------------------------- lockstep
+
+
+@torch.inference_mode()
+def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One chunk boundary of N independent episodes: `agents[i].infer(observations[i])` for every i, with ONE
+    policy call for all their candidates, one `encode_context` and one `encode_actions` call.
+
+    Each agent keeps its own episode state (h_t, rephrases, seeded generator, monitor) and draws from its own
+    generator in the order `infer` does, so every episode gets the candidates, scores and choices it would get
+    alone, up to float rounding of the larger batch (BLAS picks other kernels for other batch sizes). The agents
+    must share one policy, one verifier and one VerifyConfig mode and sizes; mode "gated" scores the whole grid
+    and gates on its (1, 1) cell. Timings in the outputs are those of the whole batched call.
+    """
+    if len(agents) != len(observations):
+        raise ValueError(f"{len(agents)} agents but {len(observations)} observations")
+    if not agents:
+        return []
+    lead = agents[0]
+    shared = lambda a: (a.policy, a.verifier, a.config.mode, a.config.num_rephrases, a.config.num_samples)  # noqa: E731
+    if any(not isinstance(a, VerifiedPolicy) or shared(a) != shared(lead) for a in agents):
+        raise ValueError("infer_batch needs VerifiedPolicy agents sharing one policy, verifier, mode, K and M")
+    mode = lead.config.mode
+    start = time.perf_counter()
+    batch = [a._begin(obs) for a, obs in zip(agents, observations)]  # (images (1,H,W,3), states (1,S), prompt)
+    rows: list[list[str]] = []  # per agent, the instruction of each candidate row
+    noise: list[torch.Tensor] = []
+    for a, obs, (_, _, prompt) in zip(agents, observations, batch):
+        if mode == "base":
+            rows.append([prompt])
+            noise.append(a._given_noise(obs.get(NOISE_KEY)))
+            continue
+        if mode == "random_rephrase":
+            rows.append([a.rephrases[a._random_k]])
+        elif mode == "gaussian":
+            rows.append([prompt] * a.config.gaussian_fit_samples)
+        else:
+            rows.append([r for r in a.rephrases for _ in range(a.config.num_samples)])  # k repeated M times
+        noise.append(a._noise(len(rows[-1])))
+    sizes = [len(r) for r in rows]
+    chunks = lead.policy.sample_chunks(
+        torch.cat([im.expand(n, -1, -1, -1) for (im, _, _), n in zip(batch, sizes)]),
+        torch.cat([st.expand(n, -1) for (_, st, _), n in zip(batch, sizes)]),
+        [ins for r in rows for ins in r],
+        noise=torch.cat(noise),
+    )
+    per_agent = list(torch.as_tensor(chunks).float().split(sizes))
+    policy_end = time.perf_counter()
+    timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0, "actions_ms": 0.0, "overlap_ms": 0.0,
+              "overlap": 0.0, "wait_ms": 0.0, "batch": float(len(agents))}
+    if mode in ("base", "random_rephrase"):
+        outs = [
+            a._finish(c[0], r[0], a._random_k if mode == "random_rephrase" else 0, 0, torch.zeros(0),
+                      {**timing, "_start": start})
+            for a, c, r in zip(agents, per_agent, rows)
+        ]
+        return [a._end(out) for a, out in zip(agents, outs)]
+
+    verifier = lead.verifier
+    ctx = verifier.encode_context(torch.cat([im for im, _, _ in batch]), [p for _, _, p in batch])  # (N, D)
+    context_end = time.perf_counter()
+    if mode == "gaussian":
+        per_agent = [a._gaussian_draws(c) for a, c in zip(agents, per_agent)]  # (G, T, A) each
+    inputs = [a._action_inputs(c) for a, c in zip(agents, per_agent)]
+    actions = verifier.encode_actions(*(torch.cat(parts) for parts in zip(*inputs)))  # (ΣN_i, D)
+    n = len(per_agent[0])
+    scores = torch.as_tensor(verifier.score(ctx.to(actions.device), actions.view(len(agents), n, -1)))
+    scores = scores.float().cpu()  # (N, candidates)
+    timing["context_ms"] = 1e3 * (context_end - policy_end)
+    timing["actions_ms"] = 1e3 * (time.perf_counter() - context_end)
+    outs = []
+    for a, c, s, (_, _, prompt) in zip(agents, per_agent, scores, batch):
+        if mode == "gaussian":
+            grid = s.reshape(1, -1)
+            k, j = select_flat(grid)
+            outs.append(a._finish(c[j], prompt, k, j, grid, {**timing, "_start": start}))
+            continue
+        m = a.config.num_samples
+        grid = s.reshape(len(a.rephrases), m)
+        if mode == "gated" and gated(float(grid[0, 0]), a.config.gate_threshold):
+            first, grid = grid[0, 0], torch.full_like(grid, float("nan"))
+            grid[0, 0] = first
+            k, j = 0, 0
+        else:
+            k, j = a._pick(grid)
+        outs.append(a._finish(c[k * m + j], a.rephrases[k], k, j, grid, {**timing, "_start": start}))
+    return [a._end(out) for a, out in zip(agents, outs)]

@@ -16,8 +16,9 @@ sampling integrates Euler steps from the given noise at τ=0 to τ=1. Everything
 states (dataset statistics stored in the checkpoint); `sample_chunks` returns environment units.
 
 Paper §3.3 "Inference with batched action proposals": K rephrases × M noises are ONE call. When every row shares
-one observation (the usual K×M case), the context is computed once per distinct instruction (K, not K·M), and
-the cross-attention keys/values are computed once per call and reused by every integration step.
+one observation (the usual K×M case), the context is computed once per distinct instruction (K, not K·M); N
+episodes batched in lockstep, one after another, get K·N. The cross-attention keys/values are computed once per
+call and reused by every integration step.
 """
 
 from __future__ import annotations
@@ -565,21 +566,21 @@ class FlowPolicy:
         """Encode each distinct observation once; returns (Context over Bc rows, row index (B,) or None)."""
         dev = self.device
         images, states = images.to(dev), states.to(dev)
-        shared_obs = (
-            images.shape[0] > 1 and bool((images == images[:1]).all()) and bool((states == states[:1]).all())
-        )
-        if shared_obs:
-            # K rephrases × M noises of one observation: K contexts, not K·M (paper §3.3 batching)
-            unique = list(dict.fromkeys(instructions))
-            lookup = {t: i for i, t in enumerate(unique)}
-            index = torch.tensor([lookup[t] for t in instructions], device=dev)
-            images, states, instructions = (
-                images[:1].expand(len(unique), -1, -1, -1),
-                states[:1].expand(len(unique), -1),
-                unique,
-            )
-        else:
-            index = None
+        index = None
+        if images.shape[0] > 1:
+            # K rephrases × M noises of one observation (or of each of N lockstep episodes, laid out one
+            # episode after another): encode each (observation, instruction) once, K·N contexts, not K·M·N
+            # (paper §3.3 batching). A row opens a new observation where it differs from the row before.
+            new_obs = ~((images[1:] == images[:-1]).flatten(1).all(1) & (states[1:] == states[:-1]).all(1))
+            block = [0, *new_obs.long().cumsum(0).tolist()]
+            first: dict[tuple[int, str], int] = {}  # (observation block, instruction) -> its first row
+            for row, key in enumerate(zip(block, instructions)):
+                first.setdefault(key, row)
+            if len(first) < len(instructions):
+                slot = {key: i for i, key in enumerate(first)}
+                index = torch.tensor([slot[key] for key in zip(block, instructions)], device=dev)
+                rows = list(first.values())
+                images, states, instructions = images[rows], states[rows], [instructions[r] for r in rows]
         tokens, mask = self.text.batch(instructions, dev)
         ctx = self.net.encode_context(
             to_pixels(images, self.config.image_size),
