@@ -407,3 +407,94 @@ def test_monitor_trend_and_nan_handling():
     assert len(monitor.low_confidence_steps()) == 1
     with pytest.raises(ValueError, match="finite"):
         monitor.record(np.full((2, 2), np.nan), 0, 0, "x")
+
+
+def _oracle(seed=0, scale=0.01, **cfg):
+    policy = FakePolicy(scale=scale)
+    config = VerifyConfig(mode="oracle", num_rephrases=4, num_samples=3, seed=seed, **cfg)
+    return VerifiedPolicy(policy, None, config, rephrase_source=FixedRephrases(REPHRASES[1:])), policy
+
+
+def test_oracle_mode_executes_the_candidate_nearest_to_the_privileged_reference():
+    from cover.inference.verified import EXPERT_CHUNK_KEY
+
+    agent, policy = _oracle()
+    assert agent.privileged_reference_steps == 3 and make()[0].privileged_reference_steps == 0
+    agent.reset()
+    reference = np.array([[2.0, 2.0], [2.0, 2.01], [1.99, 2.0]], np.float32)  # rephrase 2's level (see LEVELS)
+    out = agent.infer({**obs(), EXPERT_CHUNK_KEY: reference})
+    candidates = policy.calls[0]["out"].numpy()  # (12, 3, 2), rephrase k repeated M = 3 times
+    naive = [np.sqrt(np.mean([(c[t, d] - reference[t, d]) ** 2 for t in range(3) for d in range(2)])) for c in candidates]
+    best = int(np.argmin(naive))
+    assert best // 3 == 2 and (out["k"], out["j"]) == (best // 3, best % 3) and out["rephrase"] == REPHRASES[2]
+    np.testing.assert_array_equal(out["actions"], candidates[best])
+    np.testing.assert_allclose(out["rmse"].reshape(-1), naive, rtol=1e-5)
+    assert out["score"] is None and out["scores"].shape == (0, 0)
+    # a shorter reference compares the common steps only
+    out = agent.infer({**obs(), EXPERT_CHUNK_KEY: np.full((1, 2), 3.0, np.float32)})
+    first_steps = policy.calls[1]["out"].numpy()[:, 0]  # (12, 2)
+    assert out["k"] * 3 + out["j"] == int(np.argmin([np.hypot(*(c - 3.0)) for c in first_steps]))
+    with pytest.raises(KeyError, match="privileged/expert_chunk"):
+        agent.infer(obs())
+
+
+def test_oracle_sees_exactly_the_candidates_cover_sees():
+    cover, cover_policy, _ = make(mode="cover", k=4, m=3, seed=5)
+    oracle, oracle_policy = _oracle(seed=5, scale=0.5)
+    from cover.inference.verified import EXPERT_CHUNK_KEY
+
+    for agent in (cover, oracle):
+        agent.reset()
+        for s in range(3):
+            agent.infer({**obs(seed=s), EXPERT_CHUNK_KEY: np.zeros((3, 2), np.float32)})
+    for a, b in zip(cover_policy.calls, oracle_policy.calls, strict=True):
+        assert a["instructions"] == b["instructions"] and torch.equal(a["noise"], b["noise"])
+
+
+def test_oracle_in_lockstep_matches_each_episode_alone():
+    from cover.inference.verified import EXPERT_CHUNK_KEY, infer_batch
+
+    refs = [np.full((3, 2), v, np.float32) for v in (1.0, 3.0)]
+    alone = []
+    for seed, ref in zip((0, 1), refs):
+        agent, _ = _oracle(seed=seed, scale=0.5)
+        agent.reset()
+        alone.append(agent.infer({**obs(seed=seed), EXPERT_CHUNK_KEY: ref}))
+    policy = FakePolicy(scale=0.5)
+    agents = [
+        VerifiedPolicy(policy, None, VerifyConfig(mode="oracle", num_rephrases=4, num_samples=3, seed=s),
+                       rephrase_source=FixedRephrases(REPHRASES[1:]))
+        for s in (0, 1)
+    ]
+    for a in agents:
+        a.reset()
+    batched = infer_batch(agents, [{**obs(seed=s), EXPERT_CHUNK_KEY: r} for s, r in zip((0, 1), refs)])
+    assert len(policy.calls) == 1 and policy.calls[0]["n"] == 24
+    for one, many in zip(alone, batched):
+        assert (one["k"], one["j"]) == (many["k"], many["j"])
+        np.testing.assert_allclose(one["actions"], many["actions"], atol=1e-6)
+
+
+def test_random_rephrase_with_a_fixed_index_uses_that_rephrase_every_step():
+    policy = FakePolicy()
+    agent = VerifiedPolicy(
+        policy, None, VerifyConfig(mode="random_rephrase", num_rephrases=4, rephrase_index=2),
+        rephrase_source=FixedRephrases(REPHRASES[1:]),
+    )
+    for _ in range(2):  # two episodes
+        agent.reset()
+        outs = [agent.infer(obs(seed=s)) for s in range(3)]
+        assert {o["rephrase"] for o in outs} == {REPHRASES[2]} and {o["k"] for o in outs} == {2}
+    with pytest.raises(ValueError, match="rephrase_index"):
+        VerifyConfig(mode="random_rephrase", num_rephrases=4, rephrase_index=4)
+
+
+def test_reference_rmse_by_hand():
+    from cover.inference.selection import reference_rmse
+
+    chunks = torch.tensor([[[0.0, 0.0], [0.0, 0.0]], [[1.0, 1.0], [3.0, 3.0]]])  # (2, 2, 2)
+    ref = torch.tensor([[1.0, 1.0], [1.0, 1.0]])
+    np.testing.assert_allclose(reference_rmse(chunks, ref).numpy(), [1.0, np.sqrt(2.0)])
+    np.testing.assert_allclose(reference_rmse(chunks, ref[:1]).numpy(), [1.0, 0.0])  # first step only
+    with pytest.raises(ValueError, match="same A"):
+        reference_rmse(chunks, torch.zeros(2, 3))

@@ -74,3 +74,19 @@ def select_softmax(
     probs = torch.softmax(grid.mean(dim=1) / temperature, dim=0)
     k = int(torch.multinomial(probs.float(), 1, generator=generator)[0])
     return k, _first_argmax(grid[k])
+
+
+def reference_rmse(chunks: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """RMSE of each candidate to a reference chunk over their common steps: (N, T, A), (T', A) -> (N,) float64.
+
+    The diagnostic oracle's distance (privileged: the reference is the scripted expert's chunk from the
+    simulator state); candidates are compared over the first min(T, T') steps, every action dimension alike.
+    """
+    cand = torch.as_tensor(chunks).detach().to("cpu", torch.float64)
+    ref = torch.as_tensor(reference).detach().to("cpu", torch.float64)
+    if cand.ndim != 3 or ref.ndim != 2 or cand.shape[2] != ref.shape[1] or cand.shape[0] < 1:
+        raise ValueError(f"need chunks (N, T, A) and a reference (T', A) with the same A, got {tuple(cand.shape)} and {tuple(ref.shape)}")
+    if not torch.isfinite(ref).all():
+        raise ValueError("the reference chunk contains NaN or inf")
+    t = min(cand.shape[1], ref.shape[0])
+    return (cand[:, :t] - ref[None, :t]).pow(2).mean(dim=(1, 2)).sqrt()

@@ -10,6 +10,11 @@ action encoder and K·M dot products (paper §4.5).
 Baselines share the same path: "flat" best-of-N, "gated" (the reference evaluation's confidence gate),
 "softmax" over rephrases, "random_rephrase" (π0 + Rand. Reph.: one fixed rephrase, no verifier),
 "gaussian" (RoboMonkey-style perturbation, appendix "Baselines") and "base" (the policy alone).
+
+"oracle" is a *diagnostic*, never a deployable mode: among exactly the K×M candidates "cover" would see
+(same rephrases, same seeded noise) it executes the one nearest (RMSE) to a privileged reference chunk the
+harness puts into the observation under `EXPERT_CHUNK_KEY` (the scripted expert's chunk from the simulator
+state), bounding what any verifier could gain from these candidates.
 """
 
 from __future__ import annotations
@@ -27,19 +32,22 @@ import numpy as np
 import torch
 
 from cover.inference.monitor import ScoreMonitor
-from cover.inference.selection import gated, select_flat, select_hierarchical, select_softmax
+from cover.inference.selection import gated, reference_rmse, select_flat, select_hierarchical, select_softmax
 from cover.policies.base import IMAGE_KEY, ChunkPolicy, as_batch
 from cover.rephrase.boot import OfflineRephrases, RephraseSource, boot
 
 logger = logging.getLogger(__name__)
 
-Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian", "base"]
+Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian", "base", "oracle"]
 MODES: tuple[str, ...] = get_args(Mode)
 VERIFIED_MODES = frozenset({"cover", "flat", "gated", "softmax", "gaussian"})  # modes that need a verifier
 NOISE_KEY = "noise"  # optional (T, A) flow noise in an observation, honoured by mode "base"
 # Optional int in an observation: how many leading steps of the previously returned chunk the robot executed
 # before this observation (openpi-style clients often run a prefix). Absent = all of them.
 EXECUTED_KEY = "executed_steps"
+# (T, A) privileged reference chunk in an observation, required by the diagnostic mode "oracle"; an agent
+# asks for it with a positive `privileged_reference_steps` (see `cover.eval.closed_loop`)
+EXPERT_CHUNK_KEY = "privileged/expert_chunk"
 
 
 @dataclass(frozen=True)
@@ -55,6 +63,7 @@ class VerifyConfig:
     gaussian_candidates: int = 40  # mode "gaussian": chunks drawn from the fitted Gaussian and verified
     gaussian_min_std: float = 1e-4  # floor on the fitted std so a collapsed policy still yields N candidates
     seed: int = 0  # seeds the candidate noise and the random-rephrase choice
+    rephrase_index: int = -1  # mode "random_rephrase": -1 = a random generated rephrase; k >= 0 = rephrase k, fixed
     concurrent_context: bool = True  # encode (o_t, l') on a worker thread while the policy samples
     context_threads: int = 1  # torch intra-op threads of that worker on CPU (0 = torch's default)
 
@@ -71,6 +80,8 @@ class VerifyConfig:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
         if self.context_threads < 0:
             raise ValueError(f"context_threads must be >= 0, got {self.context_threads}")
+        if not -1 <= self.rephrase_index < self.num_rephrases:
+            raise ValueError(f"rephrase_index must be -1 (random) or in [0, {self.num_rephrases}), got {self.rephrase_index}")
 
     @property
     def num_candidates(self) -> int:
@@ -184,6 +195,11 @@ class VerifiedPolicy:
             "accepts_executed_steps": True,
         }
 
+    @property
+    def privileged_reference_steps(self) -> int:
+        """T of the privileged reference chunk (`EXPERT_CHUNK_KEY`) each observation must carry; 0 = none."""
+        return self.policy.chunk_size if self.config.mode == "oracle" else 0
+
     def reset(self, instruction: str | None = None, first_obs: dict[str, Any] | None = None) -> None:
         """Start an episode: clear h_t; boot now when the instruction is known, else at the first `infer`."""
         self._history.clear()
@@ -216,6 +232,14 @@ class VerifiedPolicy:
             out = self._unverified(images, states, self.rephrases[self._random_k], self._random_k, None)
         elif mode == "gaussian":
             out = self._gaussian(images, states, prompt)
+        elif mode == "oracle":
+            instructions = [r for r in self.rephrases for _ in range(self.config.num_samples)]
+            start = time.perf_counter()
+            n = len(instructions)
+            chunks = self.policy.sample_chunks(
+                images.expand(n, -1, -1, -1), states.expand(n, -1), instructions, noise=self._noise(n)
+            )
+            out = self._oracle(torch.as_tensor(chunks).float(), obs, start)
         else:
             out = self._search(images, states, prompt)
         return self._end(out)
@@ -271,6 +295,10 @@ class VerifiedPolicy:
         # π0 + Rand. Reph.: one generated rephrase (never l'_1 itself when others exist), fixed for the episode.
         k = len(self.rephrases)
         self._random_k = int(torch.randint(1, k, (1,), generator=self._generator)) if k > 1 else 0
+        if self.config.rephrase_index >= 0:  # the oracle-rephrase diagnostic rows: rephrase k for the whole episode
+            if self.config.rephrase_index >= k:
+                raise ValueError(f"rephrase_index {self.config.rephrase_index} but boot produced only {k} rephrases")
+            self._random_k = self.config.rephrase_index
 
     # ----------------------------------------------------------------------------------------------- steps
 
@@ -434,6 +462,22 @@ class VerifiedPolicy:
             return select_softmax(grid, self.config.temperature, self._generator)
         return select_hierarchical(grid)
 
+    def _oracle(self, chunks: torch.Tensor, obs: dict[str, Any], start: float) -> dict[str, Any]:
+        """Diagnostic mode "oracle": the candidate (K·M, T, A) nearest to the observation's privileged reference."""
+        if EXPERT_CHUNK_KEY not in obs:
+            raise KeyError(
+                f"mode 'oracle' needs the privileged reference chunk {EXPERT_CHUNK_KEY!r} in every observation; "
+                "the closed-loop harness adds it for agents with privileged_reference_steps > 0"
+            )
+        reference = np.asarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32)
+        rmse = reference_rmse(chunks, torch.from_numpy(reference)).reshape(len(self.rephrases), -1)  # (K, M)
+        k, j = select_flat(-rmse)  # nearest; ties to the lowest index
+        timing = {"policy_ms": 1e3 * (time.perf_counter() - start), "context_ms": 0.0, "actions_ms": 0.0,
+                  "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0, "_start": start}
+        out = self._finish(chunks[k * rmse.shape[1] + j], self.rephrases[k], k, j, torch.zeros(0), timing)
+        out["rmse"] = rmse.numpy().astype(np.float32)
+        return out
+
     def _gaussian_draws(self, samples: torch.Tensor) -> torch.Tensor:
         """(F, T, A) policy samples -> (N, T, A) draws of the per-step/dim Gaussian fitted to them."""
         cfg = self.config
@@ -513,6 +557,8 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
             for a, c, r in zip(agents, per_agent, rows)
         ]
         return [a._end(out) for a, out in zip(agents, outs)]
+    if mode == "oracle":
+        return [a._end(a._oracle(c, obs, start)) for a, c, obs in zip(agents, per_agent, observations)]
 
     verifier = lead.verifier
     ctx = verifier.encode_context(torch.cat([im for im, _, _ in batch]), [p for _, _, p in batch])  # (N, D)
