@@ -89,6 +89,21 @@ class CoverAgents:
         return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
 
 
+    def warm(self, instructions: list[str]) -> None:
+        """Load the checkpoints and fill their text-feature caches with every instruction and paper rephrase the
+        rows may use, in one fixed order: features then never depend on which cells a worker happened to run
+        first (the frozen towers' output moves in the last bits with the batch it is computed in)."""
+        texts = set(instructions)
+        for ins in instructions:
+            texts.update(self.fixed_rephrases.get(ins, []))
+            if ins in self.random_rephrase:
+                texts.add(self.random_rephrase[ins])
+        ordered = sorted(texts)
+        for path in self.policies.values():
+            _load_policy(path).text.features(ordered)
+        _load_verifier(self.verifier).cache_texts(ordered)
+
+
 # Per-process caches: a worker builds many agents over the same two policies and one verifier.
 _POLICIES: dict[str, Any] = {}
 _VERIFIERS: dict[str, Any] = {}

@@ -1,8 +1,11 @@
 """Closed-loop evaluation: success of each agent row on the ID and OOD tasks (paper §4.4, appendix table).
 
 Every (row, task, instruction, seed) cell runs `episodes` rollouts; episode e of seed s always uses the same
-layout seed for every row, so rows are compared on identical scenes. Success per seed is the fraction of
-its rollouts that succeed; a task reports mean ± std over seeds, and a row its ID and OOD averages.
+layout seed for every row, so rows are compared on identical scenes (a paired design), and its agent is
+built with that seed too, so an episode's rollout depends on nothing but its own seeds. Success per seed is
+the fraction of its rollouts that succeed; a task reports mean ± std over seeds, and a row its ID and OOD
+averages. With `lockstep` the episodes of a cell step together: one environment each, and at every chunk
+boundary ONE batched agent call (`cover.inference.verified.infer_batch`) for all that are still running.
 Work is spread over `workers` processes (one torch thread each); agents and environments come from
 picklable factories so fakes can stand in for the simulator and the checkpoints in tests.
 """
@@ -44,6 +47,7 @@ class ClosedLoopConfig:
     videos_per_cell: int = 1  # videos saved per (row, task), from the first seed's first episodes
     max_chunks: int = 0  # cap on chunk decisions per episode; 0 = the environment's own time limit
     video_fps: int = 5  # Bridge control rate
+    lockstep: bool = True  # step a cell's episodes together, one batched agent call each chunk; False = one by one
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or not self.seeds or not self.rows or not self.tasks:
@@ -57,7 +61,11 @@ FULL = ClosedLoopConfig(episodes=5, seeds=(0, 1, 2))
 
 
 class AgentFactory(Protocol):
-    """Builds the agent for one row; called inside the worker process (must be picklable)."""
+    """Builds the agent for one row; called inside the worker process (must be picklable).
+
+    `seed` is the episode's own (`layout_seed`); a factory may also have `warm(instructions)`, called once per
+    worker before any episode, to fill its caches in a fixed order (so results do not depend on which worker
+    ran which cell first)."""
 
     def build(self, row: str, task: str, instruction: str, seed: int) -> Agent: ...
 
@@ -120,81 +128,150 @@ def _score_of(out: dict[str, Any]) -> float | None:
     return None
 
 
+@dataclass
+class Rollout:
+    """One episode's outcome as the rollout loop sees it."""
+
+    success: bool = False
+    steps: int = 0  # environment steps taken
+    decisions: int = 0  # chunk decisions (agent.infer calls)
+    decision_time_s: float = 0.0  # wall time inside the agent (a lockstep call's time split over its episodes)
+    scores: list[float] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)
+
+
+def _infer_all(agents: Sequence[Agent], observations: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every agent's chunk for its observation: one batched call when they are VerifiedPolicy siblings."""
+    from cover.inference.verified import VerifiedPolicy, infer_batch
+
+    if len(agents) > 1 and all(isinstance(a, VerifiedPolicy) for a in agents):
+        return infer_batch(agents, observations)  # type: ignore[arg-type]
+    return [a.infer(o) for a, o in zip(agents, observations)]
+
+
+def run_episodes(
+    agents: Sequence[Agent],
+    envs: Sequence[Any],
+    instruction: str,
+    seeds: Sequence[int],
+    max_chunks: int = 0,
+    keep_frames: Sequence[bool] = (),
+) -> list[Rollout]:
+    """Episodes i = 0..N-1 (agent i in env i, reset with seeds[i]) in lockstep: at each chunk boundary one call
+    serves every episode still running, then each executes its chunk until success, termination or truncation."""
+    n = len(agents)
+    if not n == len(envs) == len(seeds):
+        raise ValueError(f"need one env and one seed per agent, got {n} agents, {len(envs)} envs, {len(seeds)} seeds")
+    record = list(keep_frames) + [False] * (n - len(keep_frames))
+    out = [Rollout() for _ in range(n)]
+    obs: list[Any] = [None] * n
+    running = []
+    for i in range(n):
+        obs[i], info = envs[i].reset(seed=int(seeds[i]))
+        agents[i].reset()
+        out[i].frames = [obs[i]["image"]] if record[i] else []
+        out[i].success = bool(info.get("success", False))
+        if not out[i].success:
+            running.append(i)
+    while running:
+        t0 = time.perf_counter()
+        chunks = _infer_all(
+            [agents[i] for i in running],
+            [{IMAGE_KEY: obs[i]["image"], STATE_KEY: obs[i]["state"], PROMPT_KEY: instruction} for i in running],
+        )
+        share = (time.perf_counter() - t0) / len(running)
+        still = []
+        for i, chunk in zip(running, chunks):
+            r = out[i]
+            r.decisions += 1
+            r.decision_time_s += share
+            s = _score_of(chunk)
+            if s is not None:
+                r.scores.append(s)
+            done = False
+            for action in np.asarray(chunk[ACTIONS_KEY]):
+                obs[i], _, terminated, truncated, info = envs[i].step(action)
+                r.steps += 1
+                if record[i]:
+                    r.frames.append(obs[i]["image"])
+                r.success = r.success or bool(info.get("success", False))
+                if terminated or truncated or r.success:
+                    done = True
+                    break
+            if not (done or (max_chunks and r.decisions >= max_chunks)):
+                still.append(i)
+        running = still
+    return out
+
+
 def run_episode(
     agent: Agent, env: Any, instruction: str, seed: int, max_chunks: int = 0, keep_frames: bool = False
 ) -> tuple[bool, int, int, float, list[float], list[np.ndarray]]:
     """One rollout; returns (success, steps, decisions, decision seconds, scores, frames)."""
-    obs, info = env.reset(seed=seed)
-    agent.reset()
-    frames = [obs["image"]] if keep_frames else []
-    steps = decisions = 0
-    spent = 0.0
-    scores: list[float] = []
-    success = bool(info.get("success", False))
-    done = success
-    while not done:
-        t0 = time.perf_counter()
-        out = agent.infer({IMAGE_KEY: obs["image"], STATE_KEY: obs["state"], PROMPT_KEY: instruction})
-        spent += time.perf_counter() - t0
-        decisions += 1
-        s = _score_of(out)
-        if s is not None:
-            scores.append(s)
-        for action in np.asarray(out[ACTIONS_KEY]):
-            obs, _, terminated, truncated, info = env.step(action)
-            steps += 1
-            if keep_frames:
-                frames.append(obs["image"])
-            success = success or bool(info.get("success", False))
-            if terminated or truncated or success:
-                done = True
-                break
-        if max_chunks and decisions >= max_chunks:
-            done = True
-    return success, steps, decisions, spent, scores, frames
+    r = run_episodes([agent], [env], instruction, [seed], max_chunks, [keep_frames])[0]
+    return r.success, r.steps, r.decisions, r.decision_time_s, r.scores, r.frames
 
 
 # Per-worker state: factories set once by the initializer, agents and envs cached across units.
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(agent_factory: AgentFactory, env_factory: EnvFactory, video_dir: str | None, fps: int) -> None:
+def _init_worker(
+    agent_factory: AgentFactory, env_factory: EnvFactory, video_dir: str | None, fps: int,
+    instructions: dict[str, list[str]] | None = None,
+) -> None:
     import torch
 
     torch.set_num_threads(1)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    _WORKER.update(agents=agent_factory, envs=env_factory, video_dir=video_dir, fps=fps, cache={}, env_cache={})
+    _WORKER.update(agents=agent_factory, envs=env_factory, video_dir=video_dir, fps=fps, env_cache={})
+    warm = getattr(agent_factory, "warm", None)
+    if warm is not None and instructions:
+        warm(sorted({ins for group in instructions.values() for ins in group}))
 
 
-def _run_unit(unit: _Unit, max_chunks: int) -> list[EpisodeResult]:
-    cache, env_cache = _WORKER["cache"], _WORKER["env_cache"]
-    key = (unit.row, unit.task, unit.instruction, unit.seed)
-    if key not in cache:
-        for old in cache.values():  # one agent alive at a time keeps worker memory and threads flat
-            if hasattr(old, "close"):
-                old.close()
-        cache.clear()
-        cache[key] = _WORKER["agents"].build(unit.row, unit.task, unit.instruction, unit.seed)
-    agent = cache[key]
-    if unit.task not in env_cache:
-        env_cache[unit.task] = _WORKER["envs"].make(unit.task)
-    env = env_cache[unit.task]
+def _envs_for(task: str, n: int) -> list[Any]:
+    """n environments of `task`, reused across jobs; those of the previous task are closed (memory stays flat)."""
+    cache = _WORKER["env_cache"]
+    for other in [t for t in cache if t != task]:
+        for env in cache.pop(other):
+            if hasattr(env, "close"):
+                env.close()
+    envs = cache.setdefault(task, [])
+    while len(envs) < n:
+        envs.append(_WORKER["envs"].make(task))
+    return envs[:n]
+
+
+def _run_unit(unit: _Unit, max_chunks: int, lockstep: bool = True) -> list[EpisodeResult]:
+    seeds = [layout_seed(unit.seed, e) for e in range(unit.episodes)]
+    record = [e < unit.videos and _WORKER["video_dir"] is not None for e in range(unit.episodes)]
+    # one agent per episode, seeded like its layout: an episode's candidates depend only on its own seeds
+    groups = [list(range(unit.episodes))] if lockstep else [[e] for e in range(unit.episodes)]
+    rollouts: dict[int, Rollout] = {}
+    for group in groups:
+        agents = [_WORKER["agents"].build(unit.row, unit.task, unit.instruction, seeds[e]) for e in group]
+        envs = _envs_for(unit.task, len(group))
+        try:
+            done = run_episodes(agents, envs, unit.instruction, [seeds[e] for e in group], max_chunks,
+                                [record[e] for e in group])
+        finally:
+            for agent in agents:
+                if hasattr(agent, "close"):
+                    agent.close()
+        rollouts.update(zip(group, done))
     results = []
     for e in range(unit.episodes):
-        record = e < unit.videos and _WORKER["video_dir"] is not None
-        success, steps, decisions, spent, scores, frames = run_episode(
-            agent, env, unit.instruction, layout_seed(unit.seed, e), max_chunks, keep_frames=record
-        )
+        r = rollouts[e]
         video = None
-        if record and frames:
+        if record[e] and r.frames:
             from cover.sim.video import record_video
 
             name = f"{unit.row}__{unit.task}__i{unit.instruction_index}_s{unit.seed}_e{e}.mp4".replace("+", "-")
             video = str(Path(_WORKER["video_dir"]) / name)
-            record_video(frames, video, fps=_WORKER["fps"])
-        results.append(
-            EpisodeResult(unit.row, unit.task, unit.instruction, unit.seed, e, success, steps, decisions, spent, scores, video)
-        )
+            record_video(r.frames, video, fps=_WORKER["fps"])
+        results.append(EpisodeResult(unit.row, unit.task, unit.instruction, unit.seed, e, r.success, r.steps,
+                                     r.decisions, r.decision_time_s, r.scores, video))
     return results
 
 
@@ -203,8 +280,8 @@ def _units(cfg: ClosedLoopConfig, instructions: dict[str, list[str]]) -> list[_U
     for task in cfg.tasks:
         if not instructions.get(task):
             raise ValueError(f"no instructions for task {task!r}; the instruction set covers {sorted(instructions)}")
-    for row in cfg.rows:
-        for task in cfg.tasks:
+    for task in cfg.tasks:  # task-major: a worker's consecutive jobs reuse its environments
+        for row in cfg.rows:
             videos_left = cfg.videos_per_cell
             for i, ins in enumerate(instructions[task]):
                 for seed in cfg.seeds:
@@ -268,17 +345,17 @@ def run_closed_loop(
     units = _units(cfg, instructions)
     episodes: list[EpisodeResult] = []
     t0 = time.perf_counter()
-    init_args = (agent_factory, env_factory, None if video_dir is None else str(video_dir), cfg.video_fps)
+    init_args = (agent_factory, env_factory, None if video_dir is None else str(video_dir), cfg.video_fps, instructions)
     if cfg.workers == 0:
         _init_worker(*init_args)
         for u in units:
-            episodes += _run_unit(u, cfg.max_chunks)
+            episodes += _run_unit(u, cfg.max_chunks, cfg.lockstep)
             if progress:
                 progress(u.episodes)
     else:
         ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch / OpenGL state
         with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=init_args) as pool:
-            futures = [pool.submit(_run_unit, u, cfg.max_chunks) for u in units]
+            futures = [pool.submit(_run_unit, u, cfg.max_chunks, cfg.lockstep) for u in units]
             for fut in as_completed(futures):
                 res = fut.result()
                 episodes += res
