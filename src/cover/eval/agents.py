@@ -7,6 +7,12 @@
   base+cover            hierarchical verification over K rephrases × M samples (Alg. 2)
   base_rephrase+cover   the same on top of the instruction-augmented policy
 
+Diagnostic rows (issue 9, "Diagnostics that bound the problem"; privileged, never deployable modes):
+  oracle                among exactly the K×M candidates base+cover sees, the one nearest (RMSE) to the scripted
+                        expert's chunk from the simulator state (`VerifyConfig(mode="oracle")`)
+  rephrase_<k>          the base policy prompted with rephrase k of base+cover's set, fixed for the rollout
+                        (k = 0 is the instruction itself); together they bound what choosing a rephrase can give
+
 Rephrase sets: on the default red-team set, [the red-team instruction, then the paper's VLM rephrases] cut
 at K, and the paper's random rephrase for the random-rephrase row; for any other instruction the offline
 scene-grounded rephraser (the boot-time fallback).
@@ -15,6 +21,7 @@ scene-grounded rephraser (the boot-time fallback).
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -27,7 +34,19 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "gaussian+verifier": ("base", "gaussian"),
     "base+cover": ("base", "cover"),
     "base_rephrase+cover": ("inst_aug", "cover"),
+    "oracle": ("base", "oracle"),  # diagnostic
 }
+REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}
+
+
+def row_spec(row: str) -> tuple[str, str, int]:
+    """(policy name, VerifyConfig mode, fixed rephrase index or -1) of a table or diagnostic row."""
+    if row in ROW_SPECS:
+        return (*ROW_SPECS[row], -1)
+    match = REPHRASE_ROW.fullmatch(row)
+    if match:
+        return "base", "random_rephrase", int(match.group(1))
+    raise ValueError(f"unknown row {row!r}; rows: {list(ROW_SPECS)} and rephrase_<k> (k < K)")
 
 
 def load_redteam_instructions() -> dict[str, dict[str, Any]]:
@@ -74,18 +93,20 @@ class CoverAgents:
         from cover.inference.verified import VerifiedPolicy, VerifyConfig
         from cover.rephrase.boot import FixedRephrases
 
-        if row not in ROW_SPECS:
-            raise ValueError(f"unknown row {row!r}; rows: {list(ROW_SPECS)}")
-        policy_name, mode = ROW_SPECS[row]
+        policy_name, mode, index = row_spec(row)
+        if index >= self.num_rephrases:
+            raise ValueError(f"row {row!r} needs rephrase {index}, but base+cover uses K = {self.num_rephrases}")
         policy = _load_policy(self.policies[policy_name])
         verifier = _load_verifier(self.verifier) if mode in ("cover", "gaussian") else None
         source = None
         k = self.num_rephrases
-        if mode == "random_rephrase" and instruction in self.random_rephrase:
+        same_set_as_cover = mode in ("cover", "oracle") or index >= 0  # the diagnostic rows use cover's rephrases
+        if mode == "random_rephrase" and index < 0 and instruction in self.random_rephrase:
             source, k = FixedRephrases({instruction: [self.random_rephrase[instruction]]}), 2
-        elif mode == "cover" and instruction in self.fixed_rephrases:
+        elif same_set_as_cover and instruction in self.fixed_rephrases:
             source = FixedRephrases({instruction: self.fixed_rephrases[instruction]})
-        cfg = VerifyConfig(mode=mode, num_rephrases=k, num_samples=self.num_samples, seed=seed, context_threads=1)
+        cfg = VerifyConfig(mode=mode, num_rephrases=k, num_samples=self.num_samples, seed=seed, context_threads=1,
+                           rephrase_index=index)
         return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
 
 

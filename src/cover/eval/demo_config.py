@@ -10,6 +10,12 @@ from cover.eval import offline as off
 from cover.eval import scaling as sc
 from cover.eval import sweeps as sw
 from cover.eval.manifest import DEFAULT_OUT
+from cover.training.negatives import NegativesConfig
+
+# The verifier recipe the demo deploys (issue-tracked ablation in docs/results.md): same-scene negatives beside
+# the in-batch ones. PAPER_NEGATIVES (none) is the paper-faithful recipe, kept as a preset and ablation row.
+RANKING_NEGATIVES = NegativesConfig(counterfactual=2, time_shift=2, policy=4)
+PAPER_NEGATIVES = NegativesConfig()
 
 
 @dataclass(frozen=True)
@@ -34,6 +40,12 @@ class DemoConfig:
     verifier_steps: int = 80  # optimizer steps per ensemble member
     verifier_batch_size: int = 64  # (window, rephrase) pairs per step = in-batch negatives + 1
     ensemble: int = 2  # verifier ensemble members (paper deploys 3)
+    ensemble_combine: str = "scores"  # "embeddings" (the paper's averaged embeddings) or "scores" (mean cosine)
+    tower_preset: str = "quick"  # cover.backbones.tower.PRESETS key; "" = the random conv net (paper-faithful row)
+    tower_steps: int = 0  # tower pretraining steps; 0 = the preset's
+    negatives: NegativesConfig = RANKING_NEGATIVES  # same-scene negatives per training row
+    policy_negative_samples: int = 8  # base-policy samples drawn per training window for the policy negatives
+    verifier_split: str = "template"  # verifier validation: "template" (held-out templates) or "episode"
     offline: off.OfflineConfig = off.QUICK  # offline metric sizes
     scaling: sc.ScalingConfig = sc.QUICK  # scaling-analysis sizes
     closed_loop: cl.ClosedLoopConfig = cl.QUICK  # closed-loop table sizes
@@ -50,12 +62,17 @@ class DemoConfig:
             raise ValueError(f"heldout_fraction must be in (0, 1), got {self.heldout_fraction}")
         if self.ensemble < 1:
             raise ValueError(f"ensemble must be >= 1, got {self.ensemble}")
+        if self.ensemble_combine not in ("embeddings", "scores"):
+            raise ValueError(f"ensemble_combine must be 'embeddings' or 'scores', got {self.ensemble_combine!r}")
+        if self.verifier_split not in ("template", "episode"):
+            raise ValueError(f"verifier_split must be 'template' or 'episode', got {self.verifier_split!r}")
 
 
 QUICK = DemoConfig()
 FULL = DemoConfig(
     preset="full",
     episodes=360,
+    tower_preset="demo",
     heldout_episodes=42,
     policy_preset="default",
     policy_time_limit_s=300.0,
@@ -72,6 +89,8 @@ SMOKE = dataclasses.replace(
     QUICK,
     preset="smoke",
     episodes=10,
+    tower_preset="debug",
+    policy_negative_samples=4,
     heldout_episodes=7,
     bank_size=4,
     heldout_phrasings=2,

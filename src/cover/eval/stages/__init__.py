@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from cover.eval.demo_config import DemoConfig
 from cover.eval.manifest import DemoState
 from cover.eval.progress import Hooks
-from cover.eval.stages import closed_loop, compute, data, offline, policies, report, scaling, verifier
+from cover.eval.stages import closed_loop, compute, data, offline, policies, report, scaling, tower, verifier
 
 
 @dataclass(frozen=True)
@@ -25,6 +25,7 @@ class Stage:
 STAGES: tuple[Stage, ...] = (
     Stage("data", data.run),
     Stage("policies", policies.run),
+    Stage("tower", tower.run),
     Stage("verifier", verifier.run),
     Stage("offline", offline.run),
     Stage("scaling", scaling.run),

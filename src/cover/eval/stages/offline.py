@@ -13,6 +13,10 @@ from cover.eval.artifacts import write_config, write_json_atomic
 from cover.eval.demo_config import DemoConfig
 from cover.eval.manifest import DemoState, load_policy, load_verifier, save_manifest, state_from_manifest
 from cover.eval.progress import Hooks
+from cover.training.negatives import NegativesConfig
+
+# the same-scene pool of the offline metrics: both counterfactuals, 4 time shifts, 4 policy samples (+ the true chunk)
+SAME_SCENE_POOL = NegativesConfig(counterfactual=2, time_shift=4, policy=4)
 
 
 def heldout_instructions(data: Any, phrasings: dict[str, list[str]] | None, seed: int) -> list[str]:
@@ -33,8 +37,10 @@ def offline_run(state: DemoState, cfg: off.OfflineConfig, folder: Path, with_pol
     verifier = load_verifier(state.manifest)
     policy = load_policy(state, "base") if with_policy else None
     instructions = heldout_instructions(state.heldout, state.heldout_phrasings, seed + 3)
-    advance = hooks.stage("offline metrics", 3 if with_policy else 2)
-    result = off.evaluate_offline(verifier, state.heldout, cfg, instructions, policy, lambda _: advance(1))
+    advance = hooks.stage("offline metrics", 4 if with_policy else 2)
+    result = off.evaluate_offline(
+        verifier, state.heldout, cfg, instructions, policy, lambda _: advance(1), same_scene=SAME_SCENE_POOL
+    )
     # the same windows under their template instructions, to show what the phrasing shift costs
     result["template_top1_retrieval"] = off.evaluate_offline(verifier, state.heldout, cfg)["top1_retrieval"]
     write_json_atomic(folder / "offline.json", result)
@@ -60,4 +66,6 @@ def offline_summary(r: dict[str, Any]) -> str:
     return (
         f"top-1 retrieval {100 * r['top1_retrieval']:.1f}% (pool {r['pool_size']}, chance {100 * r['top1_chance']:.1f}%), "
         f"P/R/F1 {b['precision']:.3f}/{b['recall']:.3f}/{b['f1']:.3f}"
+        + (f", same-scene top-1 {100 * r['same_scene']['top1']:.1f}% (pool {r['same_scene']['mean_pool']:.1f})" if "same_scene" in r else "")
+        + (f", G@16 {r['candidates']['gap_closure'].get(16, float('nan')):.2f}" if "candidates" in r else "")
     )

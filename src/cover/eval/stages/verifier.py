@@ -20,6 +20,8 @@ def verifier_train_config(cfg: DemoConfig, **overrides: Any) -> Any:
 
     base = TrainConfig.preset(cfg.verifier_preset)
     fields = dict(
+        negatives=cfg.negatives,
+        ensemble_combine=cfg.ensemble_combine,
         steps=cfg.verifier_steps,
         batch_size=cfg.verifier_batch_size,
         warmup_steps=min(base.warmup_steps, max(1, cfg.verifier_steps // 10)),
@@ -39,19 +41,46 @@ def verifier_train_config(cfg: DemoConfig, **overrides: Any) -> Any:
         v = VerifierConfig.preset(size)
         v = dataclasses.replace(v, backbone=dataclasses.replace(v.backbone, image_size=base.verifier.backbone.image_size))
         fields["verifier"] = v
+    tower = fields.pop("tower_dir", "")
+    if tower:  # the pretrained image tower (stage `tower`) replaces the random conv net
+        v = fields.get("verifier", base.verifier)
+        fields["verifier"] = dataclasses.replace(v, backbone=dataclasses.replace(v.backbone, image_weights=str(tower)))
     return dataclasses.replace(base, **fields)
+
+
+def split_for_verifier(cfg: DemoConfig, data: Any) -> tuple[Any, Any]:
+    """(train, val): whole held-out templates (no val template or rephrase of it is trained on) or episodes."""
+    if cfg.verifier_split == "template":
+        n_templates = len(np.unique(data.task_index))
+        return data.split_by_template(max(0.1, 2.5 / n_templates), seed=cfg.seed)
+    n_eps = len(np.unique(data.episode))
+    return data.split_by_episode(max(0.1, 2.5 / n_eps), seed=cfg.seed)  # >= 2 val episodes
+
+
+def policy_samples_for(cfg: DemoConfig, state: DemoState, train: Any, hooks: Hooks) -> np.ndarray | None:
+    """The base policy's own chunks at every verifier-training window, for the policy negatives."""
+    if not cfg.negatives.policy:
+        return None
+    from cover.eval.manifest import load_policy
+    from cover.training.negatives import sample_policy_chunks
+
+    policy = load_policy(state, "base")
+    advance = hooks.stage("policy samples (negatives)", len(train))
+    return sample_policy_chunks(policy, train, cfg.policy_negative_samples, seed=cfg.seed + 5, progress=advance)
 
 
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """The CoVer verifier ensemble, trained with rephrase augmentation (paper §3.2, Alg. 1)."""
     from cover.training.trainer import train_verifier
 
-    tcfg = verifier_train_config(cfg)
-    n_eps = len(np.unique(state.train.episode))
-    train, val = state.train.split_by_episode(max(0.1, 2.5 / n_eps), seed=cfg.seed)  # >= 2 val episodes
+    tcfg = verifier_train_config(cfg, tower_dir=state.manifest.get("tower", {}).get("dir", ""))
+    train, val = split_for_verifier(cfg, state.train)
+    samples = policy_samples_for(cfg, state, train, hooks)
     folder = state.out / "verifier"
     advance = hooks.stage("verifier ensemble", tcfg.steps * tcfg.ensemble)
-    result = train_verifier(tcfg, train, val, state.bank, folder, on_step=lambda info: advance(1))
+    result = train_verifier(
+        tcfg, train, val, state.bank, folder, on_step=lambda info: advance(1), policy_samples=samples
+    )
     state.manifest["verifier"] = {
         "dir": result.verifier_dir,
         "training": result.to_dict(),
@@ -60,7 +89,15 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "batch_size": tcfg.batch_size,
         "ensemble": tcfg.ensemble,
         "preset": cfg.verifier_preset,
+        "negatives": dataclasses.asdict(tcfg.negatives),
+        "ensemble_combine": tcfg.ensemble_combine,
+        "tower": tcfg.verifier.backbone.image_weights,
+        "split": cfg.verifier_split,
     }
     save_manifest(state)
     top1 = "n/a" if result.val_top1 is None else f"{100 * result.val_top1:.1f}%"
-    hooks.done("verifier", f"{tcfg.ensemble} member(s), {result.train_pairs} pairs, val top-1 {top1} (pool {result.val_pool})")
+    hooks.done(
+        "verifier",
+        f"{tcfg.ensemble} member(s), {result.train_pairs} pairs, val top-1 {top1} (pool {result.val_pool}, "
+        f"{cfg.verifier_split}-held-out)",
+    )
