@@ -90,3 +90,49 @@ def test_closed_loop_names_missing_task(tmp_path):
     cfg = ClosedLoopConfig(episodes=1, seeds=(0,), workers=0, videos_per_cell=0)
     with pytest.raises(ValueError, match="no instructions for task 'carrot_on_plate'"):
         run_closed_loop(cfg, _Agents(), {"x": ["y"]}, tmp_path, env_factory=_Envs())
+
+
+class _ReferenceAgent:
+    """Executes the privileged reference it is handed (or asks for none) and keeps every observation."""
+
+    def __init__(self, steps):
+        self.privileged_reference_steps = steps
+        self.seen = []
+
+    def infer(self, obs):
+        from cover.inference.verified import EXPERT_CHUNK_KEY
+
+        self.seen.append(obs)
+        actions = obs.get(EXPERT_CHUNK_KEY, np.tile(np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32), (3, 1)))
+        return {"actions": actions, "k": len(self.seen) % 2}
+
+    def reset(self):
+        self.seen = []
+
+
+def test_the_harness_hands_the_expert_chunk_only_to_agents_that_ask_for_it():
+    """The reference equals the expert chunk computed independently at each decision state (replayed in a
+    second env), so an agent executing it solves the task; an agent that does not ask sees no privileged key."""
+    pytest.importorskip("mujoco")
+    from cover.eval.closed_loop import run_episodes
+    from cover.inference.verified import EXPERT_CHUNK_KEY
+    from cover.sim.env import TabletopEnv
+    from cover.sim.expert import expert_chunk
+
+    asks, plain = _ReferenceAgent(3), _ReferenceAgent(0)
+    envs = [TabletopEnv("carrot_on_plate", image_size=32) for _ in range(2)]
+    replay = TabletopEnv("carrot_on_plate", render_observations=False)
+    try:
+        done = run_episodes([asks, plain], envs, "put carrot on plate", [7, 7], max_chunks=15)
+        assert done[0].success and not done[1].success
+        assert done[0].rephrases == [(i + 1) % 2 for i in range(done[0].decisions)]
+        assert all(EXPERT_CHUNK_KEY not in o for o in plain.seen)
+        state = replay.reset(seed=7)[0]["state"]
+        for obs in asks.seen:
+            np.testing.assert_array_equal(obs["observation/state"], state)
+            np.testing.assert_array_equal(obs[EXPERT_CHUNK_KEY], expert_chunk(replay, 3))
+            for a in obs[EXPERT_CHUNK_KEY]:
+                state = replay.step(a)[0]["state"]
+    finally:
+        for e in (*envs, replay):
+            e.close()

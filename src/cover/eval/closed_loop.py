@@ -8,6 +8,10 @@ averages. With `lockstep` the episodes of a cell step together: one environment 
 boundary ONE batched agent call (`cover.inference.verified.infer_batch`) for all that are still running.
 Work is spread over `workers` processes (one torch thread each); agents and environments come from
 picklable factories so fakes can stand in for the simulator and the checkpoints in tests.
+
+An agent with a positive `privileged_reference_steps` (the *diagnostic* oracle row) gets, before each
+`infer`, the scripted expert's chunk of that many steps from the simulator state (`cover.sim.expert.expert_chunk`)
+under `cover.inference.verified.EXPERT_CHUNK_KEY`; no other agent sees privileged state.
 """
 
 from __future__ import annotations
@@ -114,6 +118,7 @@ class EpisodeResult:
     decision_time_s: float  # wall time inside agent.infer
     scores: list[float] = field(default_factory=list)  # verifier score of each executed chunk (if any)
     video: str | None = None
+    rephrases: list[int] = field(default_factory=list)  # index k of the rephrase behind each executed chunk (if any)
 
 
 def layout_seed(seed: int, episode: int) -> int:
@@ -138,6 +143,7 @@ class Rollout:
     decision_time_s: float = 0.0  # wall time inside the agent (a lockstep call's time split over its episodes)
     scores: list[float] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)
+    rephrases: list[int] = field(default_factory=list)  # the output's "k" per decision, when it has one
 
 
 def _infer_all(agents: Sequence[Agent], observations: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -147,6 +153,18 @@ def _infer_all(agents: Sequence[Agent], observations: list[dict[str, Any]]) -> l
     if len(agents) > 1 and all(isinstance(a, VerifiedPolicy) for a in agents):
         return infer_batch(agents, observations)  # type: ignore[arg-type]
     return [a.infer(o) for a, o in zip(agents, observations)]
+
+
+def _observation(agent: Agent, env: Any, obs: dict[str, Any], instruction: str) -> dict[str, Any]:
+    """The agent's observation, plus the privileged expert chunk when the agent asks for one (diagnostic rows)."""
+    out = {IMAGE_KEY: obs["image"], STATE_KEY: obs["state"], PROMPT_KEY: instruction}
+    steps = int(getattr(agent, "privileged_reference_steps", 0))
+    if steps > 0:
+        from cover.inference.verified import EXPERT_CHUNK_KEY
+        from cover.sim.expert import expert_chunk
+
+        out[EXPERT_CHUNK_KEY] = expert_chunk(env.unwrapped, steps)
+    return out
 
 
 def run_episodes(
@@ -177,7 +195,7 @@ def run_episodes(
         t0 = time.perf_counter()
         chunks = _infer_all(
             [agents[i] for i in running],
-            [{IMAGE_KEY: obs[i]["image"], STATE_KEY: obs[i]["state"], PROMPT_KEY: instruction} for i in running],
+            [_observation(agents[i], envs[i], obs[i], instruction) for i in running],
         )
         share = (time.perf_counter() - t0) / len(running)
         still = []
@@ -188,6 +206,8 @@ def run_episodes(
             s = _score_of(chunk)
             if s is not None:
                 r.scores.append(s)
+            if chunk.get("k") is not None:
+                r.rephrases.append(int(chunk["k"]))
             done = False
             for action in np.asarray(chunk[ACTIONS_KEY]):
                 obs[i], _, terminated, truncated, info = envs[i].step(action)
@@ -271,7 +291,7 @@ def _run_unit(unit: _Unit, max_chunks: int, lockstep: bool = True) -> list[Episo
             video = str(Path(_WORKER["video_dir"]) / name)
             record_video(r.frames, video, fps=_WORKER["fps"])
         results.append(EpisodeResult(unit.row, unit.task, unit.instruction, unit.seed, e, r.success, r.steps,
-                                     r.decisions, r.decision_time_s, r.scores, video))
+                                     r.decisions, r.decision_time_s, r.scores, video, r.rephrases))
     return results
 
 
