@@ -29,6 +29,24 @@ def test_cli_arguments_parse_into_the_launch_config():
         tyro.cli(LaunchConfig, args=["--policy", "p", "--mode", "best"])
 
 
+def test_limits_and_vlm_bounds_reach_the_server_config():
+    args = ["--policy", "p", "--vlm-timeout", "4", "--vlm-retries", "2", "--max-image-side", "320"]
+    args += ["--max-prompt-chars", "200", "--max-connections", "3", "--idle-timeout", "9"]
+    args += ["--action-low", "-1", "--action-high", "1"]
+    cfg = tyro.cli(LaunchConfig, args=args)
+    assert cfg.boot_timeout_s == 12.0  # a robot waits at most timeout × (retries + 1) for its rephrases
+    serve = cfg.serve_config()
+    assert (serve.max_image_side, serve.max_prompt_chars, serve.max_connections, serve.idle_timeout_s) == (
+        320,
+        200,
+        3,
+        9.0,
+    )
+    assert (serve.action_low, serve.action_high) == ((-1.0,), (1.0,))
+    with pytest.raises(ValueError, match="--vlm-timeout > 0"):
+        LaunchConfig(policy="p", vlm_timeout=0)
+
+
 def test_verifying_modes_need_a_verifier():
     with pytest.raises(ValueError, match="needs --verifier"):
         build_agent(LaunchConfig(policy="unused", mode="cover"))
