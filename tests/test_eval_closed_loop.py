@@ -66,14 +66,20 @@ def test_closed_loop_json_shape_and_ordering(tmp_path, workers):
     assert set(on_disk["rows"]) == set(ROWS)
     for row in ROWS:
         r = on_disk["rows"][row]
-        assert set(r) == {"id_avg", "ood_avg", "tasks"}
+        assert set(r) == {"id_avg", "ood_avg", "id_ci95", "ood_ci95", "tasks"}
         assert set(r["tasks"]) == set(ID_TASKS + OOD_TASKS)
         for v in r["tasks"].values():
-            assert set(v) == {"mean", "std"} and 0.0 <= v["mean"] <= 100.0
+            assert set(v) == {"mean", "std", "successes", "n", "ci95"} and 0.0 <= v["mean"] <= 100.0
+            assert v["n"] == 2 * 3 * 4 and v["mean"] == pytest.approx(100.0 * v["successes"] / v["n"])
+            assert v["ci95"][0] <= v["mean"] <= v["ci95"][1]
+        assert r["id_ci95"][0] <= r["id_avg"] <= r["id_ci95"][1]
         assert r["id_avg"] == pytest.approx(np.mean([r["tasks"][t]["mean"] for t in ID_TASKS]))
     rows = res["rows"]
     assert rows["base_rephrase+cover"]["id_avg"] > rows["base"]["id_avg"] + 15
     assert rows["base"]["id_avg"] == 0.0  # zero push never reaches the goal
+    assert rows["base"]["id_ci95"] == [0.0, 0.0]  # paired resamples of all-failures cannot move
+    gain = res["comparisons"]["base+cover - base"]["id"]
+    assert gain["significant"] and gain["low"] > 0 and gain["estimate"] == pytest.approx(rows["base+cover"]["id_avg"])
     eps = load_episodes(tmp_path / "episodes.jsonl")
     assert len(eps) == len(ROWS) * 7 * 2 * 3 * 4
     assert all(e.decisions >= 1 for e in eps)
@@ -136,3 +142,59 @@ def test_the_harness_hands_the_expert_chunk_only_to_agents_that_ask_for_it():
     finally:
         for e in (*envs, replay):
             e.close()
+
+
+def test_oracle_rephrase_table_by_hand():
+    from types import SimpleNamespace
+
+    from cover.eval.diagnostics import oracle_rephrase_markdown
+
+    cell = lambda v: {"mean": v, "std": 0.0}  # noqa: E731
+    results = {"rows": {
+        "base+cover": {"tasks": {"carrot_on_plate": cell(50.0), "redbull_on_plate": cell(20.0)}},
+        "rephrase_0": {"tasks": {"carrot_on_plate": cell(40.0), "redbull_on_plate": cell(0.0)}},
+        "rephrase_1": {"tasks": {"carrot_on_plate": cell(80.0), "redbull_on_plate": cell(30.0)}},
+        "rephrase_2": {"tasks": {"carrot_on_plate": cell(75.0), "redbull_on_plate": cell(60.0)}},
+    }}
+    ep = lambda task, ks: SimpleNamespace(row="base+cover", task=task, rephrases=ks)  # noqa: E731
+    episodes = [ep("carrot_on_plate", [2, 2, 0]), ep("carrot_on_plate", [2, 1]),  # k = 2 on 3 of 5 decisions
+                ep("redbull_on_plate", [1, 1, 2])]
+    lines = oracle_rephrase_markdown(results, episodes).splitlines()
+    assert lines[2] == "| carrot_on_plate | 1 | 80.0 | 65.0 | 2 (60 % of decisions) | 75.0 | yes |"
+    assert lines[3] == "| redbull_on_plate | 2 | 60.0 | 30.0 | 1 (67 % of decisions) | 30.0 | no |"
+    assert oracle_rephrase_markdown({"rows": {"base": results["rows"]["base+cover"]}}, episodes) == ""
+
+
+def test_diagnostic_rows_run_end_to_end_in_the_simulator(tmp_path, one_torch_thread):
+    """CoverAgents builds the oracle and rephrase_<k> rows and they run in lockstep over the MuJoCo suite (the
+    oracle through the harness's privileged hook); rephrase_2 keeps rephrase 2 at every decision."""
+    pytest.importorskip("mujoco")
+    import torch
+
+    from cover.data.windows import ActionStats
+    from cover.eval.agents import CoverAgents, row_spec
+    from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+    from cover.verifier import Verifier, VerifierConfig
+
+    assert row_spec("oracle") == ("base", "oracle", -1) and row_spec("rephrase_3") == ("base", "random_rephrase", 3)
+    with pytest.raises(ValueError, match="rephrase_<k>"):
+        row_spec("rephrase_x")
+    torch.manual_seed(0)
+    cfg = POLICY_PRESETS["tiny"].replace(state_dim=7)
+    stats = ActionStats(np.zeros(7, np.float32), np.full(7, 0.02, np.float32))
+    FlowPolicy(cfg, stats, ActionStats(np.zeros(7, np.float32), np.ones(7, np.float32))).save_pretrained(tmp_path / "p")
+    Verifier(VerifierConfig.preset("debug")).save_pretrained(tmp_path / "v")  # warm() fills its text cache
+    ins = "put carrot on plate"
+    agents = CoverAgents({"base": str(tmp_path / "p"), "inst_aug": str(tmp_path / "p")}, str(tmp_path / "v"),
+                         num_rephrases=3, num_samples=2,
+                         fixed_rephrases={ins: ["place the carrot on the plate", "move the carrot onto the dish"]})
+    with pytest.raises(ValueError, match="K = 3"):
+        agents.build("rephrase_3", "carrot_on_plate", ins, 0)
+    closed = ClosedLoopConfig(rows=("oracle", "rephrase_2"), tasks=("carrot_on_plate",), episodes=2, seeds=(0,),
+                              workers=0, videos_per_cell=0, max_chunks=2)
+    results = run_closed_loop(closed, agents, {"carrot_on_plate": [ins]}, tmp_path / "out")
+    assert set(results["rows"]) == {"oracle", "rephrase_2"}
+    episodes = load_episodes(tmp_path / "out/episodes.jsonl")
+    assert {e.row for e in episodes} == {"oracle", "rephrase_2"} and all(e.decisions == 2 for e in episodes)
+    assert all(e.rephrases == [2, 2] for e in episodes if e.row == "rephrase_2")
+    assert all(len(e.rephrases) == 2 and set(e.rephrases) <= {0, 1, 2} for e in episodes if e.row == "oracle")

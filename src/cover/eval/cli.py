@@ -14,6 +14,7 @@ from cover.eval import closed_loop as cl
 from cover.eval import offline as off
 from cover.eval import scaling as sc
 from cover.eval import sweeps as sw
+from cover.eval.diagnostics import oracle_rephrase_markdown
 from cover.eval.manifest import DEFAULT_OUT, load_manifest
 from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, closed_loop_markdown
 from cover.eval.stages.closed_loop import closed_loop_from_manifest
@@ -33,7 +34,7 @@ class ClosedLoopArgs:
     out: str = "artifacts/eval/closed_loop"  # results.json, episodes.jsonl, videos/, scores_over_time.png
     artifacts: str = str(DEFAULT_OUT)  # folder of the demo run whose manifest.json names the checkpoints
     instructions: str = ""  # JSON {task id: [instruction, ...]}; "" = the packaged red-team set
-    rows: tuple[str, ...] = ROWS  # which table rows to run
+    rows: tuple[str, ...] = ROWS  # which table rows to run; diagnostic: oracle, rephrase_0 .. rephrase_<K-1>
     tasks: tuple[str, ...] = ID_TASKS + OOD_TASKS  # which tasks
     episodes: int = 10  # rollouts per (row, task, instruction, seed)
     seeds: tuple[int, ...] = (0, 1, 2)  # mean ± std over these
@@ -64,6 +65,9 @@ def closed_loop(argv: list[str]) -> None:
             args.num_rephrases, args.num_samples, progress=bar.update,
         )
     print(closed_loop_markdown(results))
+    diagnostic = oracle_rephrase_markdown(results, cl.load_episodes(Path(args.out) / "episodes.jsonl"))
+    if diagnostic:
+        print("\n*diagnostic*: the base policy with each rephrase fixed\n" + diagnostic)
     print("chunk decisions per second:", json.dumps({k: round(v, 3) for k, v in results["decisions_per_second"].items()}))
     print(f"results: {Path(args.out) / 'results.json'}")
 

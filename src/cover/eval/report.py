@@ -19,6 +19,7 @@ ROW_LABELS = {
     "gaussian+verifier": "Gaussian + verifier (RoboMonkey-style)",
     "base+cover": "base + CoVer",
     "base_rephrase+cover": "base (rephrase) + CoVer",
+    "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
 }
 
 # Paper appendix, Table "Success rates ... SIMPLER ... red-team instructions": mean per task, then ID / OOD avg.
