@@ -10,8 +10,12 @@ export TOKENIZERS_PARALLELISM ?= false
 
 LEROBOT_VENV := .venv-lerobot
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
+LEROBOT_POLICY_VENV := .venv-lerobot-policy
+LEROBOT_POLICY_STAMP := $(LEROBOT_POLICY_VENV)/.installed
+# LeRobot 0.5+ (whose π0 runs on stock transformers) needs Python >= 3.12: pyenv's 3.12, else python3.12 on PATH.
+PY312 ?= $(or $(firstword $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12)),python3.12)
 
-.PHONY: install system-deps simpler-deps lerobot-venv demo demo-quick test test-slow lint clean
+.PHONY: install system-deps simpler-deps lerobot-venv lerobot-policy-venv demo demo-quick test test-slow lint clean
 
 system-deps:
 	@if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libEGL.so.1; then \
@@ -54,21 +58,59 @@ $(LEROBOT_STAMP):
 
 lerobot-venv: $(LEROBOT_STAMP)
 
+# LeRobot's real SmolVLA / π0 code (torch 2.14, numpy 2, transformers 5) with cover installed beside it, for
+# tests/test_policy_lerobot_real.py. Several GB; about 4 minutes from the package registry here.
+$(LEROBOT_POLICY_STAMP): pyproject.toml
+	@command -v $(PY312) >/dev/null || { echo "error: $(LEROBOT_POLICY_VENV) needs Python 3.12 (set PY312=/path/to/python3.12)"; exit 1; }
+	test -x $(LEROBOT_POLICY_VENV)/bin/python || $(PY312) -m venv $(LEROBOT_POLICY_VENV)
+	$(LEROBOT_POLICY_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LEROBOT_POLICY_VENV)/bin/python -m pip install -q "lerobot[smolvla,pi]==0.7.1"
+	$(LEROBOT_POLICY_VENV)/bin/python -m pip install -q -e ".[sim]"
+	touch $(LEROBOT_POLICY_STAMP)
+
+lerobot-policy-venv: $(LEROBOT_POLICY_STAMP)
+
 demo: install
 	$(BIN)/cover demo --preset full
 
 demo-quick: install
 	$(BIN)/cover demo --preset quick
 
-test: install simpler-deps lerobot-venv
+test: install simpler-deps lerobot-venv lerobot-policy-venv
 	$(BIN)/ruff check src tests benchmarks
-	COVER_LEROBOT_PYTHON=$(CURDIR)/$(LEROBOT_VENV)/bin/python $(BIN)/python -m pytest -q
+	COVER_LEROBOT_PYTHON=$(CURDIR)/$(LEROBOT_VENV)/bin/python \
+	COVER_LEROBOT_POLICY_PYTHON=$(CURDIR)/$(LEROBOT_POLICY_VENV)/bin/python $(BIN)/python -m pytest -q
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow
+
+# Mutation testing of the core modules (mutmut, config in pyproject.toml [tool.mutmut]); not part of `make test`.
+# One module at a time, niced, one torch thread; the per-module score and every surviving mutant's diff go to
+# mutation-report.txt. Narrow it with e.g. `make mutation MUTATION_MODULES=cover.loss`.
+MUTATION_MODULES ?= cover.training.inputs cover.inference.selection cover.loss cover.ensemble \
+	cover.inference.verified cover.inference.monitor cover.verifier cover.training.trainer
+MUTMUT := $(BIN)/mutmut
+
+mutation: install
+	$(BIN)/python -m pip install -q "mutmut==3.10.0"
+	mkdir -p mutants
+	for m in $(MUTATION_MODULES); do \
+	  OMP_NUM_THREADS=1 nice -n 15 $(MUTMUT) run "$$m.*" > mutants/run-$$m.log 2>&1 \
+	    || { tail -c 2000 mutants/run-$$m.log; exit 1; }; \
+	done
+	$(MUTMUT) results --all true | awk -F': ' \
+	  '$$2 != "not checked" { name = $$1; gsub(/^ +/, "", name); mod = name; sub(/\.[^.]*$$/, "", mod); \
+	     total[mod]++; if ($$2 == "killed" || $$2 == "timeout") killed[mod]++ } \
+	   END { for (m in total) printf "%-28s %5d / %5d killed  %5.1f%%\n", m, killed[m], total[m], \
+	         100 * killed[m] / total[m] }' | sort > mutation-report.txt.tmp
+	echo "" >> mutation-report.txt.tmp
+	$(MUTMUT) results | grep -v ': not checked$$' | while read -r name status; do \
+	  echo "== $${name%:} ($$status)"; $(MUTMUT) show "$${name%:}"; done >> mutation-report.txt.tmp
+	mv mutation-report.txt.tmp mutation-report.txt
+	cat mutation-report.txt | head -20
 
 lint: install
 	$(BIN)/ruff check src tests benchmarks
 
 clean:
-	rm -rf $(VENV) $(LEROBOT_VENV) runs outputs artifacts
+	rm -rf $(VENV) $(LEROBOT_VENV) $(LEROBOT_POLICY_VENV) runs outputs artifacts
