@@ -10,8 +10,12 @@ export TOKENIZERS_PARALLELISM ?= false
 
 LEROBOT_VENV := .venv-lerobot
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
+LEROBOT_POLICY_VENV := .venv-lerobot-policy
+LEROBOT_POLICY_STAMP := $(LEROBOT_POLICY_VENV)/.installed
+# LeRobot 0.5+ (whose π0 runs on stock transformers) needs Python >= 3.12: pyenv's 3.12, else python3.12 on PATH.
+PY312 ?= $(or $(firstword $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12)),python3.12)
 
-.PHONY: install system-deps simpler-deps lerobot-venv demo demo-quick test test-slow lint clean mutation
+.PHONY: install system-deps simpler-deps lerobot-venv lerobot-policy-venv demo demo-quick test test-slow lint clean mutation
 
 system-deps:
 	@if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libEGL.so.1; then \
@@ -54,15 +58,28 @@ $(LEROBOT_STAMP):
 
 lerobot-venv: $(LEROBOT_STAMP)
 
+# LeRobot's real SmolVLA / π0 code (torch 2.14, numpy 2, transformers 5) with cover installed beside it, for
+# tests/test_policy_lerobot_real.py. Several GB; about 4 minutes from the package registry here.
+$(LEROBOT_POLICY_STAMP): pyproject.toml
+	@command -v $(PY312) >/dev/null || { echo "error: $(LEROBOT_POLICY_VENV) needs Python 3.12 (set PY312=/path/to/python3.12)"; exit 1; }
+	test -x $(LEROBOT_POLICY_VENV)/bin/python || $(PY312) -m venv $(LEROBOT_POLICY_VENV)
+	$(LEROBOT_POLICY_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LEROBOT_POLICY_VENV)/bin/python -m pip install -q "lerobot[smolvla,pi]==0.7.1"
+	$(LEROBOT_POLICY_VENV)/bin/python -m pip install -q -e ".[sim]"
+	touch $(LEROBOT_POLICY_STAMP)
+
+lerobot-policy-venv: $(LEROBOT_POLICY_STAMP)
+
 demo: install
 	$(BIN)/cover demo --preset full
 
 demo-quick: install
 	$(BIN)/cover demo --preset quick
 
-test: install simpler-deps lerobot-venv
+test: install simpler-deps lerobot-venv lerobot-policy-venv
 	$(BIN)/ruff check src tests benchmarks
-	COVER_LEROBOT_PYTHON=$(CURDIR)/$(LEROBOT_VENV)/bin/python $(BIN)/python -m pytest -q
+	COVER_LEROBOT_PYTHON=$(CURDIR)/$(LEROBOT_VENV)/bin/python \
+	COVER_LEROBOT_POLICY_PYTHON=$(CURDIR)/$(LEROBOT_POLICY_VENV)/bin/python $(BIN)/python -m pytest -q
 
 test-slow: install
 	$(BIN)/python -m pytest -q -m slow
@@ -96,4 +113,4 @@ lint: install
 	$(BIN)/ruff check src tests benchmarks
 
 clean:
-	rm -rf $(VENV) $(LEROBOT_VENV) runs outputs artifacts
+	rm -rf $(VENV) $(LEROBOT_VENV) $(LEROBOT_POLICY_VENV) runs outputs artifacts

@@ -3,25 +3,25 @@
 The paper's Bridge experiments use LeRobot's π0 (appendix "Latency and Throughput Analysis"); this adapter lets
 the verifier drive such a checkpoint with K×M candidates in one call (paper §3.3).
 
-What this relies on, read from LeRobot's source (`src/lerobot/policies/{pi0,pi05,smolvla}/modeling_*.py` and
-`src/lerobot/policies/factory.py`, LeRobot 0.4-era main branch):
-  * `PI0Policy.predict_action_chunk(batch, **kwargs)` and `PI05Policy.predict_action_chunk(batch, **kwargs)`
-    forward their keyword arguments to `model.sample_actions(..., noise=None, num_steps=None)`;
-    `SmolVLAPolicy.predict_action_chunk(batch, noise=None, **kwargs)` takes `noise` directly. So `noise=` is
-    passed by keyword for all three.
+What this relies on (LeRobot 0.7.1, `src/lerobot/policies/{pi0,pi05,smolvla}/modeling_*.py` and
+`src/lerobot/policies/factory.py`):
+  * `PI0Policy`, `PI05Policy` and `SmolVLAPolicy` all take `predict_action_chunk(batch, *, noise=None, **kwargs)`
+    (keyword-only `noise`; LeRobot 0.4 forwarded it through `**kwargs` for π0), so `noise=` is passed by keyword.
   * The noise those models integrate has shape (B, config.chunk_size, config.max_action_dim) — padded to
     `max_action_dim` (32 by default), not the dataset's action size — and the returned chunk is
     (B, config.chunk_size, action_dim), unpadded but still normalised.
   * `make_pre_post_processors(policy.config, pretrained_path=...)` returns (preprocessor, postprocessor).
     The preprocessor takes a batch with `observation.images.<camera>` (B, 3, H, W) float in [0, 1],
-    `observation.state` (B, S) and `task` (a list of B strings), tokenises `task`, normalises the state and
-    moves tensors to the device; the postprocessor un-normalises the action tensor and moves it to the CPU.
+    `observation.state` (B, S) and `task` (a list of B strings), appends a newline to each task, tokenises
+    them, normalises the state and moves tensors to the device; the postprocessor un-normalises the action
+    tensor and moves it to the CPU.
   * `config.n_action_steps` only governs `select_action`'s queue; this adapter calls `predict_action_chunk`
     and keeps the first T steps itself.
-Where it was verified: against the LeRobot source above, read but not executed (LeRobot does not install with
-this project's torch); the tests run the adapter against a fake object with the same method names, keyword
-arguments, batch keys and shapes (tests/test_policy_lerobot.py). Run it against a real checkpoint with
-`pip install cover[lerobot]` before relying on it.
+Where it was verified: against LeRobot 0.7.1's real SmolVLA and π0 code, built from tiny random-weight configs
+with a locally trained tokenizer and loaded through `from_pretrained` (tests/test_policy_lerobot_real.py, in
+the Python 3.12 side venv that `make lerobot-policy-venv` builds): the K·M task strings and each candidate's
+noise reach the model's `sample_actions`, and `VerifiedPolicy` drives SmolVLA through a closed-loop episode.
+Not run: π0.5, pretrained weights, a GPU. tests/test_policy_lerobot.py keeps a fast fake with the same API.
 """
 
 from __future__ import annotations
