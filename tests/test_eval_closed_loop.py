@@ -66,14 +66,20 @@ def test_closed_loop_json_shape_and_ordering(tmp_path, workers):
     assert set(on_disk["rows"]) == set(ROWS)
     for row in ROWS:
         r = on_disk["rows"][row]
-        assert set(r) == {"id_avg", "ood_avg", "tasks"}
+        assert set(r) == {"id_avg", "ood_avg", "id_ci95", "ood_ci95", "tasks"}
         assert set(r["tasks"]) == set(ID_TASKS + OOD_TASKS)
         for v in r["tasks"].values():
-            assert set(v) == {"mean", "std"} and 0.0 <= v["mean"] <= 100.0
+            assert set(v) == {"mean", "std", "successes", "n", "ci95"} and 0.0 <= v["mean"] <= 100.0
+            assert v["n"] == 2 * 3 * 4 and v["mean"] == pytest.approx(100.0 * v["successes"] / v["n"])
+            assert v["ci95"][0] <= v["mean"] <= v["ci95"][1]
+        assert r["id_ci95"][0] <= r["id_avg"] <= r["id_ci95"][1]
         assert r["id_avg"] == pytest.approx(np.mean([r["tasks"][t]["mean"] for t in ID_TASKS]))
     rows = res["rows"]
     assert rows["base_rephrase+cover"]["id_avg"] > rows["base"]["id_avg"] + 15
     assert rows["base"]["id_avg"] == 0.0  # zero push never reaches the goal
+    assert rows["base"]["id_ci95"] == [0.0, 0.0]  # paired resamples of all-failures cannot move
+    gain = res["comparisons"]["base+cover - base"]["id"]
+    assert gain["significant"] and gain["low"] > 0 and gain["estimate"] == pytest.approx(rows["base+cover"]["id_avg"])
     eps = load_episodes(tmp_path / "episodes.jsonl")
     assert len(eps) == len(ROWS) * 7 * 2 * 3 * 4
     assert all(e.decisions >= 1 for e in eps)

@@ -52,6 +52,10 @@ class ClosedLoopConfig:
     max_chunks: int = 0  # cap on chunk decisions per episode; 0 = the environment's own time limit
     video_fps: int = 5  # Bridge control rate
     lockstep: bool = True  # step a cell's episodes together, one batched agent call each chunk; False = one by one
+    # paired differences (row A - row B) reported with a bootstrap 95 % interval on the ID and OOD averages
+    comparisons: tuple[tuple[str, str], ...] = (("base+cover", "base"), ("base+cover", "base+inst_aug"))
+    bootstrap_resamples: int = 10_000  # resamples of every bootstrap interval
+    bootstrap_seed: int = 0  # seed of those resamples (so the intervals are reproducible)
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or not self.seeds or not self.rows or not self.tasks:
@@ -61,7 +65,7 @@ class ClosedLoopConfig:
 
 
 QUICK = ClosedLoopConfig(episodes=2, seeds=(0, 1, 2), max_chunks=12)
-FULL = ClosedLoopConfig(episodes=5, seeds=(0, 1, 2))
+FULL = ClosedLoopConfig(episodes=10, seeds=(0, 1, 2))  # 30 rollouts per (row, task): paired across rows
 
 
 class AgentFactory(Protocol):
@@ -311,27 +315,73 @@ def _units(cfg: ClosedLoopConfig, instructions: dict[str, list[str]]) -> list[_U
     return units
 
 
+def _outcomes(episodes: Sequence[EpisodeResult], row: str, task: str) -> dict[tuple[str, int, int], bool]:
+    """{(instruction, seed, episode): success} of one cell; the keys pair it with the same cell of another row."""
+    return {(e.instruction, e.seed, e.episode): e.success for e in episodes if e.row == row and e.task == task}
+
+
 def aggregate(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[str, Any]:
-    """The results JSON: {"rows": {ROW: {"id_avg", "ood_avg", "tasks": {TASK: {"mean", "std"}}}}} in percent."""
+    """The results JSON, in percent:
+
+    {"rows": {ROW: {"id_avg", "ood_avg", "id_ci95", "ood_ci95",
+                    "tasks": {TASK: {"mean", "std" (over seeds), "successes", "n", "ci95" (Wilson)}}}},
+     "comparisons": {"A - B": {"id": Interval, "ood": Interval}}}
+
+    Row averages carry a bootstrap 95 % interval over episodes; each of `cfg.comparisons` a paired bootstrap
+    interval of the difference of averages (`cover.eval.stats`), "significant" where it excludes 0.
+    """
+    from cover.eval.stats import bootstrap_interval, wilson_interval
+
     rows: dict[str, Any] = {}
     for row in cfg.rows:
-        tasks: dict[str, dict[str, float]] = {}
+        tasks: dict[str, dict[str, Any]] = {}
         for task in cfg.tasks:
             per_seed = []
             for seed in cfg.seeds:
                 hits = [e.success for e in episodes if e.row == row and e.task == task and e.seed == seed]
                 if hits:
                     per_seed.append(100.0 * float(np.mean(hits)))
+            outcomes = list(_outcomes(episodes, row, task).values())
             if per_seed:
-                tasks[task] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed))}
-        id_means = [tasks[t]["mean"] for t in tasks if t in ID_TASKS]
-        ood_means = [tasks[t]["mean"] for t in tasks if t in OOD_TASKS]
-        rows[row] = {
-            "id_avg": float(np.mean(id_means)) if id_means else None,
-            "ood_avg": float(np.mean(ood_means)) if ood_means else None,
-            "tasks": tasks,
-        }
-    return {"rows": rows}
+                ci = wilson_interval(int(sum(outcomes)), len(outcomes)).scaled(100.0)
+                tasks[task] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
+                               "successes": int(sum(outcomes)), "n": len(outcomes), "ci95": [ci.low, ci.high]}
+        entry: dict[str, Any] = {"tasks": tasks}
+        for split, ids in (("id", ID_TASKS), ("ood", OOD_TASKS)):
+            present = [t for t in cfg.tasks if t in tasks and t in ids]
+            entry[f"{split}_avg"] = float(np.mean([tasks[t]["mean"] for t in present])) if present else None
+            entry[f"{split}_ci95"] = None
+            if present:
+                iv = bootstrap_interval([list(_outcomes(episodes, row, t).values()) for t in present],
+                                        num_resamples=cfg.bootstrap_resamples, seed=cfg.bootstrap_seed)
+                entry[f"{split}_ci95"] = [100.0 * iv.low, 100.0 * iv.high]
+        rows[row] = entry
+    return {"rows": rows, "comparisons": compare_rows(episodes, cfg)}
+
+
+def compare_rows(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """Paired bootstrap intervals (percent) of row A's ID / OOD average minus row B's, for `cfg.comparisons`."""
+    from cover.eval.stats import bootstrap_interval
+
+    out: dict[str, Any] = {}
+    for a, b in cfg.comparisons:
+        if a not in cfg.rows or b not in cfg.rows:
+            continue
+        entry: dict[str, Any] = {}
+        for split, ids in (("id", ID_TASKS), ("ood", OOD_TASKS)):
+            pairs = []
+            for task in (t for t in cfg.tasks if t in ids):
+                xa, xb = _outcomes(episodes, a, task), _outcomes(episodes, b, task)
+                keys = sorted(xa.keys() & xb.keys())  # the layouts both rows ran
+                if keys:
+                    pairs.append(([xa[k] for k in keys], [xb[k] for k in keys]))
+            if pairs:
+                iv = bootstrap_interval([p[0] for p in pairs], [p[1] for p in pairs],
+                                        num_resamples=cfg.bootstrap_resamples, seed=cfg.bootstrap_seed)
+                entry[split] = iv.scaled(100.0).to_dict()
+        if entry:
+            out[f"{a} - {b}"] = entry
+    return out
 
 
 def decision_rates(episodes: Sequence[EpisodeResult]) -> dict[str, float]:

@@ -7,6 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cover.eval.artifacts import write_bytes_atomic, write_text_atomic
 
 ID_TASKS = ("carrot_on_plate", "eggplant_in_basket", "spoon_on_towel", "stack_green_on_yellow")
@@ -64,7 +66,8 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
 
 
 def closed_loop_markdown(results: dict[str, Any]) -> str:
-    """Closed-loop success (mean ± std over seeds) per task, ID / OOD averages, and the paper's averages."""
+    """Closed-loop success per task (all rollouts pooled, Wilson 95 % interval), the ID / OOD averages with their
+    bootstrap 95 % half-widths, and the paper's averages."""
     rows_in = results["rows"]
     tasks = [t for t in ID_TASKS + OOD_TASKS if any(t in r["tasks"] for r in rows_in.values())]
     extra = sorted({t for r in rows_in.values() for t in r["tasks"]} - set(tasks))
@@ -76,19 +79,74 @@ def closed_loop_markdown(results: dict[str, Any]) -> str:
         cells = []
         for t in tasks:
             v = r["tasks"].get(t)
-            cells.append("–" if v is None else f"{v['mean']:.1f} ± {v['std']:.1f}")
+            if v is None:
+                cells.append("–")
+            elif "ci95" in v:
+                cells.append(f"{100.0 * v['successes'] / v['n']:.0f} [{v['ci95'][0]:.0f}, {v['ci95'][1]:.0f}]")
+            else:
+                cells.append(f"{v['mean']:.1f} ± {v['std']:.1f}")
         paper = PAPER_SIMPLER.get(name, {})
         table_rows.append(
             [
                 ROW_LABELS.get(name, name),
                 *cells,
-                _pct(r.get("id_avg")),
-                _pct(r.get("ood_avg")),
+                _avg(r, "id"),
+                _avg(r, "ood"),
                 _pct(paper.get("id_avg")),
                 _pct(paper.get("ood_avg")),
             ]
         )
     return markdown_table(headers, table_rows)
+
+
+def _avg(row: dict[str, Any], split: str) -> str:
+    value, ci = row.get(f"{split}_avg"), row.get(f"{split}_ci95")
+    if value is None or not ci:
+        return _pct(value)
+    return f"{float(value):.1f} ± {0.5 * (ci[1] - ci[0]):.1f}"
+
+
+def comparisons_markdown(results: dict[str, Any]) -> str:
+    """Paired differences of row averages with their bootstrap 95 % intervals; "significant" only where the
+    interval excludes 0."""
+    rows = []
+    for name, entry in results.get("comparisons", {}).items():
+        a, b = name.split(" - ")
+        label = f"{ROW_LABELS.get(a, a)} − {ROW_LABELS.get(b, b)}"
+        for split in ("id", "ood"):
+            iv = entry.get(split)
+            if iv is None:
+                continue
+            verdict = "significant" if iv["significant"] else "not significant (interval includes 0)"
+            rows.append([label, split.upper(), f"{iv['estimate']:+.1f}", f"[{iv['low']:+.1f}, {iv['high']:+.1f}]", verdict])
+    if not rows:
+        return ""
+    return markdown_table(["difference", "tasks", "points", "95 % interval (paired bootstrap)", "verdict"], rows)
+
+
+def plot_success(results: dict[str, Any], path: str | Path) -> Path:
+    """Per-row ID and OOD average success with 95 % error bars (bootstrap over episodes)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows_in = results["rows"]
+    names = [r for r in ROWS if r in rows_in] + [r for r in rows_in if r not in ROWS]
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(names)), 4.0))
+    for offset, split, color in ((-0.2, "id", "tab:blue"), (0.2, "ood", "tab:orange")):
+        values = [rows_in[n].get(f"{split}_avg") for n in names]
+        mean = np.array([np.nan if v is None else v for v in values], dtype=float)
+        cis = [rows_in[n].get(f"{split}_ci95") or [np.nan, np.nan] for n in names]
+        err = np.array([[m - c[0] for m, c in zip(mean, cis)], [c[1] - m for m, c in zip(mean, cis)]])
+        ax.bar(x + offset, mean, 0.4, yerr=np.nan_to_num(err), capsize=3, color=color, label=split.upper())
+    ax.set_xticks(x, [ROW_LABELS.get(n, n) for n in names], rotation=25, ha="right", fontsize=8)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.legend()
+    ax.set_title("Closed-loop success, 95 % intervals")
+    return save_figure(fig, path)
 
 
 def _pct(v: Any) -> str:

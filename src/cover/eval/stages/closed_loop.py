@@ -53,6 +53,9 @@ def closed_loop_from_manifest(
     row = "base+cover" if "base+cover" in cfg.rows else None
     if cl.plot_scores_over_time(episodes, out / "scores_over_time.png", row=row):
         results["scores_plot"] = str(out / "scores_over_time.png")
+    from cover.eval.report import plot_success
+
+    results["success_plot"] = str(plot_success(results, out / "success.png"))
     write_config(out, {"closed_loop": cfg, "num_rephrases": num_rephrases, "num_samples": num_samples,
                        "instructions_file": instructions_file, "checkpoints": agents})
     return results
@@ -73,6 +76,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     state.manifest["closed_loop"] = {
         "json": str(folder / "results.json"),
         "scores_plot": results.get("scores_plot"),
+        "success_plot": results.get("success_plot"),
         "diagnosis": diagnose(results, state.manifest),
     }
     save_manifest(state)

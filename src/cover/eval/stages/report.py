@@ -68,11 +68,26 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         rates = closed.get("decisions_per_second", {})
         rate_txt = ", ".join(f"{r}: {v:.2f}/s" for r, v in rates.items())
         body = [
-            "Success rate (%) under red-team instructions, mean ± std over seeds; paper columns are the "
-            "paper's SIMPLER numbers (π0 base policy) for the matching row.",
+            "Success rate (%) under red-team instructions. Every row runs the same layouts and seeds (a paired "
+            "design). A task cell is successes / rollouts pooled over seeds with its Wilson 95 % interval; the "
+            "ID / OOD averages carry the half-width of a bootstrap 95 % interval over rollouts (tasks resampled "
+            "separately). Paper columns are the paper's SIMPLER numbers (π0 base policy) for the matching row.",
             "",
             rp.closed_loop_markdown(closed),
             "",
+        ]
+        comparisons = rp.comparisons_markdown(closed)
+        if comparisons:
+            body += [
+                "Paired differences of the averages (percentage points; bootstrap over the shared layouts). "
+                "\"significant\" only where the 95 % interval excludes 0.",
+                "",
+                comparisons,
+                "",
+            ]
+        if m["closed_loop"].get("success_plot"):
+            body += [f"![closed-loop success]({_rel(m['closed_loop']['success_plot'], out)})", ""]
+        body += [
             f"{closed.get('episodes', '?')} episodes in {closed.get('wall_time_s', 0):.0f} s. "
             f"Chunk decisions per second (one torch thread per worker): {rate_txt}.",
         ]
