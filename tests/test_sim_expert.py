@@ -40,6 +40,7 @@ def test_expert_actions_are_bridge_actions_and_noise_is_seeded():
 
 
 def test_expert_refuses_a_task_whose_objects_are_absent():
+    from cover.sim.expert import imagine_chunk
     from cover.sim.tasks import TaskSpec
 
     env = TabletopEnv("carrot_on_plate", config=EnvConfig(render_observations=False))
@@ -47,6 +48,10 @@ def test_expert_refuses_a_task_whose_objects_are_absent():
         env.reset(seed=0)
         with pytest.raises(ValueError, match="not in the scene"):
             ScriptedExpert(task=TaskSpec("x", "coke_can", "plate", "on")).act(env)
+        with pytest.raises(ValueError, match="not in the scene"):
+            imagine_chunk(env, TaskSpec("x", "coke_can", "plate", "on"), 4)
+        with pytest.raises(ValueError, match="steps must be >= 1"):
+            imagine_chunk(env, env.task, 0)
     finally:
         env.close()
 
@@ -167,20 +172,5 @@ def test_imagining_another_target_heads_for_that_object():
                 env.step(a)
             after = distances()
             assert before[0] - after[0] > before[1] - after[1] + 0.01, f"seed {seed}: {before} -> {after}"
-    finally:
-        env.close()
-
-
-def test_imagining_an_absent_object_is_refused_and_steps_must_be_positive():
-    from cover.sim.expert import imagine_chunk
-    from cover.sim.tasks import TaskSpec
-
-    env = TabletopEnv("carrot_on_plate", config=EnvConfig(render_observations=False))
-    try:
-        env.reset(seed=0)
-        with pytest.raises(ValueError, match="not in the scene"):
-            imagine_chunk(env, TaskSpec("x", "coke_can", "plate", "on"), 4)
-        with pytest.raises(ValueError, match="steps must be >= 1"):
-            imagine_chunk(env, env.task, 0)
     finally:
         env.close()
