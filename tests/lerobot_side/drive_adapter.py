@@ -56,9 +56,12 @@ def record_model_inputs(policy: LeRobotChunkPolicy) -> list[dict[str, torch.Tens
     return seen
 
 
-def tokenizer_of(policy: LeRobotChunkPolicy):
-    steps = [s for s in policy.preprocessor.steps if hasattr(s, "input_tokenizer")]
-    return steps[0].input_tokenizer
+def decoded_tasks(policy: LeRobotChunkPolicy, call: dict[str, torch.Tensor]) -> list[str]:
+    """The task strings one recorded model call received, decoded with the checkpoint's own tokenizer."""
+    tok = next(s for s in policy.preprocessor.steps if hasattr(s, "input_tokenizer")).input_tokenizer
+    return [
+        tok.decode(ids[m.bool()], skip_special_tokens=True) for ids, m in zip(call["tokens"], call["mask"])
+    ]
 
 
 def sample(kind: str, folder: str, out: Path) -> None:
@@ -72,11 +75,7 @@ def sample(kind: str, folder: str, out: Path) -> None:
     noise = torch.from_numpy(rng.normal(size=(b, T, 7)).astype(np.float32))
     other = torch.from_numpy(rng.normal(size=(b, T, 7)).astype(np.float32))
     chunks = [policy.sample_chunks(images, states, tasks, noise=n) for n in (noise, noise, other)]
-    tok = tokenizer_of(policy)
-    decoded = [
-        tok.decode(ids[mask.bool()], skip_special_tokens=True)
-        for ids, mask in zip(seen[0]["tokens"], seen[0]["mask"])
-    ]
+    decoded = decoded_tasks(policy, seen[0])
     tmp = out.with_suffix(".tmp")
     with open(tmp, "wb") as f:
         np.savez(
@@ -132,7 +131,6 @@ def episode(kind: str, folder: str, out: Path) -> None:
     agent.infer = infer
     success, steps, decisions, spent, scores, _ = run_episode(agent, env, REPHRASES[0], seed=0)
     env.close()
-    tok = tokenizer_of(policy)
     record = {
         "success": success,
         "steps": steps,
@@ -141,10 +139,7 @@ def episode(kind: str, folder: str, out: Path) -> None:
         "scores": scores,
         "model_calls": len(seen),
         "model_batch": [int(s["noise"].shape[0]) for s in seen],
-        "first_call_tasks": [
-            tok.decode(ids[m.bool()], skip_special_tokens=True)
-            for ids, m in zip(seen[0]["tokens"], seen[0]["mask"])
-        ],
+        "first_call_tasks": decoded_tasks(policy, seen[0]),
         "score_grids": [np.asarray(o["scores"]).tolist() for o in outputs],
         "chosen": [[int(o["k"]), int(o["j"])] for o in outputs],
         "actions_finite": all(bool(np.isfinite(np.asarray(o["actions"])).all()) for o in outputs),
