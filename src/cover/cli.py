@@ -15,6 +15,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("train", "policy"): ("cover.policies.cli:train_policy", "train the embedded flow-matching base policy"),
     ("sim", "expert"): ("cover.sim.cli:expert", "run the scripted expert on a task and print its success rate"),
     ("sim", "render"): ("cover.sim.cli:render", "render rollout videos and the task-suite grid image"),
+    ("sim", "simpler-assets"): ("cover.sim.cli:simpler_assets", "lay out ManiSkill's SIMPLER asset tree from a SIMPLER checkout"),
     ("data", "generate"): ("cover.data.cli:generate", "generate expert demonstrations as a LeRobot v3.0 dataset"),
     ("data", "rephrase-bank"): ("cover.rephrase.cli:build_bank", "build and curate the offline rephrase bank"),
     ("eval", "offline"): ("cover.eval.cli:offline", "offline verifier metrics (retrieval, P/R/F1, RMSE)"),

@@ -139,8 +139,8 @@ class SimplerEnv(gym.Env):
         self.config = config
         self.render_mode = render_mode
         self._validate = validate_action
-        root = use_asset_root(config.assets)
-        sa.check_assets(root, _required(self.task))
+        sa.check_assets(sa.resolve_root(config.assets), _required(self.task))  # before ManiSkill is imported
+        use_asset_root(config.assets)
         self.ms = self._make(self.task, config)
         self.base = self.ms.unwrapped
         # SIMPLER keeps the overlay images in a class-level dict: give this env its own, so envs of other tasks or
@@ -180,7 +180,7 @@ class SimplerEnv(gym.Env):
         )
         if task.env_id == scenes.SCENE_ENV:
             scenes.register()
-            kwargs.update(scene_kwargs(task))
+            kwargs.update(scene_kwargs(task, task.layouts, task.layout_seed))
         env = gym.make(task.env_id, **kwargs)
         if not cfg.overlay:
             env.unwrapped.rgb_overlay_mode = "none"

@@ -57,6 +57,8 @@ class SimplerTask:
     ood: bool = False
     max_episode_steps: int = 60  # SIMPLER's horizon (the sink task: 120)
     stack: bool = False  # the receiver is a block (release just above its top)
+    layouts: int = 0  # CoverBridgeScene layouts: 0 = SIMPLER's grid; n > 0 = n seeded random ones (training)
+    layout_seed: int = 0  # seed of the random layouts
 
     @property
     def name(self) -> str:
@@ -117,6 +119,7 @@ TRAIN_PAIRS: tuple[tuple[str, str], ...] = (
     ("baked_yellow_cube_3cm", "table_cloth_generated_shorter"),
     ("baked_yellow_cube_3cm", "baked_green_cube_3cm"),
 )
+TRAIN_LAYOUTS = 64  # random layouts per training scene (x 64 start headings of the source)
 TRAIN_DISTRACTORS: tuple[str, ...] = (
     "bridge_carrot_generated_modified",
     "bridge_spoon_generated_modified",
@@ -155,7 +158,7 @@ def training_scene(index: int) -> SimplerTask:
     stack = target in ("baked_green_cube_3cm", "baked_yellow_cube_3cm")
     name = f"train/{MODELS[source][0]}-{MODELS[target][0]}-{MODELS[distractor][0]}".replace(" ", "_")
     return SimplerTask(f"simpler/{name}", SCENE_ENV, instruction_for(source, target), source, target,
-                       distractors=(distractor,), stack=stack)
+                       distractors=(distractor,), stack=stack, layouts=TRAIN_LAYOUTS, layout_seed=index)
 
 
 def model_json(models: tuple[str, ...]) -> tuple[str, ...]:

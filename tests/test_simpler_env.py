@@ -1,0 +1,72 @@
+"""One SIMPLER task built from assets laid out of the SIMPLER copy: build, reset, render, expert, action convention.
+
+The assets come from `../shared/simpler/ManiSkill2_real2sim` next to the clone (or $COVER_SIMPLER_SOURCE); when that
+folder is absent the tests fail with its name, never skip.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SOURCE = Path(os.environ.get("COVER_SIMPLER_SOURCE", Path(__file__).resolve().parents[1] / ".." / "shared" / "simpler" / "ManiSkill2_real2sim"))
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory, one_torch_thread_per_module):
+    if not (SOURCE / "data" / "custom").is_dir():
+        pytest.fail(f"the SIMPLER asset copy {SOURCE.resolve()} is missing (set COVER_SIMPLER_SOURCE to a SIMPLER checkout)")
+    from cover.sim.simpler.assets import layout_assets
+    from cover.sim.simpler.env import SimplerEnv
+
+    root = tmp_path_factory.mktemp("simpler_assets")
+    layout_assets(SOURCE, root)
+    e = SimplerEnv("simpler/carrot_on_plate", assets=str(root), image_size=64, camera_width=160, camera_height=120)
+    yield e
+    e.close()
+
+
+def test_builds_resets_and_renders_the_real_background(env):
+    obs, info = env.reset(seed=3)
+    assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8
+    assert obs["state"].shape == (7,) and np.isfinite(obs["state"]).all()
+    assert info["instruction"] == "put carrot on plate" and info["success"] is False and info["episode_id"] == 3
+    assert env.num_configs == 24  # SIMPLER's 12 position pairs x 2 orientations
+    # the green-screened background is the real Bridge photo: compare the top-left corner (wall, no robot there)
+    from PIL import Image
+
+    photo = Image.open(next(iter(env.base.rgb_overlay_paths.values()))).convert("RGB")
+    photo = np.asarray(photo.resize((64, 64), Image.BILINEAR), dtype=np.float64)
+    corner = (slice(0, 10), slice(0, 10))
+    assert np.abs(obs["image"][corner].astype(np.float64) - photo[corner]).mean() < 12.0
+    # the objects are drawn over it: the carrot's projected pixel is orange-ish (red > blue), not the wall
+    x, y = ((env.image_keypoints()[:2] + 1) / 2 * 64).astype(int)
+    r, g, b = obs["image"][y, x].astype(int)
+    assert r > b + 40
+
+
+def test_delta_xyz_moves_the_end_effector_by_that_amount(env):
+    env.reset(seed=0)
+    for _ in range(2):  # let the arm settle on its start target
+        env.step([0, 0, 0, 0, 0, 0, 1])
+    start = env.ee_pose()[0]
+    delta = np.array([0.02, -0.01, 0.015])
+    for _ in range(4):
+        env.step([*delta, 0, 0, 0, 1])
+    for _ in range(3):
+        env.step([0, 0, 0, 0, 0, 0, 1])
+    moved = env.ee_pose()[0] - start
+    np.testing.assert_allclose(moved, 4 * delta, atol=0.006)
+    # the state's xyz is the same base-frame position
+    np.testing.assert_allclose(env._observation(env.ms.unwrapped.get_obs())["state"][:3], env.ee_pose()[0], atol=1e-6)
+
+
+def test_scripted_expert_succeeds_on_a_fixed_episode(env):
+    from cover.sim.simpler.expert import SimplerExpert, run_simpler_episode
+
+    success, steps = run_simpler_episode(env, SimplerExpert(), episode_id=5)
+    assert success and steps < env.max_episode_steps
+    assert env.success
