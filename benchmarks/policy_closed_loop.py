@@ -1,7 +1,7 @@
 """Base-policy closed-loop success: train a FlowPolicy within a time budget, then roll it on the ID tasks.
 
 Run: MUJOCO_GL=egl .venv/bin/python benchmarks/policy_closed_loop.py --data DIR [--preset default]
-     [--time-limit 200] [--episodes 10] [--threads 2] [--ckpt DIR (skip training, evaluate this checkpoint)]
+     [--episodes 10] [--threads 2] [--ckpt DIR (skip training, evaluate this checkpoint)]
      [--policy-set keypoints=32 coord_conv=True width=64 depth=2 mlp_ratio=2 aux_head=True] [--train-set ema_decay=0.99]
 
 DIR is a LeRobot dataset from `cover data generate --out DIR --episodes N`. Each ID task is rolled `--episodes`
@@ -64,7 +64,6 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True)
     ap.add_argument("--preset", default="default", choices=sorted(TRAIN_PRESETS))
-    ap.add_argument("--time-limit", type=float, default=None, help="training seconds (default: the preset's)")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--episodes", type=int, default=10, help="closed-loop episodes per ID task")
     ap.add_argument("--threads", type=int, default=2)
@@ -89,8 +88,6 @@ def main() -> None:
     else:
         cfg = TRAIN_PRESETS[args.preset]
         changes = {"num_threads": args.threads}
-        if args.time_limit is not None:
-            changes["time_limit_s"] = args.time_limit
         if args.steps is not None:
             changes["steps"] = args.steps
         changes.update(parse_overrides(args.train_set))
@@ -100,7 +97,7 @@ def main() -> None:
         out = args.out or tempfile.mkdtemp(prefix="policy_cl_")
         res = train_policy(cfg, data, out)
         print(
-            f"trained {res.steps} steps in {res.seconds:.0f} s (time limit {cfg.time_limit_s}), "
+            f"trained {res.steps} steps in {res.seconds:.0f} s, "
             f"{res.num_parameters} params, final loss {res.final_loss:.4f}, held-out MSE {res.val_mse:.3f}, "
             f"held-out keypoint error {res.val_keypoint_error:.3f}, goal error {res.val_goal_error_m:.3f} m -> {out}"
         )

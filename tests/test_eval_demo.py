@@ -44,6 +44,11 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())
     assert set(scaling["fits_k"]) == {"repeated", "gaussian", "rephrase", "hybrid"}
 
+    # the same seed (and thread count) again: bit-identical weights and the same results
+    out2 = tmp_path / "demo_again"
+    main(["--preset", "smoke", "--out", str(out2)])
+    _assert_same_run(out, out2)
+
     # `cover eval closed-loop --instructions FILE` on the demo's checkpoints, CoVer with offline rephrases
     from cover.eval.cli import closed_loop
 
@@ -94,3 +99,22 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert all(0.0 <= acc <= 1.0 for vals in sweeps.values() for _, acc in vals)
     main(["--preset", "smoke", "--out", str(out), "--resume"])
     assert "Verifier scaling sweeps" in (out / "report.md").read_text()
+
+
+def _weights(folder):
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("model.safetensors"))}
+
+
+def _assert_same_run(a, b):
+    for sub in ("policies/base", "policies/inst_aug", "verifier"):
+        wa, wb = _weights(a / sub), _weights(b / sub)
+        assert wa and wa.keys() == wb.keys(), sub
+        assert all(wa[k] == wb[k] for k in wa), f"{sub}: weights differ between two runs with the same seed"
+    ra, rb = (json.loads((d / "closed_loop" / "results.json").read_text()) for d in (a, b))
+    assert ra["rows"] == rb["rows"]
+    # per episode everything but the measured decision time (and the video's path) must match
+    ea, eb = ((d / "closed_loop" / "episodes.jsonl").read_text().splitlines() for d in (a, b))
+    strip = lambda line: {k: v for k, v in json.loads(line).items() if k not in ("decision_time_s", "video")}  # noqa: E731
+    assert [strip(x) for x in ea] == [strip(x) for x in eb]
+    for name in ("offline/offline.json", "scaling/scaling.json", "compute/compute.json"):
+        assert (a / name).read_text() == (b / name).read_text(), name

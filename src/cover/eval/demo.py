@@ -1,13 +1,15 @@
-"""`cover demo --preset quick|full`: the CLI layer over `cover.eval.pipeline.run_demo`, with progress bars."""
+"""`cover demo --preset quick|full`: the CLI layer over `cover.eval.pipeline.run_demo`, with progress bars on a
+terminal and periodic progress lines otherwise."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TextIO
 
 import tyro
 
@@ -20,10 +22,11 @@ from cover.eval.progress import Hooks
 class DemoArgs:
     """Options of `cover demo`."""
 
-    preset: Literal["quick", "full", "smoke"] = "quick"  # quick: a few minutes; full: ~30 min on 2 CPU cores; smoke: CI
+    preset: Literal["quick", "full", "smoke"] = "quick"  # quick: a few minutes; full: <= 45 min on 2 CPU cores; smoke: CI
     out: str = ""  # artifacts folder; "" = the preset's (artifacts/demo)
     data_source: Literal["", "sim", "synthetic"] = ""  # "" = the preset's
     seed: int = -1  # -1 = the preset's
+    torch_threads: int = -1  # torch threads per process (-1 = the preset's, 1; 0 = by the machine's load)
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
 
@@ -51,6 +54,53 @@ class _RichHooks(Hooks):
     def close(self) -> None:
         self.progress.stop()
 
+    def print(self, text: str) -> None:
+        self.console.print(text)
+
+
+class _LineHooks(Hooks):
+    """Plain progress lines for a log or a pipe (`make demo | tee demo.log`, CI): one when a stage starts, one
+    every `every_s` seconds while it advances (done / total, rate, time left), and one when it finishes."""
+
+    def __init__(self, stream: TextIO | None = None, every_s: float = 30.0) -> None:
+        self.stream = stream or sys.stdout
+        self.every_s = every_s
+        self.t0 = time.perf_counter()
+
+    def _line(self, text: str) -> None:
+        elapsed = time.perf_counter() - self.t0
+        self.stream.write(f"[{int(elapsed // 60):3d}:{int(elapsed % 60):02d}] {text}\n")
+        self.stream.flush()
+
+    def stage(self, name: str, total: int | None = None) -> Callable[[int], None]:
+        self._line(f"{name}: started" + (f" ({total} to do)" if total else ""))
+        start = last = time.perf_counter()
+        done = 0
+
+        def advance(n: int = 1) -> None:
+            nonlocal done, last
+            done += n
+            now = time.perf_counter()
+            if now - last < self.every_s and not (total and done >= total):
+                return
+            last = now
+            rate = done / max(now - start, 1e-9)
+            left = f", about {(total - done) / rate:.0f} s left" if total and rate > 0 and done < total else ""
+            of = f"/{total}" if total else ""
+            self._line(f"{name}: {done}{of} in {now - start:.0f} s ({rate:.2f}/s{left})")
+
+        return advance
+
+    def done(self, name: str, summary: str) -> None:
+        self._line(f"{name} done: {summary}")
+
+    def close(self) -> None:
+        pass
+
+    def print(self, text: str) -> None:
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
 
 def main(argv: list[str]) -> None:
     args = tyro.cli(DemoArgs, args=argv)
@@ -63,8 +113,11 @@ def main(argv: list[str]) -> None:
         changes["data_source"] = args.data_source
     if args.seed >= 0:
         changes["seed"] = args.seed
+    if args.torch_threads >= 0:
+        changes["torch_threads"] = args.torch_threads
     cfg = dataclasses.replace(cfg, resume=args.resume, from_stage=args.from_stage, **changes)
-    hooks = _RichHooks()
+    # bars on a terminal; on a pipe or a log (where bars only appear when they close) periodic lines
+    hooks: _RichHooks | _LineHooks = _RichHooks() if sys.stdout.isatty() else _LineHooks()
     t0 = time.perf_counter()
     try:
         manifest = run_demo(cfg, hooks)
@@ -72,5 +125,5 @@ def main(argv: list[str]) -> None:
         hooks.close()
     wall = time.perf_counter() - t0
     report = manifest.get("report", "(no report written)")
-    hooks.console.print(f"report: {report}")
-    hooks.console.print(f"total wall time: {wall:.1f} s ({wall / 60:.1f} min)")
+    hooks.print(f"report: {report}")
+    hooks.print(f"total wall time: {wall:.1f} s ({wall / 60:.1f} min)")

@@ -34,8 +34,8 @@ class DemoConfig:
     synthetic_preset: str = "small"  # cover.data.synthetic preset when data_source = "synthetic"
     heldout_fraction: float = 0.2  # share of episodes (unseen layouts) held out from all training
     policy_preset: str = "tiny"  # cover.policies.training.TRAIN_PRESETS key
-    policy_time_limit_s: float = 40.0  # wall-clock cap per policy training run
-    policy_steps: int = 0  # optimizer steps; 0 = the preset's
+    policy_steps: int = 0  # optimizer steps per policy (fixed, never a time budget); 0 = the preset's
+    policy_workers: int = 2  # policies trained at once, one process each (1 = one after the other in this process)
     verifier_preset: str = "quick"  # cover.training.config.TrainConfig preset
     verifier_steps: int = 80  # optimizer steps per ensemble member
     verifier_batch_size: int = 64  # (window, rephrase) pairs per step = in-batch negatives + 1
@@ -53,7 +53,10 @@ class DemoConfig:
     seed: int = 0  # data, training and evaluation seed
     resume: bool = False  # skip stages the manifest in `out` records as finished
     from_stage: str = ""  # with resume: rerun this stage and every later one ("" = only unfinished ones)
-    torch_threads: int = 0  # intra-op threads of this process; 0 = all cores if the machine is idle, else 1
+    # torch intra-op threads of this process and of each policy-training process. Fixed (not chosen by load),
+    # because results are bit-identical only for the same thread count; one per process also keeps a shared
+    # CPU from stalling (OpenMP workers spin). 0 = all cores if the machine is idle, else 1
+    torch_threads: int = 1
 
     def __post_init__(self) -> None:
         if self.data_source not in ("sim", "synthetic"):
@@ -75,7 +78,7 @@ FULL = DemoConfig(
     tower_preset="demo",
     heldout_episodes=42,
     policy_preset="default",
-    policy_time_limit_s=300.0,
+    policy_steps=1800,  # what 300 s of training reached on a 2-core machine (1,829 and 1,833 steps)
     verifier_preset="demo",  # small head: the tiny one memorises the simulator data (benchmarks/verifier_accuracy.py)
     verifier_steps=600,
     verifier_batch_size=128,
@@ -95,7 +98,6 @@ SMOKE = dataclasses.replace(
     bank_size=4,
     heldout_phrasings=2,
     testtime_rephrases=8,
-    policy_time_limit_s=10.0,
     policy_steps=8,
     verifier_steps=6,
     verifier_batch_size=16,

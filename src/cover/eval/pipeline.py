@@ -48,7 +48,7 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
     With `cfg.resume`, stages the manifest in `out` already records are not run again (their data is reloaded).
     """
     hooks = hooks or Hooks()
-    set_torch_threads(cfg.torch_threads)
+    threads = set_torch_threads(cfg.torch_threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     previous = json.loads((out / MANIFEST).read_text()) if cfg.resume and (out / MANIFEST).is_file() else None
@@ -58,6 +58,7 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
         previous = None
         state = DemoState(out=out, manifest={"preset": cfg.preset})
     state.manifest["preset"] = cfg.preset
+    state.manifest["torch_threads"] = threads  # results are bit-identical for the same seed and thread count
     write_config(out, cfg, "demo_config.json")
     t_all = time.perf_counter()
     done = set(previous.get("timings_s", {})) if previous else set()  # stages that ran to completion

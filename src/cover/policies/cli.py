@@ -23,7 +23,6 @@ class TrainPolicyArgs:
     rephrase_bank: Path | None = None  # JSON {template: [rephrases]}: trains "π0 (rephrase)"
     preset: Literal["tiny", "quick", "default"] = "default"  # PolicyTrainConfig preset
     steps: int | None = None  # override the preset's optimizer steps
-    time_limit_s: float | None = None  # override the preset's wall-clock cap
     seed: int | None = None  # override the preset's seed
     device: str | None = None  # override the preset's torch device
     num_threads: int | None = None  # torch CPU threads while training (1 avoids stalls on a shared CPU)
@@ -42,7 +41,7 @@ def train_policy(argv: list[str]) -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     overrides = {
         k: getattr(args, k)
-        for k in ("steps", "time_limit_s", "seed", "device", "num_threads")
+        for k in ("steps", "seed", "device", "num_threads")
         if getattr(args, k) is not None
     }
     cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], **overrides)

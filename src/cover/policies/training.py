@@ -74,7 +74,6 @@ class PolicyTrainConfig:
     # absolute image position is the target location (±1 px at 64 px is roughly ±1 cm of table)
     val_fraction: float = 0.1  # share of episodes held out for the action-MSE check
     val_max_windows: int = 512  # held-out windows scored (a fixed seeded subset)
-    time_limit_s: float | None = None  # wall-clock cap; the schedule then anneals on elapsed time
     seed: int = 0  # data order, noise, augmentation and initialisation
     device: str = "cpu"  # torch device of the trainable net
     num_threads: int = 0  # torch CPU threads while training (restored after); 0 = leave torch's setting
@@ -86,8 +85,6 @@ class PolicyTrainConfig:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
-        if self.time_limit_s is not None and self.time_limit_s <= 0:
-            raise ValueError(f"time_limit_s must be positive or None, got {self.time_limit_s}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -107,16 +104,16 @@ TRAIN_PRESETS: dict[str, PolicyTrainConfig] = {
     ),
     # short demos: about a minute per policy
     "quick": PolicyTrainConfig(
-        policy=POLICY_PRESETS["quick"], steps=400, batch_size=32, lr=2e-3, time_limit_s=60.0
+        policy=POLICY_PRESETS["quick"], steps=400, batch_size=32, lr=2e-3
     ),
     # the demo: two of these (base + rephrase) on ~5-10k frames within the CPU budget of a 2-core machine
-    # (CPU-bound, so smaller, more frequent steps at a higher rate learn more per second than batch 64 at 1e-3)
+    # (CPU-bound, so smaller, more frequent steps at a higher rate learn more per second than batch 64 at 1e-3);
+    # 1,800 steps is what 300 s of training reached on that machine (about 6 steps/s)
     "default": PolicyTrainConfig(
         policy=POLICY_PRESETS["default"],
-        steps=3000,
+        steps=1800,
         batch_size=32,
         lr=2e-3,
-        time_limit_s=200.0,
     ),
 }
 
@@ -127,7 +124,7 @@ class PolicyTrainResult:
 
     out_dir: str  # checkpoint directory (config.json + model.safetensors)
     steps: int  # optimizer steps actually taken
-    seconds: float  # wall-clock training time (excluding the held-out evaluation)
+    seconds: float  # wall-clock training time (excluding the held-out evaluation); measured, never a budget
     final_loss: float  # mean flow-matching loss over the last 10% of steps
     loss_curve: list[tuple[int, float]]  # (step, mean loss since the previous point)
     val_mse: float  # held-out action MSE in normalised units (predicting the mean scores ~1.0)
@@ -144,7 +141,6 @@ class PolicyTrainResult:
     one_time_flops: float  # frozen text-tower forward over every distinct instruction
     train_flops: float  # flops_per_sample × samples_seen + one_time_flops
     flops_method: str  # how the FLOPs were obtained
-    stopped_by_time_limit: bool  # True when time_limit_s ended the run before `steps`
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -465,16 +461,12 @@ def _train(
     log_every = max(1, cfg.steps // 50)
     warmup = cfg.warmup_steps / cfg.steps
     start = time.perf_counter()
-    stopped = False
+    # a fixed number of steps, never a wall-clock budget: the same seed gives the same weights on any machine
+    # speed; the time is only estimated (logged after the first steps) and measured
+    estimate_at = min(cfg.steps, 20)
     step = 0
     for step in range(1, cfg.steps + 1):
-        elapsed = time.perf_counter() - start
         frac = (step - 1) / cfg.steps
-        if cfg.time_limit_s is not None:
-            if elapsed >= cfg.time_limit_s:
-                stopped, step = True, step - 1
-                break
-            frac = max(frac, elapsed / cfg.time_limit_s)  # anneal on whichever budget runs out first
         for group in optim.param_groups:
             group["lr"] = cfg.lr * lr_factor(frac, warmup, cfg.min_lr_ratio)
         rows = rng.integers(0, len(train), size=cfg.batch_size)
@@ -502,6 +494,9 @@ def _train(
         losses.append(value)
         if step % log_every == 0 or step == cfg.steps:
             curve.append((step, float(np.mean(losses[-log_every:]))))
+        if step == estimate_at:
+            per_step = (time.perf_counter() - start) / step
+            logger.info("policy training: %d steps, about %.0f s at %.2f s/step", cfg.steps, per_step * cfg.steps, per_step)
         if progress is not None:
             progress(step, cfg.steps, value)
     seconds = time.perf_counter() - start
@@ -509,13 +504,6 @@ def _train(
         with torch.no_grad():
             for p, e in zip(params, ema):
                 p.copy_(e)
-    if stopped:
-        logger.info(
-            "policy training stopped by time_limit_s=%.0f after %d/%d steps",
-            cfg.time_limit_s,
-            step,
-            cfg.steps,
-        )
     net.eval()
 
     val_mse, val_mse_env, n_val = heldout_action_mse(policy, val, cfg.val_max_windows, seed=cfg.seed)
@@ -545,7 +533,6 @@ def _train(
             "measured: one forward+backward step under torch FlopCounterMode / batch size, × samples seen; "
             "plus the frozen text tower's forward over each distinct instruction once"
         ),
-        stopped_by_time_limit=stopped,
     )
     policy.save_pretrained(out_dir, extra={"training": result.to_dict(), "train_config": cfg.to_dict()})
     logger.info(
