@@ -1,7 +1,7 @@
 """Cost of imagining an expert chunk (`cover.sim.expert.imagine_chunk`) against plain env steps, on one core.
 
 At every state of noise-free expert episodes in the most cluttered evaluation scene it times, per call:
-  imagine   imagine_chunk(env, task, T): snapshot, T blind steps of a fresh expert, restore;
+  imagine   imagine_chunk(env, task, T): snapshot, T - 1 blind steps of a fresh expert (T actions), restore;
   snapshot  snapshot (reusing its buffers) + restore alone;
   step      one env step with rendering (128 px) and one without.
 Prints medians in µs and the ratio imagine / rendered step (the cost of one counterfactual label per frame
@@ -66,7 +66,7 @@ def main() -> None:
     for k, v in med.items():
         print(f"{k:>10}: {v:9.1f} µs median over {len(times[k])} calls")
     print(f"imagine (T={args.chunk}) / rendered step: {med['imagine'] / med['step']:.2f}x;"
-          f" imagine / (T blind steps): {med['imagine'] / (args.chunk * med['blind step']):.2f}x")
+          f" imagine / ((T - 1) blind steps): {med['imagine'] / ((args.chunk - 1) * med['blind step']):.2f}x")
 
 
 if __name__ == "__main__":

@@ -218,9 +218,9 @@ _SCRATCH: weakref.WeakKeyDictionary[TabletopEnv, EnvSnapshot] = weakref.WeakKeyD
 def imagine_chunk(env: Any, task: TaskSpec, steps: int) -> np.ndarray:
     """(steps, 7) float32: what a fresh noise-free expert pursuing `task` would do from the env's current state.
 
-    The expert takes over mid-episode (`ScriptedExpert.resume` infers its phase), its actions are simulated
-    for `steps` steps without rendering, and the env is then restored exactly (`TabletopEnv.snapshot`), so the
-    call leaves no trace. Privileged: counterfactual data labels and diagnostic oracles only.
+    The expert takes over mid-episode (`ScriptedExpert.resume` infers its phase); its first `steps` - 1 actions
+    are simulated without rendering (the last one is only decided), then the env is restored exactly
+    (`TabletopEnv.snapshot`), so the call leaves no trace. Privileged: counterfactual labels, diagnostic oracles.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -234,7 +234,8 @@ def imagine_chunk(env: Any, task: TaskSpec, steps: int) -> np.ndarray:
     try:
         for t in range(steps):
             actions[t] = expert.act(e)
-            e.step(actions[t])
+            if t < steps - 1:  # the last action needs no physics after it
+                e.step(actions[t])
     finally:
         e.config = config
         e.restore(snap)
