@@ -59,7 +59,7 @@ $(LEROBOT_STAMP):
 lerobot-venv: $(LEROBOT_STAMP)
 
 # LeRobot's real SmolVLA / π0 code (torch 2.14, numpy 2, transformers 5) with cover installed beside it, for
-# tests/test_policy_lerobot_real.py. Several GB; about 4 minutes from the package registry here.
+# tests/test_policy_lerobot_real.py. About 6 GB; 4 min to build here on a quiet machine, 12 min under heavy load.
 $(LEROBOT_POLICY_STAMP): pyproject.toml
 	@command -v $(PY312) >/dev/null || { echo "error: $(LEROBOT_POLICY_VENV) needs Python 3.12 (set PY312=/path/to/python3.12)"; exit 1; }
 	test -x $(LEROBOT_POLICY_VENV)/bin/python || $(PY312) -m venv $(LEROBOT_POLICY_VENV)
