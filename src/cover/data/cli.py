@@ -25,6 +25,7 @@ class GenerateConfig:
     video: bool = False  # store the camera as mp4 (lossy) instead of PNG frames
     overwrite: bool = False  # replace an existing dataset at --out
     scene_labels: bool = True  # record every object's position and two counterfactual expert chunks per frame
+    suite: Literal["tabletop", "simpler"] = "tabletop"  # the embedded MuJoCo suite, or SIMPLER scenes (needs MS_ASSET_DIR)
 
 
 def generate(argv: list[str]) -> None:

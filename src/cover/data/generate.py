@@ -215,6 +215,7 @@ def generate_dataset(
     max_attempts_factor: int = 10,
     progress: Callable[[int], None] | None = None,
     scene_labels: bool = True,
+    suite: Literal["tabletop", "simpler"] = "tabletop",
 ) -> GenerateSummary:
     """Write `episodes` successful expert episodes to a LeRobot v3.0 dataset at `out`.
 
@@ -224,7 +225,14 @@ def generate_dataset(
     `workers` > 1 rolls episodes in spawned processes (rendering dominates); the order of episodes is the
     order of their seeds either way, so the dataset does not depend on `workers`. `progress` is called with
     the number of episodes written so far.
+
+    `suite="simpler"` rolls SIMPLER scenes (`cover.sim.simpler.data`: training scenes or the SIMPLER tasks'
+    episode configurations) instead of the embedded MuJoCo suite; no scene labels, no perturbation there.
     """
+    if suite == "simpler":
+        if perturbation > 0:
+            raise ValueError("perturbation is not supported for suite='simpler'; use expert_noise")
+        scene_labels = False
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if split not in ("train", "eval"):
@@ -245,12 +253,18 @@ def generate_dataset(
     )
     max_attempts = max_attempts_factor * episodes
     attempts = 0
-    writer = LeRobotWriter(out, CONTROL_HZ, features, robot_type="cover_tabletop_widowx", split=split, overwrite=overwrite)
+    robot = "simpler_widowx250s" if suite == "simpler" else "cover_tabletop_widowx"
+    writer = LeRobotWriter(out, CONTROL_HZ, features, robot_type=robot, split=split, overwrite=overwrite)
     pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
     try:
-        jobs = _jobs(seed, image_size, split, expert_noise, perturbation, scene_labels)
+        if suite == "simpler":
+            from cover.sim.simpler.data import simpler_jobs, simpler_rollout
+
+            jobs, roll = simpler_jobs(seed, image_size, split, expert_noise), simpler_rollout
+        else:
+            jobs, roll = _jobs(seed, image_size, split, expert_noise, perturbation, scene_labels), rollout
         bounded = (next(jobs) for _ in range(max_attempts))
-        results = pool.imap(rollout, bounded, chunksize=1) if pool else map(rollout, bounded)
+        results = pool.imap(roll, bounded, chunksize=1) if pool else map(roll, bounded)
         for result in results:
             attempts += 1
             if result is None:

@@ -85,9 +85,13 @@ class EnvFactory(Protocol):
 
 
 class SimEnvFactory:
-    """The `cover.sim` MuJoCo suite: gymnasium id `cover/<TaskId>-v0`."""
+    """The `cover.sim` MuJoCo suite (gymnasium id `cover/<TaskId>-v0`), or a `simpler/...` task."""
 
     def make(self, task: str) -> Any:
+        if task.startswith("simpler/"):  # SIMPLER's Bridge tasks (ManiSkill 3; assets from $MS_ASSET_DIR)
+            from cover.sim.simpler.env import SimplerEnv
+
+            return SimplerEnv(task)
         os.environ.setdefault("MUJOCO_GL", "egl")
         import gymnasium as gym
 

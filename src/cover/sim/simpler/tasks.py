@@ -9,11 +9,13 @@ with the carrot task's stage, camera, overlay and grid (`cover.sim.simpler.scene
 
 - `simpler/yellow_block_on_plate`: the yellow block onto the plate, the green block beside it (same category and
   noun: "block").
-- `simpler/orange_on_towel`: the orange onto the towel, a carrot beside it ("orange" is also the carrot's colour).
+- `simpler/eggplant_on_plate`: the eggplant onto the plate, a carrot beside it (both vegetables, as the paper's
+  zucchini and carrot); the eggplant's visual is the collision-mesh stand-in (`assets`).
 - `simpler/spoon_on_plate_towel_distractor`: the spoon onto the plate, the towel (the ID task's receiver) beside it.
+(An orange target was tried and dropped: at 7 cm it does not fit between the WidowX's fingers, 7.4 cm open.)
 
-Training scenes (`training_scene`) use other (object, receiver) pairs and seeded random layouts off the
-evaluation grid, with one extra object: never an evaluation configuration.
+Training scenes (`training_scene`) hold a training pair (the ID pairs and others, never an OOD pair) plus one extra
+object, at seeded random layouts off SIMPLER's grid: never an evaluation configuration.
 """
 
 from __future__ import annotations
@@ -33,14 +35,13 @@ MODELS: dict[str, tuple[str, str]] = {
     "eggplant": ("eggplant", "vegetable"),
     "baked_green_cube_3cm": ("green block", "block"),
     "baked_yellow_cube_3cm": ("yellow block", "block"),
-    "orange": ("orange", "fruit"),
     "bridge_plate_objaverse_larger": ("plate", "receiver"),
     "table_cloth_generated_shorter": ("towel", "receiver"),
     "dummy_sink_target_plane": ("yellow basket", "receiver"),
     "sink": ("sink", "fixture"),
 }
 # models outside the Bridge info JSON: their boxes come from `assets.EXTRA_MODEL_JSON`
-EXTRA_MODELS: tuple[str, ...] = ("orange",)
+EXTRA_MODELS: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -96,8 +97,8 @@ TASKS: dict[str, SimplerTask] = {
             "baked_yellow_cube_3cm", "bridge_plate_objaverse_larger", distractors=("baked_green_cube_3cm",), ood=True,
         ),
         SimplerTask(
-            "simpler/orange_on_towel", SCENE_ENV, "put the orange on the towel",
-            "orange", "table_cloth_generated_shorter", distractors=("bridge_carrot_generated_modified",), ood=True,
+            "simpler/eggplant_on_plate", SCENE_ENV, "put the eggplant on the plate",
+            "eggplant", "bridge_plate_objaverse_larger", distractors=("bridge_carrot_generated_modified",), ood=True,
         ),
         SimplerTask(
             "simpler/spoon_on_plate_towel_distractor", SCENE_ENV, "put the spoon on the plate",
@@ -109,11 +110,12 @@ TASKS: dict[str, SimplerTask] = {
 ID_TASK_IDS: tuple[str, ...] = tuple(t.id for t in TASKS.values() if not t.ood)
 OOD_TASK_IDS: tuple[str, ...] = tuple(t.id for t in TASKS.values() if t.ood)
 
-# (source, receiver) pairs of the training scenes: none is an evaluation pair, so every evaluation task's pair is
-# unseen as a pair in training while each of its objects and receivers occurs in other pairs.
+# (source, receiver) pairs of the training scenes: the flat-table ID pairs and others, never an OOD pair
 TRAIN_PAIRS: tuple[tuple[str, str], ...] = (
+    ("bridge_carrot_generated_modified", "bridge_plate_objaverse_larger"),
+    ("bridge_spoon_generated_modified", "table_cloth_generated_shorter"),
+    ("baked_green_cube_3cm", "baked_yellow_cube_3cm"),
     ("bridge_carrot_generated_modified", "table_cloth_generated_shorter"),
-    ("bridge_spoon_generated_modified", "bridge_plate_objaverse_larger"),
     ("baked_green_cube_3cm", "bridge_plate_objaverse_larger"),
     ("baked_green_cube_3cm", "table_cloth_generated_shorter"),
     ("baked_yellow_cube_3cm", "table_cloth_generated_shorter"),
@@ -192,3 +194,13 @@ def required_files(task: SimplerTask) -> tuple[str, ...]:
         d = BRIDGE_DIR / "custom" / "models" / m
         files += [d / "collision.obj", d / "textured.*"]
     return tuple(str(f) for f in files)
+
+
+def _check_training_pairs() -> None:
+    ood = {(t.source, t.target) for t in TASKS.values() if t.ood}
+    overlap = ood.intersection(TRAIN_PAIRS)
+    if overlap:
+        raise AssertionError(f"OOD pairs {sorted(overlap)} must not occur in training")
+
+
+_check_training_pairs()
