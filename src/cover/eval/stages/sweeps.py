@@ -11,7 +11,7 @@ import numpy as np
 from cover.eval import offline as off
 from cover.eval import sweeps as sw
 from cover.eval.artifacts import write_config, write_json_atomic
-from cover.eval.demo_config import PRESETS, QUICK, DemoConfig
+from cover.eval.demo_config import PAPER_NEGATIVES, PRESETS, QUICK, DemoConfig
 from cover.eval.manifest import MANIFEST, DemoState, state_from_manifest
 from cover.eval.progress import Hooks
 from cover.eval.stages.offline import heldout_instructions
@@ -53,8 +53,10 @@ def sweeps_run(state: DemoState, cfg: sw.SweepConfig, folder: Path, base: DemoCo
     count = [0]
 
     def train_one(axis: str, value: Any, member_seed: int) -> Any:
+        # the paper's axes (Fig. 4) with its in-batch negatives only, over the demo's image tower
         over: dict[str, Any] = {
             "ensemble": 1, "seed": seed + member_seed, "steps": cfg.base_steps, "batch_size": cfg.base_batch_size,
+            "negatives": PAPER_NEGATIVES, "tower_dir": state.manifest.get("tower", {}).get("dir", ""),
         }
         bank = state.bank
         if axis == "multiplicity":
