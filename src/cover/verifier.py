@@ -548,7 +548,7 @@ def read_checkpoint_meta(directory: str | Path) -> dict[str, Any]:
         raise CheckpointError(
             f"{path} has checkpoint version {meta.get('version')}, this code reads {CHECKPOINT_VERSION}"
         )
-    if meta.get("type") not in ("verifier", "ensemble"):
+    if meta.get("type") not in ("verifier", "ensemble", "privileged"):
         raise CheckpointError(f"{path} has unknown checkpoint type {meta.get('type')!r}")
     digests = meta.get(SHA256_KEY, {})  # absent in checkpoints written before digests were recorded
     if not isinstance(digests, dict) or not all(isinstance(v, str) for v in digests.values()):

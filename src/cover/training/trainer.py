@@ -33,7 +33,7 @@ import torch
 
 from cover.backbones import Backbone, build_backbone
 from cover.data.augment import RephrasePairs, rephrase_pairs, validate_bank
-from cover.data.features import feature_cache
+from cover.data.features import TokenTable, feature_cache
 from cover.data.windows import WindowDataset
 from cover.ensemble import VerifierEnsemble
 from cover.loss import batch_top1, info_nce, sigmoid_loss
@@ -45,7 +45,7 @@ from cover.training.inputs import ActionTensors, ContextSource
 from cover.training.negatives import NegativeBank, build_negative_bank
 from cover.training.validate import heldout_top1
 from cover.types import ActionSpec
-from cover.verifier import Verifier, VerifierHead
+from cover.verifier import Verifier, VerifierHead, checkpoint_meta, checkpoint_tensors, write_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -156,11 +156,11 @@ class _Member:
 
 
 def _new_member(
-    index: int, cfg: TrainConfig, backbone: Backbone, train: WindowDataset, device: torch.device
+    index: int, cfg: TrainConfig, backbone: Backbone, train: WindowDataset, device: torch.device, image_dim: int
 ) -> _Member:
     seed = cfg.seed + index
     torch.manual_seed(seed)  # member init depends on its seed only
-    head = VerifierHead(cfg.verifier, backbone.image_dim, backbone.text_dim)
+    head = VerifierHead(cfg.verifier, image_dim, backbone.text_dim)
     head.set_action_stats(train.action_stats())
     head.to(device).train()
     params = [(f"head.{n}", p) for n, p in head.named_parameters()]
@@ -309,6 +309,7 @@ class _Run:
     val_actions: ActionTensors | None
     on_step: Callable[[StepInfo], None] | None
     negatives: NegativeTensors | None = None
+    image_dim: int = 0  # the head's image-token width: the backbone's, or the privileged tokens'
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
         cfg = self.cfg
@@ -401,11 +402,13 @@ class _Run:
         return self.out / f"member-{member}" / "checkpoints"
 
     def fresh_member(self, index: int) -> _Member:
-        member = _new_member(index, self.cfg, self.backbone, self.train_source.data, self.device)
+        member = _new_member(index, self.cfg, self.backbone, self.train_source.data, self.device, self.image_dim)
         distributed.broadcast_parameters(member.trainable(), self.world)
         return member
 
     def save(self, member: _Member) -> None:
+        if self.image_dim != self.backbone.image_dim:  # a privileged head: a diagnostic, saved once at the end
+            return
         if self.world.is_main:
             _save(member, self.cfg, self.backbone, self.checkpoint_root(member.index))
         distributed.barrier(self.world)
@@ -463,6 +466,14 @@ class _Run:
         return member, result
 
 
+def save_privileged(directory: Path, cfg: TrainConfig, backbone: Backbone, heads: list[VerifierHead]) -> Path:
+    """A privileged verifier's heads (type "privileged"; loaded by `cover.eval.privileged`, never served)."""
+    meta = checkpoint_meta("privileged", cfg.verifier, backbone, members=len(heads))
+    meta["image_dim"] = heads[0].image_dim
+    meta["combine"] = cfg.ensemble_combine
+    return write_checkpoint(directory, meta, checkpoint_tensors(backbone, {f"members.{i}.": h for i, h in enumerate(heads)}))
+
+
 def _resolve_actions(cfg: TrainConfig, data: WindowDataset) -> TrainConfig:
     """The data decides the action layout (A, C, T); the head is built for it."""
     spec = ActionSpec(dim=data.action_dim, history=data.histories.shape[1], chunk=data.chunks.shape[1])
@@ -498,6 +509,7 @@ def train_verifier(
     out_dir: str | Path,
     on_step: Callable[[StepInfo], None] | None = None,
     policy_samples: np.ndarray | None = None,
+    image_tokens: tuple[TokenTable, TokenTable | None] | None = None,
 ) -> TrainResult:
     """Train a verifier (or an E-member ensemble) and save it under `out_dir/verifier`.
 
@@ -506,6 +518,10 @@ def train_verifier(
     the training windows, for `cfg.negatives.policy` (`cover.training.negatives.sample_policy_chunks`). Runs as
     one process or under torchrun (every rank calls this with the same arguments). Returns the held-out top-1
     retrieval of the saved verifier when `val` is given.
+
+    image_tokens: (train, val) tables that replace the image tower's features — the *privileged* diagnostic
+    (`cover.eval.privileged`: true object positions instead of pixels); the head is then saved with its own
+    image width and cannot be deployed on pixels.
     """
     if cfg.ensemble > 1 and cfg.mode == "end_to_end":
         raise ValueError(
@@ -534,14 +550,19 @@ def train_verifier(
         val_texts = [] if val is None else [val.instruction(i) for i in range(len(val))]
         texts = list(dict.fromkeys(pairs.texts + val_texts))
         train_cache = val_cache = None
+        if image_tokens is not None and cfg.mode != "cached":
+            raise ValueError(f"privileged image tokens replace cached features; use mode='cached', not {cfg.mode!r}")
+        pixels = cfg.mode == "cached" and image_tokens is None
         with _main_first(world):
             if cfg.mode != "online":
-                images = train.images if cfg.mode == "cached" else None
-                train_cache = feature_cache(backbone, images, texts, cfg.cache)
+                train_cache = feature_cache(backbone, train.images if pixels else None, texts, cfg.cache)
                 if val is not None:
-                    val_cache = feature_cache(
-                        backbone, val.images if cfg.mode == "cached" else None, texts, cfg.cache
-                    )
+                    val_cache = feature_cache(backbone, val.images if pixels else None, texts, cfg.cache)
+        if image_tokens is not None:
+            assert train_cache is not None
+            train_cache.images = image_tokens[0]
+            if val_cache is not None:
+                val_cache.images = image_tokens[1]
         online = backbone if cfg.mode != "cached" else None
         negatives = build_negative_bank(train, cfg.negatives, train.action_stats(), policy_samples)
         if negatives is not None:
@@ -553,6 +574,7 @@ def train_verifier(
             None if val is None else ActionTensors.of(val, device),
             on_step,
             None if negatives is None else NegativeTensors.of(negatives, device),
+            backbone.image_dim if image_tokens is None else int(image_tokens[0].tokens.shape[-1]),
         )  # fmt: skip
         log.info(
             "training on %d pairs (%d windows x rephrases), %d process(es)",
@@ -568,7 +590,9 @@ def train_verifier(
         heads = [m.head for m in members]
         final = run.validate(heads)
         verifier_dir = out / "verifier"
-        if world.is_main:
+        if world.is_main and image_tokens is not None:
+            save_privileged(verifier_dir, cfg, backbone, heads)
+        elif world.is_main:
             model: Verifier | VerifierEnsemble
             if len(heads) == 1:
                 model = Verifier(cfg.verifier, backbone, heads[0])
