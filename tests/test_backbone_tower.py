@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from cover.backbones.tower import PRESETS as TOWER_PRESETS
 from cover.backbones.tower import (
     TowerConfig,
     localisation_loss,
@@ -95,3 +96,54 @@ def test_backbone_loads_a_pretrained_tower_by_path_and_checks_sizes(tmp_path):
 def test_a_zero_step_budget_is_refused():
     with pytest.raises(ValueError, match="steps"):
         TowerConfig(steps=0)
+
+
+def _probe_error(tokens: torch.Tensor, labels: torch.Tensor, fit: np.ndarray, test: np.ndarray) -> float:
+    """A fresh localisation probe (linear patch logits -> softmax -> expected position) fit on frozen tokens of
+    the `fit` frames; mean image-plane error of present objects on the `test` frames. The same probe family
+    for every tower, so the numbers compare the features, not the probes."""
+    from cover.backbones.tower import LocalisationHead, localisation_loss
+
+    grid = int(round(tokens.shape[1] ** 0.5))
+    centres = patch_centres(grid)
+    torch.manual_seed(0)
+    head = LocalisationHead(tokens.shape[-1], labels.shape[1])
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    rows = np.flatnonzero(fit)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        idx = rows[rng.integers(0, len(rows), 64)]
+        loss, _ = localisation_loss(head(tokens[idx]), labels[idx], centres, 0.6 * 2 / grid, 4.0, 0.5)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        expected = torch.einsum("bpo,pc->boc", head(tokens[test]).softmax(1), centres)
+        present = labels[test][..., 0] > 0.5
+        return float((expected - labels[test][..., 1:3]).norm(dim=-1)[present].mean())
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_pretrained_tower_features_locate_objects_better_than_the_random_conv_net(tmp_path):
+    """Frozen features of unseen layouts: where every object and the gripper are, read by a fresh probe."""
+    from cover.backbones import BackboneConfig, build_backbone
+    from cover.backbones.tower import object_labels
+    from cover.data.generate import generate_dataset
+    from cover.data.lerobot import load_windows
+
+    generate_dataset(tmp_path / "train", 24, seed=1, image_size=128)
+    generate_dataset(tmp_path / "probe", 16, seed=2, image_size=128)
+    train, probe = load_windows(tmp_path / "train"), load_windows(tmp_path / "probe")
+    cfg = dataclasses.replace(TOWER_PRESETS["quick"], image_size=128, width=128, val_fraction=0.0)
+    pretrain_tower(train, tmp_path / "tower", cfg)
+    labels = torch.from_numpy(object_labels(probe.objects))
+    eps = np.unique(probe.episode)
+    fit = np.isin(probe.episode, eps[: len(eps) // 2])  # probe fit and scored on different layouts
+    errors = {}
+    for name, weights in (("random", ""), ("pretrained", str(tmp_path / "tower"))):
+        bb = build_backbone(BackboneConfig(image_size=128, image_width=128, image_weights=weights))
+        with torch.no_grad():
+            tokens, _ = bb.encode_images(torch.from_numpy(probe.images))
+        errors[name] = _probe_error(tokens, labels, fit, ~fit)
+    print(f"probe localisation error (half-image units): random {errors['random']:.3f}, pretrained {errors['pretrained']:.3f}")
+    assert errors["pretrained"] < 0.75 * errors["random"], errors
