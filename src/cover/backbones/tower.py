@@ -65,7 +65,9 @@ class TowerConfig:
 PRESETS: dict[str, TowerConfig] = {
     "debug": TowerConfig(image_size=64, steps=4, batch_size=8),
     "quick": TowerConfig(image_size=64, steps=150, batch_size=32),
-    "demo": TowerConfig(image_size=64, steps=800, batch_size=64),
+    # 600 steps x 32 frames at 128 px on the full demo's 7.4k frames: held-out localisation error 0.11
+    # (800 x 64 at 64 px, a 4 x 4 patch grid: 0.24)
+    "demo": TowerConfig(image_size=128, steps=600, batch_size=32),
     "default": TowerConfig(),
 }
 

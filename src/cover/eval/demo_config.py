@@ -41,6 +41,8 @@ class DemoConfig:
     verifier_batch_size: int = 64  # (window, rephrase) pairs per step = in-batch negatives + 1
     ensemble: int = 2  # verifier ensemble members (paper deploys 3)
     ensemble_combine: str = "scores"  # "embeddings" (the paper's averaged embeddings) or "scores" (mean cosine)
+    verifier_image_size: int = 0  # frame size the verifier's image tower reads; 0 = the verifier preset's
+    verifier_threads: int = 0  # torch threads while the verifier trains (the only job then); 0 = torch_threads
     tower_preset: str = "quick"  # cover.backbones.tower.PRESETS key; "" = the random conv net (paper-faithful row)
     tower_steps: int = 0  # tower pretraining steps; 0 = the preset's
     negatives: NegativesConfig = RANKING_NEGATIVES  # same-scene negatives per training row
@@ -76,13 +78,16 @@ FULL = DemoConfig(
     preset="full",
     episodes=360,
     tower_preset="demo",
+    verifier_image_size=128,  # the pretrained tower's 8 x 8 patches (64 px gives 4 x 4: 0.24 vs 0.11 localisation error)
     heldout_episodes=42,
     policy_preset="default",
     policy_steps=1800,  # what 300 s of training reached on a 2-core machine (1,829 and 1,833 steps)
     verifier_preset="demo",  # small head: the tiny one memorises the simulator data (benchmarks/verifier_accuracy.py)
     verifier_steps=600,
     verifier_batch_size=128,
-    ensemble=3,
+    ensemble=2,  # averaged scores; two members trained with same-scene negatives fit the demo's time budget
+    policy_negative_samples=4,
+    verifier_threads=2,
     offline=off.FULL,
     scaling=sc.FULL,
     closed_loop=cl.FULL,

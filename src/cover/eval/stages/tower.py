@@ -20,7 +20,7 @@ def tower_config(cfg: DemoConfig):
     base = PRESETS[cfg.tower_preset]
     return dataclasses.replace(
         base,
-        image_size=backbone.image_size,
+        image_size=cfg.verifier_image_size or backbone.image_size,
         width=backbone.image_width,
         steps=cfg.tower_steps or base.steps,
         seed=cfg.seed,

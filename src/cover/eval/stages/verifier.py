@@ -41,6 +41,11 @@ def verifier_train_config(cfg: DemoConfig, **overrides: Any) -> Any:
         v = VerifierConfig.preset(size)
         v = dataclasses.replace(v, backbone=dataclasses.replace(v.backbone, image_size=base.verifier.backbone.image_size))
         fields["verifier"] = v
+    if cfg.verifier_image_size:
+        v = fields.get("verifier", base.verifier)
+        fields["verifier"] = dataclasses.replace(
+            v, backbone=dataclasses.replace(v.backbone, image_size=cfg.verifier_image_size)
+        )
     tower = fields.pop("tower_dir", "")
     if tower:  # the pretrained image tower (stage `tower`) replaces the random conv net
         v = fields.get("verifier", base.verifier)
@@ -75,12 +80,19 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
 
     tcfg = verifier_train_config(cfg, tower_dir=state.manifest.get("tower", {}).get("dir", ""))
     train, val = split_for_verifier(cfg, state.train)
-    samples = policy_samples_for(cfg, state, train, hooks)
-    folder = state.out / "verifier"
-    advance = hooks.stage("verifier ensemble", tcfg.steps * tcfg.ensemble)
-    result = train_verifier(
-        tcfg, train, val, state.bank, folder, on_step=lambda info: advance(1), policy_samples=samples
-    )
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.verifier_threads or threads)  # the only job running: fixed, recorded count
+    try:
+        samples = policy_samples_for(cfg, state, train, hooks)
+        folder = state.out / "verifier"
+        advance = hooks.stage("verifier ensemble", tcfg.steps * tcfg.ensemble)
+        result = train_verifier(
+            tcfg, train, val, state.bank, folder, on_step=lambda info: advance(1), policy_samples=samples
+        )
+    finally:
+        torch.set_num_threads(threads)
     state.manifest["verifier"] = {
         "dir": result.verifier_dir,
         "training": result.to_dict(),
@@ -93,6 +105,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "ensemble_combine": tcfg.ensemble_combine,
         "tower": tcfg.verifier.backbone.image_weights,
         "split": cfg.verifier_split,
+        "threads": cfg.verifier_threads or threads,
     }
     save_manifest(state)
     top1 = "n/a" if result.val_top1 is None else f"{100 * result.val_top1:.1f}%"
