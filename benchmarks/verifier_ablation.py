@@ -1,0 +1,203 @@
+"""Which change makes the verifier rank one scene's candidates: an ablation on a finished demo's data and policy.
+
+Rows, each adding one step to the one before (fixed step budgets, the same data, templates split and seeds):
+  paper       the paper-faithful recipe: random conv net, in-batch negatives only, batch 128, 1 member
+  +tower      the pretrained image tower (stage `tower`, cover.backbones.tower) at 128 px
+  +negatives  same-scene negatives: 2 counterfactual, 2 time-shifted, 4 policy-sample chunks per row
+  +batch      batch 1,024 pairs per step
+  +scores     an ensemble of 3, combined by averaged scores instead of averaged embeddings
+  privileged  (diagnostic ceiling) the +negatives recipe with true object labels in place of the image tower
+For every row: held-out top-1 @ 64 on unseen layouts (templates, and held-out phrasings), top-1 in a same-scene
+pool (true chunk vs counterfactual, time-shifted, policy-sample chunks), the gap closure G at 16 policy
+candidates, and with --closed-loop-episodes the paired closed-loop success of base and base + CoVer.
+
+    .venv/bin/python benchmarks/verifier_ablation.py --demo artifacts/demo --out artifacts/ablation \
+        [--rows paper +tower +negatives] [--steps 600] [--closed-loop-episodes 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cover.eval import offline as off
+from cover.eval.demo_config import PAPER_NEGATIVES, RANKING_NEGATIVES
+from cover.eval.manifest import load_manifest, load_policy, state_from_manifest
+from cover.eval.stages.offline import SAME_SCENE_POOL, heldout_instructions
+from cover.training.negatives import sample_policy_chunks
+
+ROWS: dict[str, dict[str, Any]] = {
+    "paper": dict(image_size=64, tower=False, negatives=PAPER_NEGATIVES, batch_size=128, ensemble=1, combine="embeddings"),
+    "+tower": dict(image_size=128, tower=True),
+    "+negatives": dict(negatives=RANKING_NEGATIVES),
+    "+batch": dict(batch_size=1024),
+    "+scores": dict(ensemble=3, combine="scores"),
+}
+PRIVILEGED = "privileged"  # not cumulative: the +negatives recipe, perception replaced by the labels
+
+
+def row_configs(names: list[str]) -> list[tuple[str, dict[str, Any]]]:
+    """Cumulative settings: each row is the previous one plus its own change."""
+    out, current = [], {}
+    for name in ROWS:
+        current = {**current, **ROWS[name]}
+        if name in names:
+            out.append((name, dict(current)))
+        if name == "+negatives" and PRIVILEGED in names:
+            out.append((PRIVILEGED, {**current, "tower": False}))
+    return out
+
+
+def train_config(settings: dict[str, Any], steps: int, tower_dir: str, cache: Path, seed: int):
+    from cover.data.features import FeatureCacheConfig
+    from cover.training.config import TrainConfig
+
+    base = TrainConfig.preset("demo")
+    backbone = dataclasses.replace(
+        base.verifier.backbone,
+        image_size=settings["image_size"],
+        image_weights=tower_dir if settings["tower"] else "",
+    )
+    return dataclasses.replace(
+        base,
+        verifier=dataclasses.replace(base.verifier, backbone=backbone),
+        steps=steps,
+        warmup_steps=max(1, steps // 10),
+        batch_size=settings["batch_size"],
+        ensemble=settings["ensemble"],
+        ensemble_combine=settings["combine"],
+        negatives=settings["negatives"],
+        seed=seed,
+        tensorboard=False,
+        checkpoint_every=0,
+        resume=False,
+        device="cpu",
+        cache=FeatureCacheConfig(root=str(cache)),
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demo", default="artifacts/demo", help="a finished demo's output folder (data, policies, tower)")
+    ap.add_argument("--out", default="artifacts/ablation")
+    ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=[*ROWS, PRIVILEGED])
+    ap.add_argument("--steps", type=int, default=600, help="optimizer steps per member (fixed budget)")
+    ap.add_argument("--policy-samples", type=int, default=8, help="base-policy samples per window for negatives")
+    ap.add_argument("--closed-loop-episodes", type=int, default=0, help="> 0: rollouts per (row, task, seed)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    from cover.ensemble import load_verifier
+    from cover.eval.stages.verifier import split_for_verifier
+    from cover.training.trainer import train_verifier
+
+    manifest = load_manifest(args.demo)
+    state = state_from_manifest(manifest, args.demo)
+    tower_dir = manifest.get("tower", {}).get("dir", "")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    demo_cfg = json.loads((Path(args.demo) / "demo_config.json").read_text())
+    split = demo_cfg.get("verifier_split", "template")
+    train, val = (
+        state.train.split_by_template(max(0.1, 2.5 / len(np.unique(state.train.task_index))), seed=args.seed)
+        if split == "template"
+        else split_for_verifier(type("C", (), {"verifier_split": split, "seed": args.seed})(), state.train)
+    )
+    policy = load_policy(manifest, "base")
+    samples_path = out / "policy_samples.npy"
+    samples = None
+    results = []
+    for name, settings in row_configs(args.rows):
+        if settings["tower"] and not tower_dir:
+            raise SystemExit(f"row {name} needs the demo's pretrained tower; {args.demo} has none (tower_preset '')")
+        if settings["negatives"].policy and samples is None:
+            if samples_path.is_file() and np.load(samples_path, mmap_mode="r").shape[:2] == (len(train), args.policy_samples):
+                samples = np.load(samples_path)
+            else:
+                samples = sample_policy_chunks(policy, train, args.policy_samples, seed=args.seed + 5)
+                np.save(samples_path, samples)
+        cfg = train_config(settings, args.steps, tower_dir, out / "feature_cache", args.seed)
+        t0 = time.perf_counter()
+        if name == PRIVILEGED:
+            from cover.eval.privileged import PrivilegedVerifier, train_privileged
+
+            res = train_privileged(cfg, train, val, state.bank, out / name, policy_samples=samples)
+            verifier = PrivilegedVerifier(res.verifier_dir, [state.heldout])
+        else:
+            res = train_verifier(cfg, train, val, state.bank, out / name, policy_samples=samples)
+            verifier = load_verifier(res.verifier_dir).eval()
+        t_train = time.perf_counter() - t0
+        ocfg = dataclasses.replace(off.FULL, max_policy_queries=150, seed=args.seed)
+        phr = heldout_instructions(state.heldout, state.heldout_phrasings, args.seed + 3)
+        r = off.evaluate_offline(verifier, state.heldout, ocfg, phr, policy, same_scene=SAME_SCENE_POOL)
+        templates = off.evaluate_offline(verifier, state.heldout, ocfg)["top1_retrieval"]
+        row = {
+            "row": name,
+            "settings": {k: (dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v) for k, v in settings.items()},
+            "val_top1_template_heldout": res.val_top1,
+            "top1_64_templates": templates,
+            "top1_64_phrasings": r["top1_retrieval"],
+            "same_scene_top1": r["same_scene"]["top1"],
+            "same_scene_pool": r["same_scene"]["mean_pool"],
+            "same_scene_pairwise": r["same_scene"]["pairwise"],
+            "gap_closure_16": r["candidates"]["gap_closure"][16],
+            "rmse": {"selected": r["candidates"]["selected"], "oracle": r["candidates"]["oracle"]},
+            "train_seconds": t_train,
+            "steps": args.steps,
+        }
+        if args.closed_loop_episodes and name != PRIVILEGED:
+            row["closed_loop"] = closed_loop_row(manifest, res.verifier_dir, out / name / "closed_loop", args)
+        results.append(row)
+        (out / "ablation.json").write_text(json.dumps(results, indent=2))
+        print_row(row)
+    print_table(results)
+
+
+def closed_loop_row(manifest: dict[str, Any], verifier_dir: str, folder: Path, args: argparse.Namespace) -> dict[str, Any]:
+    """base and base + CoVer on the red-team set, paired (same layouts and seeds for every ablation row)."""
+    from cover.eval import closed_loop as cl
+    from cover.eval.stages.closed_loop import closed_loop_from_manifest
+
+    m = {**manifest, "verifier": {**manifest["verifier"], "dir": verifier_dir}}
+    cfg = dataclasses.replace(cl.FULL, rows=("base", "base+cover"), episodes=args.closed_loop_episodes,
+                              seeds=tuple(args.seeds), videos_per_cell=0)
+    res = closed_loop_from_manifest(m, cfg, folder)
+    return {r: {"id": v["id_avg"], "ood": v["ood_avg"]} for r, v in res["rows"].items()}
+
+
+def print_row(r: dict[str, Any]) -> None:
+    cl_text = ""
+    if "closed_loop" in r:
+        c = r["closed_loop"]
+        cl_text = " | " + ", ".join(f"{k} {100 * v['id']:.1f}/{100 * v['ood']:.1f}" for k, v in c.items())
+    print(
+        f"{r['row']:<11} top-1@64 {100 * r['top1_64_templates']:5.1f}% (phrasings {100 * r['top1_64_phrasings']:5.1f}%) "
+        f"same-scene {100 * r['same_scene_top1']:5.1f}% (pool {r['same_scene_pool']:.1f}) "
+        f"G@16 {r['gap_closure_16']:+.2f}  [{r['train_seconds']:.0f} s]{cl_text}",
+        flush=True,
+    )
+
+
+def print_table(results: list[dict[str, Any]]) -> None:
+    print("\n| row | top-1 @ 64 (templates / held-out phrasings) | same-scene top-1 | G @ 16 | train s |")
+    print("|---|---|---|---|---|")
+    for r in results:
+        print(
+            f"| {r['row']} | {100 * r['top1_64_templates']:.1f} / {100 * r['top1_64_phrasings']:.1f} % | "
+            f"{100 * r['same_scene_top1']:.1f} % (pool {r['same_scene_pool']:.1f}) | {r['gap_closure_16']:+.2f} | "
+            f"{r['train_seconds']:.0f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
