@@ -142,26 +142,23 @@ class WindowDataset:
         """Train/val split by whole episodes, so no frame, neighbour or rephrase of a val window is trained on."""
         if not 0.0 < val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
-        episodes = np.unique(self.episode)
-        if len(episodes) < 2:
-            raise ValueError("an episode-wise split needs at least 2 episodes")
-        rng = np.random.default_rng(seed)
-        n_val = min(len(episodes) - 1, max(1, round(len(episodes) * val_fraction)))
-        val_eps = rng.choice(episodes, size=n_val, replace=False)
-        is_val = np.isin(self.episode, val_eps)
-        return self.subset(np.flatnonzero(~is_val)), self.subset(np.flatnonzero(is_val))
+        return self._split_by(self.episode, "episode", val_fraction, seed)
 
     def split_by_template(self, val_fraction: float, seed: int = 0) -> tuple[WindowDataset, WindowDataset]:
         """Train/val split by whole instruction templates: no val template (nor any rephrase of it, since a bank
         pairs rephrases with their own template's windows only) is trained on. Episodes follow their template."""
+        return self._split_by(self.task_index, "template", val_fraction, seed)
+
+    def _split_by(self, keys: np.ndarray, what: str, val_fraction: float, seed: int) -> tuple[WindowDataset, WindowDataset]:
+        """Hold out a seeded `val_fraction` of the distinct `keys` (at least one, never all) with all their windows."""
         if not 0.0 < val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
-        used = np.unique(self.task_index)
+        used = np.unique(keys)
         if len(used) < 2:
-            raise ValueError("a template-wise split needs windows of at least 2 templates")
+            raise ValueError(f"a split by {what} needs at least 2 {what}s")
         rng = np.random.default_rng(seed)
         n_val = min(len(used) - 1, max(1, round(len(used) * val_fraction)))
-        is_val = np.isin(self.task_index, rng.choice(used, size=n_val, replace=False))
+        is_val = np.isin(keys, rng.choice(used, size=n_val, replace=False))
         return self.subset(np.flatnonzero(~is_val)), self.subset(np.flatnonzero(is_val))
 
     def action_stats(self) -> ActionStats:

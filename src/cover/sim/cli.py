@@ -51,22 +51,19 @@ def expert(argv: list[str]) -> None:
 
     with tqdm(total=cfg.episodes, desc=f"expert {cfg.task}", disable=cfg.json) as bar:
         stats = evaluate_expert(cfg.task, cfg.episodes, cfg.seed, cfg.noise, on_episode=lambda _: bar.update())
-    if cfg.json:
-        print(
-            jsonlib.dumps(
-                {
-                    "task": stats.task,
-                    "episodes": stats.episodes,
-                    "successes": stats.successes,
-                    "success_rate": stats.success_rate,
-                    "mean_steps": stats.mean_steps,
-                    "failed_seeds": stats.failed_seeds,
-                }
-            )
-        )
+    _report(cfg.json, stats, {"failed_seeds": stats.failed_seeds}, "")
+
+
+def _report(as_json: bool, stats, failed: dict, where: str) -> None:
+    """Print an expert's success as one JSON line or one sentence; `where` names the episodes it ran."""
+    if as_json:
+        print(jsonlib.dumps({
+            "task": stats.task, "episodes": stats.episodes, "successes": stats.successes,
+            "success_rate": stats.success_rate, "mean_steps": stats.mean_steps, **failed,
+        }))  # fmt: skip
     else:
         print(
-            f"{stats.task}: expert success {stats.successes}/{stats.episodes} = {stats.success_rate:.1%}, "
+            f"{stats.task}: expert success {stats.successes}/{stats.episodes} = {stats.success_rate:.1%}{where}, "
             f"mean {stats.mean_steps:.1f} steps"
         )
 
@@ -92,24 +89,8 @@ def _simpler_expert(cfg: ExpertConfig) -> None:
     sim = SimplerConfig(assets=cfg.assets, render_observations=False)
     with tqdm(total=cfg.episodes or None, desc=f"expert {cfg.task}", disable=cfg.json) as bar:
         stats = evaluate_simpler_expert(cfg.task, cfg.episodes, cfg.seed, cfg.noise, sim, on_episode=lambda *_: bar.update())
-    if cfg.json:
-        print(
-            jsonlib.dumps(
-                {
-                    "task": stats.task,
-                    "episodes": stats.episodes,
-                    "successes": stats.successes,
-                    "success_rate": stats.success_rate,
-                    "mean_steps": stats.mean_steps,
-                    "failed_episode_ids": stats.failed,
-                }
-            )
-        )
-    else:
-        print(
-            f"{stats.task}: expert success {stats.successes}/{stats.episodes} = {stats.success_rate:.1%} over SIMPLER "
-            f"episode configurations {stats.episode_ids[0]}..{stats.episode_ids[-1]}, mean {stats.mean_steps:.1f} steps"
-        )
+    where = f" over SIMPLER episode configurations {stats.episode_ids[0]}..{stats.episode_ids[-1]}"
+    _report(cfg.json, stats, {"failed_episode_ids": stats.failed}, where)
 
 
 def simpler_assets(argv: list[str]) -> None:
