@@ -38,3 +38,22 @@ def test_sources_name_what_is_wrong(tmp_path):
     synthetic = load_source("synthetic", history=3, chunk=2, synthetic_preset="tiny")
     assert synthetic.histories.shape[1:] == (3, 7) and synthetic.chunks.shape[1:] == (2, 7)
     assert load_bank(None, "synthetic") and load_bank(None, str(tmp_path)) is None
+
+
+def test_cli_trains_with_same_scene_negatives_template_split_and_score_ensemble(tmp_path, capsys):
+    data = make_synthetic(preset("tiny"))
+    data.save(tmp_path / "windows.npz")
+    main([
+        "train", "verifier", "--preset", "debug", "--data", str(tmp_path / "windows.npz"), "--out", str(tmp_path / "out"),
+        "--ensemble", "2", "--ensemble-combine", "scores", "--val-split", "template", "--val-fraction", "0.3",
+        "--negatives.time-shift", "2", "--cache-dir", str(tmp_path / "cache"), "--tensorboard", "False",
+    ])  # fmt: skip
+    capsys.readouterr()
+    saved = json.loads((tmp_path / "out" / "train_config.json").read_text())
+    assert saved["negatives"]["time_shift"] == 2 and saved["ensemble_combine"] == "scores"
+    assert load_verifier(tmp_path / "out" / "verifier").combine == "scores"
+    with pytest.raises(SystemExit, match="needs --policy"):
+        main([
+            "train", "verifier", "--preset", "debug", "--data", str(tmp_path / "windows.npz"), "--out",
+            str(tmp_path / "out2"), "--negatives.policy", "2", "--cache-dir", str(tmp_path / "cache"),
+        ])  # fmt: skip

@@ -13,6 +13,7 @@ from typing import Literal
 import tyro
 
 from cover.training.config import LossName, TrainMode
+from cover.training.negatives import NegativesConfig
 
 
 @dataclass(frozen=True)
@@ -26,7 +27,14 @@ class TrainVerifierArgs:
         None  # JSON {template: [rephrases]}; default: synthetic bank / templates only
     )
     synthetic_preset: Literal["tiny", "small", "demo"] = "small"  # size of the synthetic dataset
-    val_fraction: float = 0.2  # share of EPISODES held out for retrieval; 0 = no validation
+    val_fraction: float = 0.2  # share of episodes (or templates) held out for retrieval; 0 = no validation
+    val_split: Literal["episode", "template"] = "episode"  # hold out whole episodes, or whole templates
+    image_weights: str | None = None  # pretrained image tower folder (`cover train tower`) for the embedded backbone
+    image_size: int | None = None  # frame size of the embedded image tower (must match image_weights)
+    negatives: NegativesConfig = NegativesConfig()  # same-scene negatives per row (all 0 = the paper's recipe)
+    policy: Path | None = None  # base-policy checkpoint whose samples are the policy negatives
+    policy_samples: int = 8  # samples per training window drawn from --policy
+    ensemble_combine: Literal["embeddings", "scores"] | None = None  # how ensemble members are combined
     ensemble: int | None = None  # E members differing only in seed
     steps: int | None = None  # optimizer steps per member
     batch_size: int | None = None  # global pairs per step (in-batch negatives)
@@ -47,9 +55,13 @@ def _config(args: TrainVerifierArgs):
     from cover.training.config import TrainConfig
 
     fields = ("ensemble", "steps", "batch_size", "micro_batch_size", "lr", "mode", "loss", "max_rephrases",
-              "seed", "resume", "device", "tensorboard")  # fmt: skip
+              "seed", "resume", "device", "tensorboard", "ensemble_combine")  # fmt: skip
     overrides = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
-    cfg = TrainConfig.preset(args.preset, **overrides)
+    cfg = TrainConfig.preset(args.preset, negatives=args.negatives, **overrides)
+    towers = {k: v for k, v in (("image_weights", args.image_weights), ("image_size", args.image_size)) if v is not None}
+    if towers:
+        v = cfg.verifier
+        cfg = dataclasses.replace(cfg, verifier=dataclasses.replace(v, backbone=dataclasses.replace(v.backbone, **towers)))
     if args.cache_dir is not None:
         cfg = dataclasses.replace(cfg, cache=dataclasses.replace(cfg.cache, root=args.cache_dir))
     return cfg
@@ -70,9 +82,17 @@ def train_verifier(argv: list[str]) -> None:
     cfg = _config(args)
     spec = cfg.verifier.actions
     train, val = load_split(
-        args.data, spec.history, spec.chunk, args.val_fraction, cfg.seed, args.synthetic_preset
+        args.data, spec.history, spec.chunk, args.val_fraction, cfg.seed, args.synthetic_preset, args.val_split
     )
     bank = load_bank(args.rephrase_bank, args.data)
+    samples = None
+    if cfg.negatives.policy:
+        if args.policy is None:
+            raise SystemExit("--negatives.policy > 0 needs --policy: the base-policy checkpoint to sample negatives from")
+        from cover.policies.flow import FlowPolicy
+        from cover.training.negatives import sample_policy_chunks
+
+        samples = sample_policy_chunks(FlowPolicy.from_pretrained(args.policy), train, args.policy_samples, cfg.seed)
     main_rank = int(os.environ.get("RANK", "0")) == 0
     with tqdm(total=cfg.steps * cfg.ensemble, desc="verifier", unit="step", disable=not main_rank) as bar:
 
@@ -82,6 +102,6 @@ def train_verifier(argv: list[str]) -> None:
                 member=info.member, loss=f"{info.loss:.3f}", top1=f"{info.top1_context_to_action:.2f}"
             )
 
-        result = run(cfg, train, val, bank, args.out, on_step=on_step)
+        result = run(cfg, train, val, bank, args.out, on_step=on_step, policy_samples=samples)
     if main_rank:
         print(json.dumps(result.to_dict(), indent=2))

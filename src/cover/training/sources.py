@@ -31,13 +31,16 @@ def load_source(source: str, history: int, chunk: int, synthetic_preset: str = "
 
 
 def load_split(
-    source: str, history: int, chunk: int, val_fraction: float, seed: int, synthetic_preset: str = "small"
+    source: str, history: int, chunk: int, val_fraction: float, seed: int, synthetic_preset: str = "small",
+    by: str = "episode",
 ) -> tuple[WindowDataset, WindowDataset | None]:
-    """(train, val) split by whole episodes (no frame or rephrase of a val episode is trained on); val_fraction 0
-    -> no validation set."""
+    """(train, val) split by whole episodes or, with by="template", whole instruction templates (no frame or
+    rephrase of a val episode / template is trained on); val_fraction 0 -> no validation set."""
     data = load_source(source, history, chunk, synthetic_preset)
     if val_fraction <= 0:
         return data, None
+    if by == "template":
+        return data.split_by_template(val_fraction, seed=seed)
     return data.split_by_episode(val_fraction, seed=seed)
 
 
