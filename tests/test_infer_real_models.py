@@ -9,7 +9,7 @@ import torch
 
 from cover.data.windows import ActionStats
 from cover.inference.selection import select_hierarchical
-from cover.inference.verified import MODES, VerifiedPolicy, VerifyConfig
+from cover.inference.verified import EXPERT_CHUNK_KEY, MODES, VerifiedPolicy, VerifyConfig
 from cover.policies.flow import POLICY_PRESETS, FlowPolicy
 from cover.rephrase.boot import FixedRephrases
 from cover.verifier import Verifier, VerifierConfig
@@ -34,13 +34,16 @@ def models():
     return policy, verifier
 
 
-def observation(policy: FlowPolicy, seed: int) -> dict:
+def observation(policy: FlowPolicy, seed: int, reference: bool = False) -> dict:
     rng = np.random.default_rng(seed)
-    return {
+    obs = {
         "observation/image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
         "observation/state": rng.standard_normal(policy.config.state_dim).astype(np.float32),
         "prompt": "put the carrot on the plate",
     }
+    if reference:  # the diagnostic oracle mode reads the expert's chunk, which the closed-loop harness supplies
+        obs[EXPERT_CHUNK_KEY] = rng.standard_normal((policy.chunk_size, policy.action_dim)).astype(np.float32)
+    return obs
 
 
 def rollout(policy, verifier, **cfg) -> list[dict]:
@@ -51,7 +54,7 @@ def rollout(policy, verifier, **cfg) -> list[dict]:
         rephrase_source=FixedRephrases(REPHRASES),
     )
     agent.reset()
-    outs = [agent.infer(observation(policy, s)) for s in range(3)]
+    outs = [agent.infer(observation(policy, s, reference=cfg.get("mode") == "oracle")) for s in range(3)]
     agent.close()
     return outs
 
