@@ -24,12 +24,14 @@ system-deps:
 	fi
 
 # SIMPLER (ManiSkill 3) renders on the CPU through Vulkan: lavapipe from bookworm-backports (Mesa 25);
-# bookworm's own Mesa 22 lavapipe does not render ManiSkill's scenes. Skipped where a Vulkan ICD exists.
+# bookworm's own Mesa 22 lavapipe does not render ManiSkill's scenes. Skipped where a Vulkan ICD exists. The
+# backports source copies the machine's own Debian source (same URI and keyring), with the suite replaced.
 BACKPORTS := /etc/apt/sources.list.d/cover-bookworm-backports.sources
 simpler-deps:
 	@if command -v apt-get >/dev/null 2>&1 && ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then \
 	  if grep -q 'VERSION_CODENAME=bookworm' /etc/os-release && [ ! -e $(BACKPORTS) ]; then \
-	    printf 'Types: deb\nURIs: http://deb.debian.org/debian\nSuites: bookworm-backports\nComponents: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n' > $(BACKPORTS); \
+	    awk 'BEGIN { RS = ""; FS = "\n" } NR == 1 { for (i = 1; i <= NF; i++) { if ($$i ~ /^Suites:/) print "Suites: bookworm-backports"; else if ($$i !~ /^#/) print $$i } exit }' \
+	      /etc/apt/sources.list.d/debian.sources > $(BACKPORTS); \
 	  fi; \
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1) \
 	  || echo "warning: could not install the Vulkan driver for SIMPLER (mesa-vulkan-drivers libvulkan1 from bookworm-backports)"; \
