@@ -1,5 +1,5 @@
 """The demo pipeline (`cover demo`): the stages of `cover.eval.stages.STAGES` in order, data -> two base
-policies -> verifier ensemble -> offline metrics -> scaling analysis -> closed-loop table -> compute table ->
+policies -> pretrained image tower -> verifier ensemble -> offline metrics -> scaling analysis -> closed-loop table -> compute table ->
 markdown report.
 
 Every stage writes into its own folder under `out` with the resolved config beside it, and records its
