@@ -20,3 +20,23 @@ def _single_torch_thread() -> Iterator[None]:
 one_torch_thread_per_module = pytest.fixture(scope="module")(_single_torch_thread)
 # one torch thread, restored after every test (for code under test that sets threads and does not restore them)
 one_torch_thread = pytest.fixture(_single_torch_thread)
+
+
+@pytest.fixture(scope="module")
+def tiny_models():
+    """A random-init "tiny" FlowPolicy (identity statistics) and a "debug" Verifier in eval mode."""
+    import numpy as np
+    import torch
+
+    from cover.data.windows import ActionStats
+    from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+    from cover.verifier import Verifier, VerifierConfig
+
+    torch.manual_seed(0)
+    cfg = POLICY_PRESETS["tiny"]
+    policy = FlowPolicy(
+        cfg,
+        ActionStats(np.zeros(cfg.action_dim, np.float32), np.ones(cfg.action_dim, np.float32)),
+        ActionStats(np.zeros(cfg.state_dim, np.float32), np.ones(cfg.state_dim, np.float32)),
+    )
+    return policy, Verifier(VerifierConfig.preset("debug")).eval()

@@ -7,11 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from cover.data.windows import ActionStats
 from cover.inference.verified import VerifiedPolicy, VerifyConfig, infer_batch
-from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+from cover.policies.flow import FlowPolicy
 from cover.rephrase.boot import FixedRephrases
-from cover.verifier import Verifier, VerifierConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread_per_module")
 
@@ -20,15 +18,8 @@ REPHRASES = [PROMPT, "place the carrot on the dish", "set the orange vegetable o
 
 
 @pytest.fixture(scope="module")
-def models():
-    torch.manual_seed(0)
-    cfg = POLICY_PRESETS["tiny"]
-    policy = FlowPolicy(
-        cfg,
-        ActionStats(np.zeros(cfg.action_dim, np.float32), np.ones(cfg.action_dim, np.float32)),
-        ActionStats(np.zeros(cfg.state_dim, np.float32), np.ones(cfg.state_dim, np.float32)),
-    )
-    return policy, Verifier(VerifierConfig.preset("debug")).eval()
+def models(tiny_models):
+    return tiny_models
 
 
 def observation(policy: FlowPolicy, episode: int, step: int) -> dict:

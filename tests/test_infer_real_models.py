@@ -7,12 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from cover.data.windows import ActionStats
 from cover.inference.selection import select_hierarchical
 from cover.inference.verified import EXPERT_CHUNK_KEY, MODES, VerifiedPolicy, VerifyConfig
-from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+from cover.policies.flow import FlowPolicy
 from cover.rephrase.boot import FixedRephrases
-from cover.verifier import Verifier, VerifierConfig
 
 REPHRASES = [
     "place the carrot on the dish",
@@ -22,16 +20,8 @@ REPHRASES = [
 
 
 @pytest.fixture(scope="module")
-def models():
-    torch.manual_seed(0)
-    cfg = POLICY_PRESETS["tiny"]
-    policy = FlowPolicy(
-        cfg,
-        ActionStats(np.zeros(cfg.action_dim, np.float32), np.ones(cfg.action_dim, np.float32)),
-        ActionStats(np.zeros(cfg.state_dim, np.float32), np.ones(cfg.state_dim, np.float32)),
-    )
-    verifier = Verifier(VerifierConfig.preset("debug")).eval()
-    return policy, verifier
+def models(tiny_models):
+    return tiny_models
 
 
 def observation(policy: FlowPolicy, seed: int, reference: bool = False) -> dict:
