@@ -13,12 +13,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
 from cover.sim.env import wrap_angle
+from cover.sim.expert import Phase  # the embedded expert's phases: the same pick-and-place script
 from cover.sim.simpler.env import SimplerConfig, SimplerEnv
 from cover.sim.simpler.tasks import SimplerTask
 
@@ -35,15 +35,6 @@ LONG = {"bridge_carrot_generated_modified", "bridge_spoon_generated_modified", "
 SQUARE = {"baked_green_cube_3cm", "baked_yellow_cube_3cm"}  # any of four headings
 
 
-class Phase(IntEnum):
-    APPROACH = 0
-    DESCEND = 1
-    CLOSE = 2
-    LIFT = 3
-    CARRY = 4
-    LOWER = 5
-    RELEASE = 6
-    RETREAT = 7
 
 
 def heading_error(goal: float, current: float, period: float) -> float:
