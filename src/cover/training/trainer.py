@@ -310,6 +310,7 @@ class _Run:
     on_step: Callable[[StepInfo], None] | None
     negatives: NegativeTensors | None = None
     image_dim: int = 0  # the head's image-token width: the backbone's, or the privileged tokens'
+    privileged: bool = False  # image tokens are object labels (a diagnostic head, never checkpointed for resume)
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
         cfg = self.cfg
@@ -407,7 +408,7 @@ class _Run:
         return member
 
     def save(self, member: _Member) -> None:
-        if self.image_dim != self.backbone.image_dim:  # a privileged head: a diagnostic, saved once at the end
+        if self.privileged:  # a diagnostic head: saved once at the end, by save_privileged
             return
         if self.world.is_main:
             _save(member, self.cfg, self.backbone, self.checkpoint_root(member.index))
@@ -575,6 +576,7 @@ def train_verifier(
             on_step,
             None if negatives is None else NegativeTensors.of(negatives, device),
             backbone.image_dim if image_tokens is None else int(image_tokens[0].tokens.shape[-1]),
+            image_tokens is not None,
         )  # fmt: skip
         log.info(
             "training on %d pairs (%d windows x rephrases), %d process(es)",
