@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from cover.eval import offline as off
-from cover.eval.demo_config import PAPER_NEGATIVES, RANKING_NEGATIVES
+from cover.eval.demo_config import PAPER_NEGATIVES, RANKING_NEGATIVES, DemoConfig
 from cover.eval.manifest import load_manifest, load_policy, state_from_manifest
 from cover.eval.stages.offline import SAME_SCENE_POOL, heldout_instructions
 from cover.training.negatives import sample_policy_chunks
@@ -107,12 +107,8 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     demo_cfg = json.loads((Path(args.demo) / "demo_config.json").read_text())
-    split = demo_cfg.get("verifier_split", "template")
-    train, val = (
-        state.train.split_by_template(max(0.1, 2.5 / len(np.unique(state.train.task_index))), seed=args.seed)
-        if split == "template"
-        else split_for_verifier(type("C", (), {"verifier_split": split, "seed": args.seed})(), state.train)
-    )
+    split_cfg = DemoConfig(verifier_split=demo_cfg.get("verifier_split", "template"), seed=args.seed)
+    train, val = split_for_verifier(split_cfg, state.train)  # the demo's own split
     policy = load_policy(manifest, "base")
     samples_path = out / "policy_samples.npy"
     samples = None
