@@ -40,3 +40,11 @@ def tiny_models():
         ActionStats(np.zeros(cfg.state_dim, np.float32), np.ones(cfg.state_dim, np.float32)),
     )
     return policy, Verifier(VerifierConfig.preset("debug")).eval()
+
+
+@pytest.fixture(scope="module")
+def tiny_split():
+    """The "tiny" synthetic windows split 75 / 25 by episode."""
+    from cover.data.synthetic import make_synthetic, preset
+
+    return make_synthetic(preset("tiny")).split_by_episode(0.25, seed=0)

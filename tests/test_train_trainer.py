@@ -21,11 +21,6 @@ from cover.verifier import Verifier, VerifierConfig
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.fixture(scope="module")
-def tiny_split():
-    return make_synthetic(preset("tiny")).split_by_episode(0.25, seed=0)
-
-
 def _cfg(tmp_path, **overrides) -> TrainConfig:
     base = dict(
         steps=6, batch_size=16, micro_batch_size=0, interrupt_at=0, checkpoint_every=3, tensorboard=False,

@@ -16,7 +16,7 @@ from torch import nn
 
 from cover.data.augment import rephrase_pairs
 from cover.data.features import FeatureCacheConfig, feature_cache
-from cover.data.synthetic import make_synthetic, preset, rephrase_bank
+from cover.data.synthetic import rephrase_bank
 from cover.training import trainer
 from cover.training.config import TrainConfig
 from cover.training.inputs import ActionTensors, ContextSource
@@ -26,11 +26,6 @@ from cover.verifier import VerifierHead
 from tiny_backbone import TinyBackbone, tiny_backbones
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-@pytest.fixture(scope="module")
-def tiny_split():
-    return make_synthetic(preset("tiny")).split_by_episode(0.25, seed=0)
 
 
 def _cfg(tmp_path, **overrides) -> TrainConfig:
