@@ -4,6 +4,8 @@ Rows, each adding one step to the one before (fixed step budgets, the same data,
   paper       the paper-faithful recipe: random conv net, in-batch negatives only, batch 128, 1 member
   +tower      the pretrained image tower (stage `tower`, cover.backbones.tower) at 128 px
   +negatives  same-scene negatives: 2 counterfactual, 2 time-shifted, 4 policy-sample chunks per row
+  +ranking    a listwise ranking term over those slots (target ∝ exp(-distance to the expert chunk / τ)), with
+              8 policy samples as drawn under the template (--rephrased N: N of them under bank rephrases)
   +batch      batch 1,024 pairs per step
   +scores     an ensemble of 3, combined by averaged scores instead of averaged embeddings
   privileged  (diagnostic ceiling) the +negatives recipe with true object labels in place of the image tower
@@ -28,15 +30,17 @@ import numpy as np
 import torch
 
 from cover.eval import offline as off
-from cover.eval.demo_config import PAPER_NEGATIVES, RANKING_NEGATIVES, DemoConfig
+from cover.eval.demo_config import PAPER_NEGATIVES, RANKED_NEGATIVES, RANKING_NEGATIVES, DemoConfig
 from cover.eval.manifest import load_manifest, load_policy, state_from_manifest
 from cover.eval.stages.offline import SAME_SCENE_POOL, heldout_instructions
 from cover.training.negatives import sample_policy_chunks
 
 ROWS: dict[str, dict[str, Any]] = {
-    "paper": dict(image_size=64, tower=False, negatives=PAPER_NEGATIVES, batch_size=128, ensemble=1, combine="embeddings"),
+    "paper": dict(image_size=64, tower=False, negatives=PAPER_NEGATIVES, batch_size=128, ensemble=1,
+                  combine="embeddings", rephrased=0),
     "+tower": dict(image_size=128, tower=True),
     "+negatives": dict(negatives=RANKING_NEGATIVES),
+    "+ranking": dict(negatives=RANKED_NEGATIVES),
     "+batch": dict(batch_size=1024),
     "+scores": dict(ensemble=3, combine="scores"),
 }
@@ -90,6 +94,7 @@ def main() -> None:
     ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=[*ROWS, PRIVILEGED])
     ap.add_argument("--steps", type=int, default=600, help="optimizer steps per member (fixed budget)")
     ap.add_argument("--policy-samples", type=int, default=8, help="base-policy samples per window for negatives")
+    ap.add_argument("--rephrased", type=int, default=None, help="override every row's samples under rephrases")
     ap.add_argument("--closed-loop-episodes", type=int, default=0, help="> 0: rollouts per (row, task, seed)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threads", type=int, default=1)
@@ -110,18 +115,15 @@ def main() -> None:
     split_cfg = DemoConfig(verifier_split=demo_cfg.get("verifier_split", "template"), seed=args.seed)
     train, val = split_for_verifier(split_cfg, state.train)  # the demo's own split
     policy = load_policy(manifest, "base")
-    samples_path = out / "policy_samples.npy"
-    samples = None
     results = []
     for name, settings in row_configs(args.rows):
         if settings["tower"] and not tower_dir:
             raise SystemExit(f"row {name} needs the demo's pretrained tower; {args.demo} has none (tower_preset '')")
-        if settings["negatives"].policy and samples is None:
-            if samples_path.is_file() and np.load(samples_path, mmap_mode="r").shape[:2] == (len(train), args.policy_samples):
-                samples = np.load(samples_path)
-            else:
-                samples = sample_policy_chunks(policy, train, args.policy_samples, seed=args.seed + 5)
-                np.save(samples_path, samples)
+        if args.rephrased is not None:
+            settings["rephrased"] = args.rephrased
+        samples = None
+        if settings["negatives"].policy:
+            samples = policy_samples(policy, train, state.bank, args, settings["rephrased"], out)
         cfg = train_config(settings, args.steps, tower_dir, out / "feature_cache", args.seed)
         t0 = time.perf_counter()
         if name == PRIVILEGED:
@@ -159,6 +161,18 @@ def main() -> None:
     print_table(results)
 
 
+def policy_samples(policy: Any, train: Any, bank: Any, args: argparse.Namespace, rephrased: int, out: Path) -> np.ndarray:
+    """The base policy's samples at the training windows (`rephrased` of them under bank rephrases), cached."""
+    path = out / f"policy_samples_{args.policy_samples}_r{rephrased}.npy"
+    if path.is_file() and np.load(path, mmap_mode="r").shape[:2] == (len(train), args.policy_samples):
+        return np.load(path)
+    samples = sample_policy_chunks(
+        policy, train, args.policy_samples, seed=args.seed + 5, rephrases=bank, rephrased=rephrased
+    )
+    np.save(path, samples)
+    return samples
+
+
 def closed_loop_row(manifest: dict[str, Any], verifier_dir: str, folder: Path, args: argparse.Namespace) -> dict[str, Any]:
     """base and base + CoVer on the red-team set, paired (same layouts and seeds for every ablation row)."""
     from cover.eval import closed_loop as cl
@@ -175,7 +189,7 @@ def print_row(r: dict[str, Any]) -> None:
     cl_text = ""
     if "closed_loop" in r:
         c = r["closed_loop"]
-        cl_text = " | " + ", ".join(f"{k} {100 * v['id']:.1f}/{100 * v['ood']:.1f}" for k, v in c.items())
+        cl_text = " | " + ", ".join(f"{k} {v['id']:.1f}/{v['ood']:.1f}" for k, v in c.items())
     print(
         f"{r['row']:<11} top-1@64 {100 * r['top1_64_templates']:5.1f}% (phrasings {100 * r['top1_64_phrasings']:5.1f}%) "
         f"same-scene {100 * r['same_scene_top1']:5.1f}% (pool {r['same_scene_pool']:.1f}) "

@@ -46,11 +46,13 @@ def test_cli_trains_with_same_scene_negatives_template_split_and_score_ensemble(
     main([
         "train", "verifier", "--preset", "debug", "--data", str(tmp_path / "windows.npz"), "--out", str(tmp_path / "out"),
         "--ensemble", "2", "--ensemble-combine", "scores", "--val-split", "template", "--val-fraction", "0.3",
-        "--negatives.time-shift", "2", "--cache-dir", str(tmp_path / "cache"), "--tensorboard", "False",
+        "--negatives.time-shift", "2", "--negatives.rank-weight", "0.5", "--cache-dir", str(tmp_path / "cache"),
+        "--tensorboard", "False",
     ])  # fmt: skip
     capsys.readouterr()
     saved = json.loads((tmp_path / "out" / "train_config.json").read_text())
     assert saved["negatives"]["time_shift"] == 2 and saved["ensemble_combine"] == "scores"
+    assert saved["negatives"]["rank_weight"] == 0.5
     assert load_verifier(tmp_path / "out" / "verifier").combine == "scores"
     with pytest.raises(SystemExit, match="needs --policy"):
         main([

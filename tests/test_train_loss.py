@@ -223,3 +223,60 @@ def test_near_duplicates_flags_exactly_the_close_chunks():
     extras[1, 2, 0, 0] = math.sqrt(6 * 0.11**2)  # RMS 0.11: not a duplicate
     got = near_duplicates(positive, extras, mask, threshold=0.1)
     assert got.tolist() == [[True, False, True], [False, True, False]]
+
+
+def _naive_ranking(ctx, act, extra, scale, dist, keep, tau) -> float:
+    """Loops: row i's list is [true chunk] + its kept extras; target softmax(-d / tau) with d = 0 for the true one."""
+    total = 0.0
+    for i in range(len(ctx)):
+        logits = [scale * float(ctx[i] @ act[i])]
+        d = [0.0]
+        for n in range(len(extra[i])):
+            if keep[i][n]:
+                logits.append(scale * float(ctx[i] @ extra[i][n]))
+                d.append(float(dist[i][n]))
+        zl = math.log(sum(math.exp(v) for v in logits))
+        zq = sum(math.exp(-v / tau) for v in d)
+        total += -sum(math.exp(-dv / tau) / zq * (lv - zl) for lv, dv in zip(logits, d))
+    return total / len(ctx)
+
+
+def test_same_scene_ranking_matches_loop_reference_and_drops_masked_slots():
+    from cover.loss import same_scene_ranking
+
+    ctx, act = _embeddings(b=4, d=5, seed=5)
+    g = torch.Generator().manual_seed(2)
+    extra = F.normalize(torch.randn(4, 3, 5, generator=g, dtype=torch.float64), dim=-1)
+    dist = torch.rand(4, 3, generator=g, dtype=torch.float64)
+    keep = torch.tensor([[1, 1, 1], [1, 0, 1], [0, 0, 0], [1, 1, 0]], dtype=torch.bool)
+    got = same_scene_ranking(ctx, act, extra, 7.0, dist, keep, 0.3).item()
+    assert got == pytest.approx(_naive_ranking(ctx, act, extra, 7.0, dist.tolist(), keep.tolist(), 0.3), rel=1e-10)
+    # a masked slot's chunk and distance do not matter
+    extra2, dist2 = extra.clone(), dist.clone()
+    extra2[1, 1], dist2[1, 1] = -extra[1, 1], 99.0
+    assert same_scene_ranking(ctx, act, extra2, 7.0, dist2, keep, 0.3).item() == pytest.approx(got, rel=1e-12)
+    with pytest.raises(ValueError, match="distance and rankable must be"):
+        same_scene_ranking(ctx, act, extra, 7.0, dist[:, :2], keep, 0.3)
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        same_scene_ranking(ctx, act, extra, 7.0, dist, keep, 0.0)
+
+
+def test_same_scene_ranking_orders_two_wrong_chunks_where_info_nce_does_not():
+    """Hand-made: two wrong chunks, one near the expert's (d = 0.1) and one far (d = 2). InfoNCE pushes both down
+    alike; the ranking term's gradient raises the near one's score and lowers the far one's."""
+    from cover.loss import same_scene_ranking
+
+    ctx = torch.tensor([[1.0, 0.0, 0.0]])
+    act = torch.tensor([[1.0, 0.0, 0.0]])
+    logits = torch.zeros(1, 2, requires_grad=True)  # the two wrong chunks' cosines, as free parameters
+
+    def wrong(lg):
+        # unit vectors with cosine lg to ctx
+        return torch.stack([torch.stack([lg[0, n], torch.sqrt(1 - lg[0, n] ** 2), torch.zeros(())]) for n in range(2)])[None]
+
+    loss = same_scene_ranking(ctx, act, wrong(logits), 5.0, torch.tensor([[0.1, 2.0]]), torch.ones(1, 2, dtype=torch.bool), 0.2)
+    loss.backward()
+    assert logits.grad[0, 0] < 0 < logits.grad[0, 1]  # descent raises the near chunk's score, lowers the far one's
+    tied = torch.zeros(1, 2, requires_grad=True)
+    info_nce(ctx, act, 5.0, extra_actions=wrong(tied)).backward()
+    assert tied.grad[0, 0] > 0 and tied.grad[0, 0].item() == pytest.approx(tied.grad[0, 1].item())  # no order

@@ -243,3 +243,74 @@ def test_negative_bank_masks_duplicates_and_orders_policy_samples():
     assert not only_dups.valid.any()
     with pytest.raises(ValueError, match="counterfactual chunks"):
         build_negative_bank(data, NegativesConfig(counterfactual=1), stats)
+
+
+def test_ranking_bank_keeps_drawn_order_and_ranks_near_duplicates():
+    from cover.training.negatives import NegativesConfig, build_negative_bank
+
+    data = make_synthetic(preset("tiny"))
+    stats = data.action_stats()
+    far = data.chunks + 2 * stats.std  # RMS distance 2 over real steps
+    dup = data.chunks + 0.01 * stats.std
+    near = data.chunks + 0.3 * stats.std
+    samples = np.stack([far, dup, near], axis=1).astype(np.float32)
+    cfg = NegativesConfig(policy=3, duplicate_threshold=0.1, rank_weight=1.0)
+    bank = build_negative_bank(data, cfg, stats, samples)
+    np.testing.assert_allclose(bank.chunks[:, 0][data.chunk_mask], far[data.chunk_mask], rtol=1e-6)  # as drawn
+    np.testing.assert_allclose(bank.distance, np.tile([2.0, 0.01, 0.3], (len(data), 1)), rtol=1e-4)
+    assert bank.valid[:, [0, 2]].all() and not bank.valid[:, 1].any()  # the duplicate is no InfoNCE negative
+    assert bank.rankable.all()  # ... but it is ranked (close to the top)
+    with pytest.raises(ValueError, match="rank_weight > 0 ranks same-scene slots"):
+        NegativesConfig(rank_weight=1.0)
+
+
+def test_policy_samples_under_rephrases_use_the_bank_at_the_stated_positions():
+    from cover.training.negatives import sample_policy_chunks
+
+    data = make_synthetic(preset("tiny"))
+    bank = rephrase_bank()
+    seen: list[str] = []
+
+    class Recorder:
+        chunk_size = data.chunks.shape[1]
+
+        def sample_chunks(self, images, states, texts, noise=None):
+            seen.extend(texts)
+            return torch.zeros(len(texts), self.chunk_size, data.chunks.shape[2])
+
+    sample_policy_chunks(Recorder(), data, 4, rephrases=bank, rephrased=2, batch_windows=5)
+    grid = np.array(seen, dtype=object).reshape(len(data), 4)
+    templates = np.array([data.instruction(i) for i in range(len(data))], dtype=object)
+    assert (grid[:, [0, 2]] == templates[:, None]).all()  # positions 0, 2 under the template
+    for i in range(len(data)):
+        for s in (1, 3):
+            assert grid[i, s] in bank[templates[i]]  # positions 1, 3 under one of its rephrases
+    with pytest.raises(ValueError, match="pass the training bank"):
+        sample_policy_chunks(Recorder(), data, 4, rephrased=2)
+
+
+def test_ranking_term_reaches_the_loss_with_the_rows_distances(tmp_path, tiny_split, monkeypatch):
+    from cover.training import trainer as trainer_module
+    from cover.training.negatives import NegativesConfig
+
+    train, val = tiny_split
+    stats = train.action_stats()
+    seen = []
+    real = trainer_module.same_scene_ranking
+
+    def spy(context, actions, extra, scale, distance, rankable, temperature):
+        seen.append((distance.clone(), rankable.clone(), temperature))
+        return real(context, actions, extra, scale, distance, rankable, temperature)
+
+    monkeypatch.setattr(trainer_module, "same_scene_ranking", spy)
+    offsets = np.array([0.5, 1.5])  # sample s sits at RMS distance offsets[s] in normalised units
+    policy = np.stack([train.chunks + o * stats.std for o in offsets], 1).astype(np.float32)
+    cfg = _cfg(tmp_path, negatives=NegativesConfig(policy=2, rank_weight=0.5, rank_temperature=0.3))
+    train_verifier(cfg, train, val, None, tmp_path / "out", policy_samples=policy)
+    assert len(seen) == cfg.steps
+    for distance, rankable, temperature in seen:
+        np.testing.assert_allclose(distance.numpy(), np.tile(offsets, (len(distance), 1)), rtol=1e-4)
+        assert rankable.all() and temperature == 0.3
+    seen.clear()
+    train_verifier(_cfg(tmp_path, negatives=NegativesConfig(policy=2)), train, val, None, tmp_path / "out0", policy_samples=policy)
+    assert not seen  # rank_weight 0: InfoNCE only

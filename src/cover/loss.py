@@ -208,6 +208,41 @@ def sigmoid_loss(
     return -F.logsigmoid(labels * logits).sum() / batch
 
 
+def same_scene_ranking(
+    context: torch.Tensor,
+    actions: torch.Tensor,
+    extra_actions: torch.Tensor,
+    logit_scale: torch.Tensor | float,
+    distance: torch.Tensor,
+    rankable: torch.Tensor,
+    temperature: float,
+) -> torch.Tensor:
+    """Listwise ranking of one scene's chunks: mean over rows of CE(q_i, softmax(scale * cos(f_i, ·))).
+
+    Row i's list is its true chunk (distance 0) and its extra chunks (B, N, D) at `distance` (B, N) from it
+    (RMS, normalised action units); `rankable` (B, N) bool drops padding slots. The target q_i ∝ exp(-d /
+    temperature) prefers a chunk the closer it is to the expert's, so, unlike InfoNCE, two wrong chunks get an
+    order: what selecting among a policy's own samples needs (§3.3), where the true chunk is never a candidate.
+    Rows are local (a per-row loss needs no gather).
+    """
+    _check(context, actions)
+    extra = _check_extra(extra_actions, context)
+    if distance.shape != extra.shape[:2] or rankable.shape != extra.shape[:2]:
+        raise ValueError(
+            f"distance and rankable must be (B, N) = {tuple(extra.shape[:2])}, got {tuple(distance.shape)} and "
+            f"{tuple(rankable.shape)}"
+        )
+    if temperature <= 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    keep = torch.cat([torch.ones_like(rankable[:, :1]), rankable.to(torch.bool)], dim=1)  # (B, 1 + N)
+    pool = torch.cat([_wide(actions)[:, None], _wide(extra)], dim=1)  # (B, 1 + N, D)
+    logits = logit_scale * torch.einsum("bd,bnd->bn", _wide(context), pool)
+    dist = torch.cat([torch.zeros_like(distance[:, :1]), distance], dim=1).to(logits.dtype)
+    target = torch.softmax((-dist / temperature).masked_fill(~keep, float("-inf")), dim=1)
+    log_p = torch.log_softmax(logits.masked_fill(~keep, float("-inf")), dim=1)
+    return -(target * log_p.masked_fill(~keep, 0.0)).sum(1).mean()
+
+
 @torch.no_grad()
 def batch_top1(
     context: torch.Tensor, actions: torch.Tensor, same_target: torch.Tensor | None = None

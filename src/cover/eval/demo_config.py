@@ -15,6 +15,8 @@ from cover.training.negatives import NegativesConfig
 # The verifier recipe the demo deploys (issue-tracked ablation in docs/results.md): same-scene negatives beside
 # the in-batch ones. PAPER_NEGATIVES (none) is the paper-faithful recipe, kept as a preset and ablation row.
 RANKING_NEGATIVES = NegativesConfig(counterfactual=2, time_shift=2, policy=4)
+# + a listwise ranking term over each row's slots (target: closeness to the expert chunk), 8 policy samples as drawn
+RANKED_NEGATIVES = NegativesConfig(counterfactual=2, time_shift=2, policy=8, rank_weight=1.0)
 PAPER_NEGATIVES = NegativesConfig()
 
 
@@ -47,6 +49,7 @@ class DemoConfig:
     tower_steps: int = 0  # tower pretraining steps; 0 = the preset's
     negatives: NegativesConfig = RANKING_NEGATIVES  # same-scene negatives per training row
     policy_negative_samples: int = 8  # base-policy samples drawn per training window for the policy negatives
+    policy_negative_rephrased: int = 0  # of those, drawn under a bank rephrase of the window's template
     verifier_split: str = "template"  # verifier validation: "template" (held-out templates) or "episode"
     offline: off.OfflineConfig = off.QUICK  # offline metric sizes
     scaling: sc.ScalingConfig = sc.QUICK  # scaling-analysis sizes

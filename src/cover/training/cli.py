@@ -34,6 +34,7 @@ class TrainVerifierArgs:
     negatives: NegativesConfig = NegativesConfig()  # same-scene negatives per row (all 0 = the paper's recipe)
     policy: Path | None = None  # base-policy checkpoint whose samples are the policy negatives
     policy_samples: int = 8  # samples per training window drawn from --policy
+    policy_rephrased: int = 0  # of those, drawn under a --rephrase-bank rephrase of the window's template
     ensemble_combine: Literal["embeddings", "scores"] | None = None  # how ensemble members are combined
     ensemble: int | None = None  # E members differing only in seed
     steps: int | None = None  # optimizer steps per member
@@ -92,7 +93,12 @@ def train_verifier(argv: list[str]) -> None:
         from cover.policies.flow import FlowPolicy
         from cover.training.negatives import sample_policy_chunks
 
-        samples = sample_policy_chunks(FlowPolicy.from_pretrained(args.policy), train, args.policy_samples, cfg.seed)
+        if args.policy_rephrased and bank is None:
+            raise SystemExit("--policy-rephrased > 0 draws samples under rephrases: pass --rephrase-bank")
+        samples = sample_policy_chunks(
+            FlowPolicy.from_pretrained(args.policy), train, args.policy_samples, cfg.seed,
+            rephrases=bank, rephrased=args.policy_rephrased,
+        )
     main_rank = int(os.environ.get("RANK", "0")) == 0
     with tqdm(total=cfg.steps * cfg.ensemble, desc="verifier", unit="step", disable=not main_rank) as bar:
 

@@ -13,11 +13,19 @@ gets a fixed bank of same-scene wrong chunks, each scored against the window's o
 
 A slot within `duplicate_threshold` (RMS, normalised action units) of the true chunk is a correct action, not a
 negative, and is masked out (`cover.loss.near_duplicates`), like a rephrase of the same window.
+
+InfoNCE only asks that the true chunk beat every slot. At test time the true chunk is never a candidate: the
+verifier must order the policy's own samples (§3.3), and nothing in the contrastive loss orders two wrong chunks.
+With `rank_weight > 0` each row also gets a listwise ranking term over its slots and the true chunk
+(`cover.loss.same_scene_ranking`), whose target prefers a slot the closer it is to the expert's chunk; the
+policy slots are then the samples in the order they were drawn (a spread of distances, near-duplicates included
+for ranking), and `sample_policy_chunks(rephrases=...)` can draw some of them under rephrases of the window's
+instruction, the kind of candidates a rephrase the policy misreads produces.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +47,8 @@ class NegativesConfig:
     policy: int = 0  # base-policy samples per row (needs a policy-sample table)
     duplicate_threshold: float = 0.15  # RMS distance (normalised units) under which a slot is masked out
     seed: int = 0  # which shifts are drawn
+    rank_weight: float = 0.0  # weight of the listwise same-scene ranking term (0 = InfoNCE only)
+    rank_temperature: float = 0.2  # target weight of a slot ∝ exp(-distance / rank_temperature)
 
     def __post_init__(self) -> None:
         for name in ("counterfactual", "time_shift", "policy"):
@@ -46,6 +56,13 @@ class NegativesConfig:
                 raise ValueError(f"NegativesConfig.{name} must be >= 0, got {getattr(self, name)}")
         if self.min_shift < 1 or self.duplicate_threshold < 0:
             raise ValueError("NegativesConfig needs min_shift >= 1 and duplicate_threshold >= 0")
+        if self.rank_weight < 0 or self.rank_temperature <= 0:
+            raise ValueError(
+                f"NegativesConfig needs rank_weight >= 0 and rank_temperature > 0, got {self.rank_weight} and "
+                f"{self.rank_temperature}"
+            )
+        if self.rank_weight > 0 and self.total == 0:
+            raise ValueError("NegativesConfig.rank_weight > 0 ranks same-scene slots; ask for some (e.g. policy=4)")
 
     @property
     def total(self) -> int:
@@ -54,12 +71,16 @@ class NegativesConfig:
 
 @dataclass
 class NegativeBank:
-    """Per-window negative chunks: chunks (N, Q, T, A), chunk_mask (N, Q, T), valid (N, Q), kind (Q,) index into KINDS."""
+    """Per-window negative chunks: chunks (N, Q, T, A), chunk_mask (N, Q, T), valid (N, Q), kind (Q,) index into
+    KINDS; distance (N, Q): RMS distance to the true chunk (normalised units); rankable (N, Q): a real chunk
+    (near-duplicates included), for the ranking term."""
 
     chunks: np.ndarray
     chunk_mask: np.ndarray
     valid: np.ndarray
     kind: np.ndarray
+    distance: np.ndarray | None = None
+    rankable: np.ndarray | None = None
 
     def share(self) -> dict[str, float]:
         """Share of valid slots per kind (what actually enters the denominators)."""
@@ -120,20 +141,25 @@ def build_negative_bank(
             raise ValueError(
                 f"policy_samples must be (N={n}, S>={cfg.policy}, T={t}, A={a}), got {policy_samples.shape}"
             )
-        order = np.argsort(_distance(policy_samples, data.chunks, data.chunk_mask, stats), axis=1)
-        ranked = np.take_along_axis(policy_samples, order[:, :, None, None], axis=1)
-        # the closest samples first: after the near-duplicates are masked, they are the hardest negatives
-        dup = _duplicates(ranked, data, stats, cfg.duplicate_threshold)
-        first = np.argsort(dup, axis=1, kind="stable")[:, : cfg.policy]  # non-duplicates first, in distance order
-        chosen = np.take_along_axis(ranked, first[:, :, None, None], axis=1)
+        if cfg.rank_weight > 0:
+            chosen = policy_samples[:, : cfg.policy]  # as drawn: a spread of distances to rank
+        else:
+            order = np.argsort(_distance(policy_samples, data.chunks, data.chunk_mask, stats), axis=1)
+            ranked = np.take_along_axis(policy_samples, order[:, :, None, None], axis=1)
+            # the closest samples first: after the near-duplicates are masked, they are the hardest negatives
+            dup = _duplicates(ranked, data, stats, cfg.duplicate_threshold)
+            first = np.argsort(dup, axis=1, kind="stable")[:, : cfg.policy]  # non-duplicates first, by distance
+            chosen = np.take_along_axis(ranked, first[:, :, None, None], axis=1)
         parts.append((chosen, np.ones(chosen.shape[:3], bool), np.ones(chosen.shape[:2], bool), 2))
     chunks = np.concatenate([p[0] for p in parts], axis=1).astype(np.float32)
     chunk_mask = np.concatenate([p[1] for p in parts], axis=1)
     valid = np.concatenate([p[2] for p in parts], axis=1)
     kind = np.concatenate([np.full(p[0].shape[1], p[3]) for p in parts])
     chunks = np.where(chunk_mask[..., None], chunks, 0.0).astype(np.float32)
+    rankable = valid.copy()
     valid &= ~_duplicates(chunks, data, stats, cfg.duplicate_threshold)
-    return NegativeBank(chunks, chunk_mask, valid, kind)
+    distance = _distance(chunks, data.chunks, data.chunk_mask, stats).astype(np.float32)
+    return NegativeBank(chunks, chunk_mask, valid, kind, distance, rankable)
 
 
 def _normalise(x: np.ndarray, stats: ActionStats) -> torch.Tensor:
@@ -161,20 +187,39 @@ def sample_policy_chunks(
     seed: int = 0,
     batch_windows: int = 64,
     progress: Callable[[int], None] | None = None,
+    rephrases: Mapping[str, Sequence[str]] | None = None,
+    rephrased: int = 0,
 ) -> np.ndarray:
-    """(N, samples, T, A) chunks of a `ChunkPolicy` at every window's frame and state under its template, with
-    seeded noise; the chunks are cut or zero-padded to the windows' T."""
+    """(N, samples, T, A) chunks of a `ChunkPolicy` at every window's frame and state, with seeded noise; the
+    chunks are cut or zero-padded to the windows' T.
+
+    Samples are drawn under the window's template, except `rephrased` of them (positions 1, 3, 5, ... first,
+    then 0, 2, ...), drawn under a random rephrase of the template from `rephrases` ({template: [rephrase, ...]},
+    the training bank): the order of the samples interleaves both kinds."""
     n, t, a = data.chunks.shape
+    if not 0 <= rephrased <= samples:
+        raise ValueError(f"rephrased must be in [0, samples={samples}], got {rephrased}")
+    if rephrased and not rephrases:
+        raise ValueError("rephrased > 0 draws samples under rephrases: pass the training bank as rephrases=")
     out = np.zeros((n, samples, t, a), np.float32)
     gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng([seed, 11])
     horizon = int(getattr(policy, "chunk_size", t))
+    under_rephrase = np.zeros(samples, bool)
+    under_rephrase[[*range(1, samples, 2), *range(0, samples, 2)][:rephrased]] = True  # odd positions first
+
+    def text(i: int, s: int) -> str:
+        template = data.instruction(i)
+        pool = list(rephrases.get(template, ())) if (rephrases and under_rephrase[s]) else []
+        return pool[int(rng.integers(len(pool)))] if pool else template
+
     for start in range(0, n, batch_windows):
         rows = np.arange(start, min(n, start + batch_windows))
         rep = np.repeat(rows, samples)
         images = torch.from_numpy(np.ascontiguousarray(data.images[rep]))
         states = torch.from_numpy(np.ascontiguousarray(data.states[rep])).float()
         noise = torch.randn(len(rep), horizon, a, generator=gen)
-        texts = [data.instruction(int(i)) for i in rep]
+        texts = [text(int(i), s) for i in rows for s in range(samples)]
         chunks = policy.sample_chunks(images, states, texts, noise=noise)  # type: ignore[attr-defined]
         chunks = torch.as_tensor(chunks).float().cpu().numpy()[:, :t]
         out[rows, :, : chunks.shape[1]] = chunks.reshape(len(rows), samples, -1, a)

@@ -36,7 +36,7 @@ from cover.data.augment import RephrasePairs, rephrase_pairs, validate_bank
 from cover.data.features import TokenTable, feature_cache
 from cover.data.windows import WindowDataset
 from cover.ensemble import VerifierEnsemble
-from cover.loss import batch_top1, info_nce, sigmoid_loss
+from cover.loss import batch_top1, info_nce, same_scene_ranking, sigmoid_loss
 from cover.training import checkpoint as ckpt
 from cover.training import distributed
 from cover.training.config import TrainConfig
@@ -283,13 +283,19 @@ class NegativeTensors:
     chunks: torch.Tensor  # (N, Q, T, A)
     chunk_mask: torch.Tensor  # (N, Q, T)
     valid: torch.Tensor  # (N, Q)
+    distance: torch.Tensor  # (N, Q) to the true chunk, for the ranking term
+    rankable: torch.Tensor  # (N, Q)
 
     @classmethod
     def of(cls, bank: NegativeBank, device: torch.device) -> NegativeTensors:
+        distance = bank.distance if bank.distance is not None else np.zeros(bank.valid.shape, np.float32)
+        rankable = bank.rankable if bank.rankable is not None else bank.valid
         return cls(
             torch.from_numpy(bank.chunks).float().to(device),
             torch.from_numpy(bank.chunk_mask).bool().to(device),
             torch.from_numpy(bank.valid).bool().to(device),
+            torch.from_numpy(np.asarray(distance, np.float32)).to(device),
+            torch.from_numpy(np.asarray(rankable, bool)).to(device),
         )
 
 
@@ -350,15 +356,22 @@ class _Run:
         size = cfg.micro_batch_size if 0 < cfg.micro_batch_size < len(local) else len(local)
         micro = [local[i : i + size] for i in range(0, len(local), size)]
 
-        extra_mask = None
+        extra_mask = distance = rankable = None
+        neg_cfg = cfg.negatives
         if self.negatives is not None:
-            extra_mask = self.negatives.valid[torch.from_numpy(self.pairs.window[local]).to(self.device)]
+            extra_mask = self.negatives.valid[window_ids]
+            distance, rankable = self.negatives.distance[window_ids], self.negatives.rankable[window_ids]
 
         def loss_fn(context: torch.Tensor, actions: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
             scale = member.head.logit_scale()
             if member.logit_bias is not None:
                 return sigmoid_loss(context, actions, scale, member.logit_bias, window_ids=window_ids)
-            return info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra, extra_mask=extra_mask)
+            loss = info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra, extra_mask=extra_mask)
+            if extra is not None and neg_cfg.rank_weight > 0:
+                loss = loss + neg_cfg.rank_weight * same_scene_ranking(
+                    context, actions, extra, scale, distance, rankable, neg_cfg.rank_temperature
+                )
+            return loss
 
         member.optimizer.zero_grad(set_to_none=True)
         loss, context, actions, *_ = grad_cache_step(

@@ -71,7 +71,10 @@ def policy_samples_for(cfg: DemoConfig, state: DemoState, train: Any, hooks: Hoo
 
     policy = load_policy(state, "base")
     advance = hooks.stage("policy samples (negatives)", len(train))
-    return sample_policy_chunks(policy, train, cfg.policy_negative_samples, seed=cfg.seed + 5, progress=advance)
+    return sample_policy_chunks(
+        policy, train, cfg.policy_negative_samples, seed=cfg.seed + 5, progress=advance,
+        rephrases=state.bank, rephrased=cfg.policy_negative_rephrased,
+    )
 
 
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
