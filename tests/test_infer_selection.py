@@ -8,6 +8,7 @@ import torch
 from cover.inference.selection import (
     gated,
     rephrase_scores,
+    select_accumulated,
     select_flat,
     select_hierarchical,
     select_softmax,
@@ -78,3 +79,17 @@ def test_softmax_is_reproducible_with_a_seeded_generator():
     a = [select_softmax(scores, 0.5, torch.Generator().manual_seed(7)) for _ in range(3)]
     b = [select_softmax(scores, 0.5, torch.Generator().manual_seed(7)) for _ in range(3)]
     assert a == b
+
+
+def test_accumulated_selection_keeps_the_rephrase_with_the_best_running_sum():
+    first = torch.tensor([[0.9, 0.7], [0.5, 0.5]])  # S = (0.8, 0.5): row 0, like select_hierarchical
+    k, j, totals = select_accumulated(first, None)
+    assert (k, j) == select_hierarchical(first) == (0, 0)
+    second = torch.tensor([[0.4, 0.6], [0.7, 0.9]])  # this decision alone prefers row 1 (0.8 vs 0.5) ...
+    assert select_hierarchical(second) == (1, 1)
+    k, j, totals = select_accumulated(second, totals)  # ... but the sums are (1.3, 1.3): the tie goes to row 0
+    assert (k, j) == (0, 1) and torch.allclose(totals, torch.tensor([1.3, 1.3], dtype=torch.float64))
+    k, j, totals = select_accumulated(torch.tensor([[0.1, 0.1], [0.3, 0.3]]), totals)  # sums (1.4, 1.6)
+    assert (k, j) == (1, 0)
+    with pytest.raises(ValueError, match="totals must be"):
+        select_accumulated(second, torch.zeros(3))

@@ -498,3 +498,21 @@ def test_reference_rmse_by_hand():
     np.testing.assert_allclose(reference_rmse(chunks, ref[:1]).numpy(), [1.0, 0.0])  # first step only
     with pytest.raises(ValueError, match="same A"):
         reference_rmse(chunks, torch.zeros(2, 3))
+
+
+def test_rephrase_memory_sums_rephrase_scores_over_the_episode_and_resets_at_boot():
+    agent, policy, _ = make(k=4, m=3, policy=FakePolicy(scale=4.0), rephrase_memory=True)  # noisy S_k
+    agent.reset()
+    totals, differs = np.zeros(4), 0
+    for step in range(8):
+        out = agent.infer(obs(seed=step))
+        grid = _expected_grid(policy, step, 4, 3)
+        totals += grid.mean(axis=1)  # naive reference: the running sum of S_k
+        k = int(np.argmax(totals))
+        assert (out["k"], out["j"]) == (k, int(np.argmax(grid[k])))
+        differs += k != int(np.argmax(grid.mean(axis=1)))
+    assert differs > 0  # the case tells the rule from Alg. 2's per-decision one
+    agent.reset()  # a new episode forgets the sums: the first decision is Alg. 2's again
+    out = agent.infer(obs(seed=9))
+    grid = _expected_grid(policy, 8, 4, 3)
+    assert out["k"] == int(np.argmax(grid.mean(axis=1)))

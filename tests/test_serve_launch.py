@@ -18,6 +18,8 @@ def test_cli_arguments_parse_into_the_launch_config():
     cfg = tyro.cli(
         LaunchConfig, args=["--policy", "ckpt/p", "--verifier", "ckpt/v", "--mode", "flat", "--port", "9001"]
     )
+    assert not cfg.rephrase_memory
+    assert tyro.cli(LaunchConfig, args=["--policy", "p", "--rephrase-memory"]).rephrase_memory
     assert (cfg.policy, cfg.verifier, cfg.mode, cfg.port, cfg.host) == (
         "ckpt/p",
         "ckpt/v",

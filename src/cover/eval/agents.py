@@ -35,7 +35,9 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "base+cover": ("base", "cover"),
     "base_rephrase+cover": ("inst_aug", "cover"),
     "oracle": ("base", "oracle"),  # diagnostic
+    "base+cover_memory": ("base", "cover"),  # k* by the rephrase scores summed over the episode so far
 }
+ROW_OPTIONS: dict[str, dict[str, Any]] = {"base+cover_memory": {"rephrase_memory": True}}  # VerifyConfig fields
 REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}
 
 
@@ -106,7 +108,7 @@ class CoverAgents:
         elif same_set_as_cover and instruction in self.fixed_rephrases:
             source = FixedRephrases({instruction: self.fixed_rephrases[instruction]})
         cfg = VerifyConfig(mode=mode, num_rephrases=k, num_samples=self.num_samples, seed=seed, context_threads=1,
-                           rephrase_index=index)
+                           rephrase_index=index, **ROW_OPTIONS.get(row, {}))
         return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
 
 

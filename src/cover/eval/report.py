@@ -20,6 +20,7 @@ ROW_LABELS = {
     "base+random_rephrase": "base + random rephrase",
     "gaussian+verifier": "Gaussian + verifier (RoboMonkey-style)",
     "base+cover": "base + CoVer",
+    "base+cover_memory": "base + CoVer, rephrase scores summed over the episode",
     "base_rephrase+cover": "base (rephrase) + CoVer",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
 }

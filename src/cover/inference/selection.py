@@ -41,6 +41,21 @@ def select_hierarchical(scores: torch.Tensor) -> tuple[int, int]:
     return k, _first_argmax(grid[k])
 
 
+def select_accumulated(scores: torch.Tensor, totals: torch.Tensor | None) -> tuple[int, int, torch.Tensor]:
+    """Hierarchical selection with the rephrase evidence of the episode so far: totals_k += S_k, k* = argmax_k
+    totals_k, then j* = argmax_j s_{k*,j}. scores (K, M), totals (K,) or None at the episode's first decision ->
+    (k*, j*, new totals). A rephrase's fit is a property of (instruction, scene), so summing S_k over decisions
+    averages out the per-decision sampling noise that makes Alg. 2's k* change from chunk to chunk; at the first
+    decision it is exactly `select_hierarchical`."""
+    grid = _as_grid(scores)
+    step = grid.mean(dim=1)
+    if totals is not None and tuple(totals.shape) != (grid.shape[0],):
+        raise ValueError(f"totals must be ({grid.shape[0]},) for a ({grid.shape[0]}, M) grid, got {tuple(totals.shape)}")
+    new = step if totals is None else totals.to(torch.float64) + step
+    k = _first_argmax(new)
+    return k, _first_argmax(grid[k]), new
+
+
 def select_flat(scores: torch.Tensor) -> tuple[int, int]:
     """Best-of-N over all K*M candidates, ignoring which rephrase produced them. (K, M) -> (k, j)."""
     grid = _as_grid(scores)

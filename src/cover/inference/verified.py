@@ -32,7 +32,14 @@ import numpy as np
 import torch
 
 from cover.inference.monitor import ScoreMonitor
-from cover.inference.selection import gated, reference_rmse, select_flat, select_hierarchical, select_softmax
+from cover.inference.selection import (
+    gated,
+    reference_rmse,
+    select_accumulated,
+    select_flat,
+    select_hierarchical,
+    select_softmax,
+)
 from cover.policies.base import IMAGE_KEY, ChunkPolicy, as_batch
 from cover.rephrase.boot import OfflineRephrases, RephraseSource, boot
 
@@ -66,6 +73,8 @@ class VerifyConfig:
     rephrase_index: int = -1  # mode "random_rephrase": -1 = a random generated rephrase; k >= 0 = rephrase k, fixed
     concurrent_context: bool = True  # encode (o_t, l') on a worker thread while the policy samples
     context_threads: int = 1  # torch intra-op threads of that worker on CPU (0 = torch's default)
+    # mode "cover": k* by S_k summed over the episode's decisions so far (`select_accumulated`); False = Alg. 2
+    rephrase_memory: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -173,6 +182,7 @@ class VerifiedPolicy:
         self._instruction: str | None = None
         self.rephrases: list[str] = []
         self._random_k = 0
+        self._rephrase_totals: torch.Tensor | None = None  # Σ S_k over this episode's decisions (rephrase_memory)
         self.boot_latency_s = 0.0
         needs_worker = verifier is not None and config.mode in VERIFIED_MODES and config.concurrent_context
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="cover-context") if needs_worker else None
@@ -292,6 +302,7 @@ class VerifiedPolicy:
             if self.verifier is not None and hasattr(self.verifier, "cache_texts"):
                 self.verifier.cache_texts([instruction])
         self._instruction = instruction
+        self._rephrase_totals = None
         # π0 + Rand. Reph.: one generated rephrase (never l'_1 itself when others exist), fixed for the episode.
         k = len(self.rephrases)
         self._random_k = int(torch.randint(1, k, (1,), generator=self._generator)) if k > 1 else 0
@@ -460,6 +471,9 @@ class VerifiedPolicy:
             return select_flat(grid)
         if self.config.mode == "softmax":
             return select_softmax(grid, self.config.temperature, self._generator)
+        if self.config.rephrase_memory:
+            k, j, self._rephrase_totals = select_accumulated(grid, self._rephrase_totals)
+            return k, j
         return select_hierarchical(grid)
 
     def _oracle(self, chunks: torch.Tensor, obs: dict[str, Any], start: float) -> dict[str, Any]:

@@ -30,6 +30,7 @@ class LaunchConfig:
     )
     num_rephrases: int = 8  # K, the user's instruction included
     num_samples: int = 5  # M chunks per rephrase
+    rephrase_memory: bool = False  # mode cover: k* by the rephrase scores summed over the episode so far
     seed: int = 0  # candidate-noise seed
     device: str = "cpu"  # torch device of the policy and verifier ("cuda" on a GPU host)
     vlm_base_url: str | None = (
@@ -111,7 +112,8 @@ def build_agent(cfg: LaunchConfig) -> VerifiedSessions:
         reply_attempts=1,  # a re-ask would double the robot's wait; the offline top-up covers a short reply
     )
     verify = VerifyConfig(
-        mode=cfg.mode, num_rephrases=cfg.num_rephrases, num_samples=cfg.num_samples, seed=cfg.seed
+        mode=cfg.mode, num_rephrases=cfg.num_rephrases, num_samples=cfg.num_samples, seed=cfg.seed,
+        rephrase_memory=cfg.rephrase_memory,
     )
     return VerifiedSessions(policy, verifier, verify, VLMRephraser(vlm), boot_timeout_s=cfg.boot_timeout_s)
 
