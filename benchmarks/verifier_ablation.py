@@ -95,6 +95,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=600, help="optimizer steps per member (fixed budget)")
     ap.add_argument("--policy-samples", type=int, default=8, help="base-policy samples per window for negatives")
     ap.add_argument("--rephrased", type=int, default=None, help="override every row's samples under rephrases")
+    ap.add_argument("--set-negatives", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="override NegativesConfig fields of rows that use negatives, e.g. rank_weight=3 policy=16")
     ap.add_argument("--closed-loop-episodes", type=int, default=0, help="> 0: rollouts per (row, task, seed)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threads", type=int, default=1)
@@ -121,6 +123,8 @@ def main() -> None:
             raise SystemExit(f"row {name} needs the demo's pretrained tower; {args.demo} has none (tower_preset '')")
         if args.rephrased is not None:
             settings["rephrased"] = args.rephrased
+        if args.set_negatives and settings["negatives"].total:
+            settings["negatives"] = override(settings["negatives"], args.set_negatives)
         samples = None
         if settings["negatives"].policy:
             samples = policy_samples(policy, train, state.bank, args, settings["rephrased"], out)
@@ -159,6 +163,17 @@ def main() -> None:
         (out / "ablation.json").write_text(json.dumps(results, indent=2))
         print_row(row)
     print_table(results)
+
+
+def override(negatives: Any, pairs: list[str]) -> Any:
+    """NegativesConfig with FIELD=VALUE overrides (typed from the field's default)."""
+    changes = {}
+    for pair in pairs:
+        field, _, value = pair.partition("=")
+        if not hasattr(negatives, field) or not value:
+            raise SystemExit(f"--set-negatives {pair!r}: expected FIELD=VALUE with a NegativesConfig field")
+        changes[field] = type(getattr(negatives, field))(value)
+    return dataclasses.replace(negatives, **changes)
 
 
 def policy_samples(policy: Any, train: Any, bank: Any, args: argparse.Namespace, rephrased: int, out: Path) -> np.ndarray:

@@ -118,3 +118,12 @@ def _assert_same_run(a, b):
     assert [strip(x) for x in ea] == [strip(x) for x in eb]
     for name in ("offline/offline.json", "scaling/scaling.json", "compute/compute.json"):
         assert (a / name).read_text() == (b / name).read_text(), name
+
+
+def test_demo_config_refuses_more_policy_slots_than_samples():
+    import dataclasses
+
+    from cover.eval.demo_config import QUICK
+
+    with pytest.raises(ValueError, match="policy_negative_samples >= that"):
+        dataclasses.replace(QUICK, policy_negative_samples=4)  # the ranked recipe ranks 8 policy slots

@@ -47,7 +47,7 @@ class DemoConfig:
     verifier_threads: int = 0  # torch threads while the verifier trains (the only job then); 0 = torch_threads
     tower_preset: str = "quick"  # cover.backbones.tower.PRESETS key; "" = the random conv net (paper-faithful row)
     tower_steps: int = 0  # tower pretraining steps; 0 = the preset's
-    negatives: NegativesConfig = RANKING_NEGATIVES  # same-scene negatives per training row
+    negatives: NegativesConfig = RANKED_NEGATIVES  # same-scene negatives (and the ranking term) per training row
     policy_negative_samples: int = 8  # base-policy samples drawn per training window for the policy negatives
     policy_negative_rephrased: int = 0  # of those, drawn under a bank rephrase of the window's template
     verifier_split: str = "template"  # verifier validation: "template" (held-out templates) or "episode"
@@ -74,6 +74,11 @@ class DemoConfig:
             raise ValueError(f"ensemble_combine must be 'embeddings' or 'scores', got {self.ensemble_combine!r}")
         if self.verifier_split not in ("template", "episode"):
             raise ValueError(f"verifier_split must be 'template' or 'episode', got {self.verifier_split!r}")
+        if self.negatives.policy > self.policy_negative_samples:
+            raise ValueError(
+                f"negatives.policy={self.negatives.policy} slots need policy_negative_samples >= that, got "
+                f"{self.policy_negative_samples}"
+            )
 
 
 QUICK = DemoConfig()
@@ -89,7 +94,6 @@ FULL = DemoConfig(
     verifier_steps=600,
     verifier_batch_size=128,
     ensemble=2,  # averaged scores; two members trained with same-scene negatives fit the demo's time budget
-    policy_negative_samples=4,
     verifier_threads=2,
     offline=off.FULL,
     scaling=sc.FULL,
@@ -101,7 +105,6 @@ SMOKE = dataclasses.replace(
     preset="smoke",
     episodes=10,
     tower_preset="debug",
-    policy_negative_samples=4,
     heldout_episodes=7,
     bank_size=4,
     heldout_phrasings=2,
