@@ -79,8 +79,8 @@ class NegativeBank:
     chunk_mask: np.ndarray
     valid: np.ndarray
     kind: np.ndarray
-    distance: np.ndarray | None = None
-    rankable: np.ndarray | None = None
+    distance: np.ndarray
+    rankable: np.ndarray
 
     def share(self) -> dict[str, float]:
         """Share of valid slots per kind (what actually enters the denominators)."""

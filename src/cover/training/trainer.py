@@ -288,14 +288,12 @@ class NegativeTensors:
 
     @classmethod
     def of(cls, bank: NegativeBank, device: torch.device) -> NegativeTensors:
-        distance = bank.distance if bank.distance is not None else np.zeros(bank.valid.shape, np.float32)
-        rankable = bank.rankable if bank.rankable is not None else bank.valid
         return cls(
             torch.from_numpy(bank.chunks).float().to(device),
             torch.from_numpy(bank.chunk_mask).bool().to(device),
             torch.from_numpy(bank.valid).bool().to(device),
-            torch.from_numpy(np.asarray(distance, np.float32)).to(device),
-            torch.from_numpy(np.asarray(rankable, bool)).to(device),
+            torch.from_numpy(bank.distance).float().to(device),
+            torch.from_numpy(bank.rankable).bool().to(device),
         )
 
 
