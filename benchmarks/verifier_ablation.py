@@ -60,29 +60,26 @@ def row_configs(names: list[str]) -> list[tuple[str, dict[str, Any]]]:
 
 
 def train_config(settings: dict[str, Any], steps: int, tower_dir: str, cache: Path, seed: int):
+    """The row's TrainConfig through the demo's own `verifier_train_config` (the "demo" verifier preset)."""
     from cover.data.features import FeatureCacheConfig
-    from cover.training.config import TrainConfig
+    from cover.eval.stages.verifier import verifier_train_config
 
-    base = TrainConfig.preset("demo")
-    backbone = dataclasses.replace(
-        base.verifier.backbone,
-        image_size=settings["image_size"],
-        image_weights=tower_dir if settings["tower"] else "",
-    )
-    return dataclasses.replace(
-        base,
-        verifier=dataclasses.replace(base.verifier, backbone=backbone),
-        steps=steps,
-        warmup_steps=max(1, steps // 10),
-        batch_size=settings["batch_size"],
+    negatives = settings["negatives"]
+    demo = DemoConfig(
+        verifier_preset="demo",
+        verifier_steps=steps,
+        verifier_batch_size=settings["batch_size"],
         ensemble=settings["ensemble"],
         ensemble_combine=settings["combine"],
-        negatives=settings["negatives"],
+        negatives=negatives,
+        policy_negative_samples=max(negatives.policy, DemoConfig.policy_negative_samples),
+        verifier_image_size=settings["image_size"],
         seed=seed,
-        tensorboard=False,
-        checkpoint_every=0,
-        resume=False,
-        device="cpu",
+    )
+    return verifier_train_config(
+        demo,
+        warmup_steps=max(1, steps // 10),
+        tower_dir=tower_dir if settings["tower"] else "",
         cache=FeatureCacheConfig(root=str(cache)),
     )
 
