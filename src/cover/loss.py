@@ -109,21 +109,27 @@ def _check_extra(extra: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
     return extra
 
 
-def near_duplicates(
-    positive: torch.Tensor, extras: torch.Tensor, mask: torch.Tensor, threshold: float
-) -> torch.Tensor:
-    """(B, N) bool, True where extra chunk n of row b is within `threshold` of row b's true chunk.
+def chunk_distance(positive: torch.Tensor, extras: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, N) RMS distance of extra chunk n of row b from row b's true chunk, over its real steps and dimensions.
 
     positive (B, T, A) and extras (B, N, T, A) in the verifier's normalised action units; mask (B, T) marks the
-    real steps of the true chunk. The distance is the RMS over real steps and dimensions. Such a chunk is a
-    correct action, not a negative, so it leaves the denominator (the same reason rephrases of one window do).
+    real steps of the true chunk.
     """
     if extras.ndim != 4 or extras.shape[0] != positive.shape[0] or extras.shape[2:] != positive.shape[1:]:
         raise ValueError(f"extras must be (B, N, T, A) matching positive {tuple(positive.shape)}, got {tuple(extras.shape)}")
     w = mask.to(extras.dtype)[:, None, :, None]  # (B, 1, T, 1)
     sq = ((extras - positive[:, None]) ** 2 * w).sum(dim=(2, 3))
     count = (w.sum(dim=(2, 3)) * extras.shape[-1]).clamp(min=1)
-    return (sq / count).sqrt() < threshold
+    return (sq / count).sqrt()
+
+
+def near_duplicates(
+    positive: torch.Tensor, extras: torch.Tensor, mask: torch.Tensor, threshold: float
+) -> torch.Tensor:
+    """(B, N) bool, True where extra chunk n of row b is within `threshold` of row b's true chunk
+    (`chunk_distance`). Such a chunk is a correct action, not a negative, so it leaves the denominator (the same
+    reason rephrases of one window do)."""
+    return chunk_distance(positive, extras, mask) < threshold
 
 
 def info_nce(

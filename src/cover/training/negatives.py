@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from cover.data.windows import ActionStats, WindowDataset
-from cover.loss import near_duplicates
+from cover.loss import chunk_distance
 
 KINDS = ("counterfactual", "time_shift", "policy")
 
@@ -144,10 +144,11 @@ def build_negative_bank(
         if cfg.rank_weight > 0:
             chosen = policy_samples[:, : cfg.policy]  # as drawn: a spread of distances to rank
         else:
-            order = np.argsort(_distance(policy_samples, data.chunks, data.chunk_mask, stats), axis=1)
+            dist = _distance(policy_samples, data, stats)
+            order = np.argsort(dist, axis=1)
             ranked = np.take_along_axis(policy_samples, order[:, :, None, None], axis=1)
             # the closest samples first: after the near-duplicates are masked, they are the hardest negatives
-            dup = _duplicates(ranked, data, stats, cfg.duplicate_threshold)
+            dup = np.take_along_axis(dist, order, axis=1) < cfg.duplicate_threshold
             first = np.argsort(dup, axis=1, kind="stable")[:, : cfg.policy]  # non-duplicates first, by distance
             chosen = np.take_along_axis(ranked, first[:, :, None, None], axis=1)
         parts.append((chosen, np.ones(chosen.shape[:3], bool), np.ones(chosen.shape[:2], bool), 2))
@@ -157,8 +158,8 @@ def build_negative_bank(
     kind = np.concatenate([np.full(p[0].shape[1], p[3]) for p in parts])
     chunks = np.where(chunk_mask[..., None], chunks, 0.0).astype(np.float32)
     rankable = valid.copy()
-    valid &= ~_duplicates(chunks, data, stats, cfg.duplicate_threshold)
-    distance = _distance(chunks, data.chunks, data.chunk_mask, stats).astype(np.float32)
+    distance = _distance(chunks, data, stats)
+    valid &= ~(distance < cfg.duplicate_threshold)  # near-duplicates (`cover.loss.near_duplicates`)
     return NegativeBank(chunks, chunk_mask, valid, kind, distance, rankable)
 
 
@@ -166,16 +167,11 @@ def _normalise(x: np.ndarray, stats: ActionStats) -> torch.Tensor:
     return torch.from_numpy((x - stats.mean) / stats.std).float()
 
 
-def _distance(samples: np.ndarray, chunks: np.ndarray, mask: np.ndarray, stats: ActionStats) -> np.ndarray:
-    """(N, S) RMS distance over the true chunk's real steps, in normalised units."""
-    d = (_normalise(samples, stats) - _normalise(chunks, stats)[:, None]) ** 2
-    w = torch.from_numpy(mask).float()[:, None, :, None]
-    return ((d * w).sum((2, 3)) / (w.sum((2, 3)) * samples.shape[-1]).clamp(min=1)).sqrt().numpy()
-
-
-def _duplicates(extras: np.ndarray, data: WindowDataset, stats: ActionStats, threshold: float) -> np.ndarray:
-    return near_duplicates(
-        _normalise(data.chunks, stats), _normalise(extras, stats), torch.from_numpy(data.chunk_mask), threshold
+def _distance(extras: np.ndarray, data: WindowDataset, stats: ActionStats) -> np.ndarray:
+    """(N, S) float32 RMS distance of each extra chunk from its window's true chunk over the true chunk's real
+    steps, in normalised units (`cover.loss.chunk_distance`)."""
+    return chunk_distance(
+        _normalise(data.chunks, stats), _normalise(extras, stats), torch.from_numpy(data.chunk_mask)
     ).numpy()
 
 
