@@ -190,6 +190,9 @@ def test_diagnostic_rows_run_end_to_end_in_the_simulator(tmp_path, one_torch_thr
                          fixed_rephrases={ins: ["place the carrot on the plate", "move the carrot onto the dish"]})
     with pytest.raises(ValueError, match="K = 3"):
         agents.build("rephrase_3", "carrot_on_plate", ins, 0)
+    samples, margin = (agents.build(r, "carrot_on_plate", ins, 0).config for r in ("base+cover_samples", "base+cover_margin"))
+    assert (samples.mode, samples.num_rephrases, samples.num_samples, samples.rephrase_margin) == ("cover", 1, 2, 0.0)
+    assert (margin.mode, margin.num_rephrases, margin.rephrase_margin) == ("cover", 3, 1.645)
     closed = ClosedLoopConfig(rows=("oracle", "rephrase_2"), tasks=("carrot_on_plate",), episodes=2, seeds=(0,),
                               workers=0, videos_per_cell=0, max_chunks=2)
     results = run_closed_loop(closed, agents, {"carrot_on_plate": [ins]}, tmp_path / "out")

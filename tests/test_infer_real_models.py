@@ -74,3 +74,45 @@ def test_every_mode_runs_on_the_real_models(models, mode):
             and np.isfinite(out["actions"]).all()
         )
         assert out["timing"]["total_ms"] >= out["timing"]["policy_ms"] > 0
+
+
+class _ContextSpy:
+    """The real verifier, recording every context that candidates are scored against."""
+
+    def __init__(self, verifier) -> None:
+        self.inner, self.contexts = verifier, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def score(self, context, actions):
+        self.contexts.append(context.detach().clone())
+        return self.inner.score(context, actions)
+
+
+def test_consensus_scoring_uses_the_mean_context_of_every_phrasing(models):
+    """score_text="rephrases": each candidate is scored against the mean of the K unit contexts (instruction and
+    rephrases, one image), computed here one phrasing at a time; "instruction" keeps the user's l' alone."""
+    policy, verifier = models
+    obs = observation(policy, 0)
+    image = torch.from_numpy(obs["observation/image"])[None]
+    texts = [obs["prompt"], *REPHRASES]
+    with torch.inference_mode():
+        one_by_one = torch.cat([verifier.encode_context(image, [t]) for t in texts])  # (K, D), each unit norm
+    together = verifier.encode_context_texts(image, texts).detach()
+    np.testing.assert_allclose(together.numpy(), one_by_one.numpy(), atol=1e-5)
+    for score_text, expected in (("rephrases", one_by_one.mean(0)), ("instruction", one_by_one[0])):
+        spy = _ContextSpy(verifier)
+        agent = VerifiedPolicy(policy, spy, VerifyConfig(num_rephrases=4, num_samples=3, score_text=score_text),
+                               rephrase_source=FixedRephrases(REPHRASES))
+        agent.reset()
+        out = agent.infer(obs)
+        agent.close()
+        assert len(spy.contexts) == 1
+        np.testing.assert_allclose(spy.contexts[0].reshape(-1).numpy(), expected.numpy(), atol=1e-5)
+        assert (out["k"], out["j"]) == select_hierarchical(torch.from_numpy(out["scores"]))
+    assert not torch.allclose(one_by_one.mean(0), one_by_one[0], atol=1e-3)  # the two cases differ
+    with pytest.raises(ValueError, match="one image"):
+        verifier.encode_context_texts(image.expand(2, -1, -1, -1), texts[:2])
+    with pytest.raises(ValueError, match="score_text must be one of"):
+        VerifyConfig(score_text="original")

@@ -11,6 +11,7 @@ from cover.inference.selection import (
     select_accumulated,
     select_flat,
     select_hierarchical,
+    select_margin,
     select_softmax,
 )
 
@@ -93,3 +94,24 @@ def test_accumulated_selection_keeps_the_rephrase_with_the_best_running_sum():
     assert (k, j) == (1, 0)
     with pytest.raises(ValueError, match="totals must be"):
         select_accumulated(second, torch.zeros(3))
+
+
+def test_margin_leaves_the_instruction_only_for_a_clearly_better_rephrase():
+    # Row 1's mean beats row 0's by 0.05. Within-row deviations are (-0.1, 0, +0.1) in both rows, so the pooled
+    # sigma = sqrt(4 * 0.01 / (2 * 2)) = 0.1 and the standard error of the difference is 0.1 * sqrt(2 / 3) = 0.0816.
+    near = torch.tensor([[0.4, 0.5, 0.6], [0.45, 0.55, 0.65]])
+    assert select_hierarchical(near) == (1, 2)  # Alg. 2 switches
+    assert select_margin(near, 0.0) == (1, 2)
+    assert select_margin(near, 0.6) == (1, 2)  # 0.05 > 0.6 * 0.0816 = 0.049
+    assert select_margin(near, 0.62) == (0, 2)  # 0.05 < 0.62 * 0.0816 = 0.0506: keep the instruction
+    assert select_margin(near, 1.645) == (0, 2)
+    far = torch.tensor([[0.4, 0.5, 0.6], [0.9, 1.0, 1.1]])  # 0.5 above: 6.1 standard errors
+    assert select_margin(far, 1.645) == (1, 2)
+    assert select_margin(far, float("inf")) == (0, 2)  # inf: the instruction's own best sample
+    # the winner is the best-mean row, not just any row past the margin: row 2 beats row 1 here
+    three = torch.tensor([[0.4, 0.5, 0.6], [0.9, 1.0, 1.1], [1.4, 1.5, 1.6]])
+    assert select_margin(three, 1.645) == (2, 2)
+    assert select_margin(torch.tensor([[0.1], [0.9]]), 1.0) == (0, 0)  # M = 1: no spread, no switch
+    assert select_margin(torch.tensor([[0.1], [0.9]]), 0.0) == (1, 0)
+    with pytest.raises(ValueError, match="z must be >= 0"):
+        select_margin(near, -1.0)

@@ -516,3 +516,27 @@ def test_rephrase_memory_sums_rephrase_scores_over_the_episode_and_resets_at_boo
     out = agent.infer(obs(seed=9))
     grid = _expected_grid(policy, 8, 4, 3)
     assert out["k"] == int(np.argmax(grid.mean(axis=1)))
+
+
+def test_rephrase_margin_keeps_the_instruction_unless_a_rephrase_is_clearly_better():
+    agent, policy, _ = make(k=4, m=3, policy=FakePolicy(scale=4.0), rephrase_margin=1.0)
+    agent.reset()
+    kept = switched = 0
+    for step in range(8):
+        out = agent.infer(obs(seed=step))
+        grid = _expected_grid(policy, step, 4, 3)
+        means = grid.mean(axis=1)
+        best = int(np.argmax(means))
+        sigma = np.sqrt(((grid - means[:, None]) ** 2).sum() / (4 * 2))  # naive pooled within-row std
+        k = best if means[best] - means[0] > 1.0 * sigma * np.sqrt(2 / 3) else 0
+        assert (out["k"], out["j"]) == (k, int(np.argmax(grid[k])))
+        kept += best != 0 and k == 0
+        switched += k != 0
+    assert kept > 0 and switched > 0  # the case exercises both branches of the rule
+
+
+def test_rephrase_rules_are_validated():
+    with pytest.raises(ValueError, match="rephrase_margin must be >= 0"):
+        VerifyConfig(rephrase_margin=-0.5)
+    with pytest.raises(ValueError, match="set only one of them"):
+        VerifyConfig(rephrase_margin=1.0, rephrase_memory=True)

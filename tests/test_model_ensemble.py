@@ -143,3 +143,14 @@ def test_score_combination_equals_the_mean_of_member_cosines(backbone: Backbone,
     assert load_verifier(tmp_path / "ens", combine="embeddings").combine == "embeddings"
     with pytest.raises(ValueError, match="combine rule"):
         VerifierEnsemble(backbone, members, CFG, combine="max")
+
+
+@pytest.mark.parametrize("combine", ["embeddings", "scores"])
+def test_one_image_under_k_instructions_equals_k_separate_encodings(backbone: Backbone, combine: str) -> None:
+    ens = VerifierEnsemble(backbone, heads(backbone, 2), CFG, combine=combine).eval()
+    images, _, _ = batch(b=1)
+    with torch.no_grad():
+        separate = torch.cat([ens.encode_context(images, [t]) for t in TASKS])
+        together = ens.encode_context_texts(images, TASKS)
+    assert together.shape == separate.shape == (3, ens.encode_context(images, TASKS[:1]).shape[1])
+    torch.testing.assert_close(together, separate, atol=1e-5, rtol=0)

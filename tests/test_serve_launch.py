@@ -20,6 +20,10 @@ def test_cli_arguments_parse_into_the_launch_config():
     )
     assert not cfg.rephrase_memory
     assert tyro.cli(LaunchConfig, args=["--policy", "p", "--rephrase-memory"]).rephrase_memory
+    assert cfg.rephrase_margin == 0.0
+    assert tyro.cli(LaunchConfig, args=["--policy", "p", "--rephrase-margin", "1.645"]).rephrase_margin == 1.645
+    assert cfg.score_text == "instruction"
+    assert tyro.cli(LaunchConfig, args=["--policy", "p", "--score-text", "rephrases"]).score_text == "rephrases"
     assert (cfg.policy, cfg.verifier, cfg.mode, cfg.port, cfg.host) == (
         "ckpt/p",
         "ckpt/v",
@@ -68,8 +72,11 @@ def test_served_verified_checkpoints_answer_the_stock_openpi_client(tmp_path):
         num_rephrases=1,
         num_samples=3,
         rephrase_cache=str(tmp_path / "cache"),
+        rephrase_margin=1.5,
+        score_text="rephrases",
     )
     agent = build_agent(cfg)
+    assert (agent.config.rephrase_margin, agent.config.score_text, agent.config.num_samples) == (1.5, "rephrases", 3)
     with start_server(agent, ServeConfig(port=0)) as handle:
         client = WebsocketClientPolicy(host="127.0.0.1", port=handle.port)
         meta = client.get_server_metadata()

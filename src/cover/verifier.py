@@ -630,6 +630,19 @@ class VerifierScoring:
         """context (B, D), actions (B, N, D) -> (B, N) cosine; also (D,), (N, D) -> (N,)."""
         return cosine_scores(context, actions)
 
+    def encode_context_texts(self, image: torch.Tensor, instructions: list[str]) -> torch.Tensor:
+        """One image (1, H, W, 3) uint8 under K instructions -> (K, D) contexts, the image tower run once."""
+        check_images(image)
+        if image.shape[0] != 1:
+            raise ValueError(f"encode_context_texts takes one image (1, H, W, 3), got {tuple(image.shape)}")
+        check_texts(instructions)
+        image_tokens, image_mask = self.backbone.encode_images(image)
+        text_tokens, text_mask = self.text_cache.lookup(self.backbone, instructions)
+        k = len(instructions)
+        return self.encode_context_features(
+            image_tokens.expand(k, *image_tokens.shape[1:]), image_mask.expand(k, -1), text_tokens, text_mask
+        )
+
     def forward(
         self,
         images: torch.Tensor,

@@ -6,6 +6,10 @@
   gaussian+verifier     RoboMonkey-style: Gaussian fitted to a few samples, draws verified
   base+cover            hierarchical verification over K rephrases × M samples (Alg. 2)
   base_rephrase+cover   the same on top of the instruction-augmented policy
+  base+cover_memory     base+cover with k* by the rephrase scores summed over the episode (`select_accumulated`)
+  base+cover_margin     base+cover that leaves the instruction only for a rephrase z = 1.645 standard errors
+                        better (`select_margin`)
+  base+cover_samples    K = 1: the verifier chooses among the instruction's own M samples
 
 Diagnostic rows (issue 9, "Diagnostics that bound the problem"; privileged, never deployable modes):
   oracle                among exactly the K×M candidates base+cover sees, the one nearest (RMSE) to the scripted
@@ -36,8 +40,17 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "base_rephrase+cover": ("inst_aug", "cover"),
     "oracle": ("base", "oracle"),  # diagnostic
     "base+cover_memory": ("base", "cover"),  # k* by the rephrase scores summed over the episode so far
+    "base+cover_margin": ("base", "cover"),  # leave the instruction only for a clearly better rephrase
+    "base+cover_samples": ("base", "cover"),  # K = 1: the verifier chooses among the instruction's M samples
+    "base+cover_consensus": ("base", "cover"),  # candidates scored against the mean context of the K phrasings
 }
-ROW_OPTIONS: dict[str, dict[str, Any]] = {"base+cover_memory": {"rephrase_memory": True}}  # VerifyConfig fields
+MARGIN_Z = 1.645  # one-sided 95 % normal quantile; fixed in advance, not tuned on any evaluation set
+ROW_OPTIONS: dict[str, dict[str, Any]] = {  # VerifyConfig fields
+    "base+cover_memory": {"rephrase_memory": True},
+    "base+cover_margin": {"rephrase_margin": MARGIN_Z},
+    "base+cover_samples": {"num_rephrases": 1},
+    "base+cover_consensus": {"score_text": "rephrases"},
+}
 REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}
 
 
@@ -107,8 +120,9 @@ class CoverAgents:
             source, k = FixedRephrases({instruction: [self.random_rephrase[instruction]]}), 2
         elif same_set_as_cover and instruction in self.fixed_rephrases:
             source = FixedRephrases({instruction: self.fixed_rephrases[instruction]})
-        cfg = VerifyConfig(mode=mode, num_rephrases=k, num_samples=self.num_samples, seed=seed, context_threads=1,
-                           rephrase_index=index, **ROW_OPTIONS.get(row, {}))
+        options = {"num_rephrases": k, **ROW_OPTIONS.get(row, {})}
+        cfg = VerifyConfig(mode=mode, num_samples=self.num_samples, seed=seed, context_threads=1,
+                           rephrase_index=index, **options)
         return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
 
 

@@ -21,6 +21,9 @@ ROW_LABELS = {
     "gaussian+verifier": "Gaussian + verifier (RoboMonkey-style)",
     "base+cover": "base + CoVer",
     "base+cover_memory": "base + CoVer, rephrase scores summed over the episode",
+    "base+cover_margin": "base + CoVer, a rephrase only when clearly better (z = 1.645)",
+    "base+cover_samples": "base + verifier over the instruction's M samples (K = 1)",
+    "base+cover_consensus": "base + CoVer, scored against the mean of the K phrasings",
     "base_rephrase+cover": "base (rephrase) + CoVer",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
 }

@@ -7,6 +7,7 @@ from cover.inference.selection import (
     select_accumulated,
     select_flat,
     select_hierarchical,
+    select_margin,
     select_softmax,
 )
 from cover.inference.verified import MODES, VERIFY_PRESETS, Mode, VerifiedPolicy, VerifyConfig
@@ -24,5 +25,6 @@ __all__ = [
     "select_flat",
     "select_accumulated",
     "select_hierarchical",
+    "select_margin",
     "select_softmax",
 ]

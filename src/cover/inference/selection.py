@@ -56,6 +56,33 @@ def select_accumulated(scores: torch.Tensor, totals: torch.Tensor | None) -> tup
     return k, _first_argmax(grid[k]), new
 
 
+def select_margin(scores: torch.Tensor, z: float) -> tuple[int, int]:
+    """Hierarchical selection that keeps the user's own instruction (row 0) unless a rephrase is clearly better.
+
+    k* = argmax_k S_k is taken only when S_{k*} - S_0 > z * sigma * sqrt(2 / M), sigma the pooled within-row
+    standard deviation of the scores (the standard error of a difference of two M-sample means); otherwise
+    k* = 0. Then j* = argmax_j s_{k*,j}. scores (K, M) -> (k*, j*).
+
+    Alg. 2 treats every rephrase alike, so under a noisy verifier k* changes from chunk to chunk and leaves a
+    phrasing the policy follows well for one whose higher mean is within the M samples' noise. z = 0 is
+    `select_hierarchical` (up to exact ties); z = inf keeps row 0 and verifies its M samples only. With M = 1
+    the spread is unknown, and any z > 0 keeps row 0."""
+    if not z >= 0:
+        raise ValueError(f"z must be >= 0 (0 = Alg. 2, inf = never leave the instruction), got {z!r}")
+    grid = _as_grid(scores)
+    means = grid.mean(dim=1)
+    k = _first_argmax(means)
+    if k != 0 and z > 0:
+        kk, m = grid.shape
+        if m < 2:
+            k = 0
+        else:
+            sigma = float(((grid - means[:, None]).pow(2).sum() / (kk * (m - 1))).sqrt())
+            if not float(means[k] - means[0]) > z * sigma * (2.0 / m) ** 0.5:
+                k = 0
+    return k, _first_argmax(grid[k])
+
+
 def select_flat(scores: torch.Tensor) -> tuple[int, int]:
     """Best-of-N over all K*M candidates, ignoring which rephrase produced them. (K, M) -> (k, j)."""
     grid = _as_grid(scores)

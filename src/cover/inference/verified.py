@@ -38,6 +38,7 @@ from cover.inference.selection import (
     select_accumulated,
     select_flat,
     select_hierarchical,
+    select_margin,
     select_softmax,
 )
 from cover.policies.base import IMAGE_KEY, ChunkPolicy, as_batch
@@ -47,6 +48,7 @@ logger = logging.getLogger(__name__)
 
 Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian", "base", "oracle"]
 MODES: tuple[str, ...] = get_args(Mode)
+ScoreText = Literal["instruction", "rephrases"]
 VERIFIED_MODES = frozenset({"cover", "flat", "gated", "softmax", "gaussian"})  # modes that need a verifier
 NOISE_KEY = "noise"  # optional (T, A) flow noise in an observation, honoured by mode "base"
 # Optional int in an observation: how many leading steps of the previously returned chunk the robot executed
@@ -75,6 +77,12 @@ class VerifyConfig:
     context_threads: int = 1  # torch intra-op threads of that worker on CPU (0 = torch's default)
     # mode "cover": k* by S_k summed over the episode's decisions so far (`select_accumulated`); False = Alg. 2
     rephrase_memory: bool = False
+    # mode "cover": leave the user's instruction (row 0) only for a rephrase whose mean score is z standard
+    # errors above it (`select_margin`); 0 = Alg. 2
+    rephrase_margin: float = 0.0
+    # what the candidates are scored against: "instruction" = the user's l' (paper §3.3); "rephrases" = the mean
+    # context of all K phrasings (l' and its rephrases), a prompt ensemble over the same image
+    score_text: ScoreText = "instruction"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -89,6 +97,12 @@ class VerifyConfig:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
         if self.context_threads < 0:
             raise ValueError(f"context_threads must be >= 0, got {self.context_threads}")
+        if self.score_text not in get_args(ScoreText):
+            raise ValueError(f"score_text must be one of {get_args(ScoreText)}, got {self.score_text!r}")
+        if not self.rephrase_margin >= 0:
+            raise ValueError(f"rephrase_margin must be >= 0 (a z-score; 0 = Alg. 2), got {self.rephrase_margin!r}")
+        if self.rephrase_margin > 0 and self.rephrase_memory:
+            raise ValueError("rephrase_margin and rephrase_memory are two rephrase rules; set only one of them")
         if not -1 <= self.rephrase_index < self.num_rephrases:
             raise ValueError(f"rephrase_index must be -1 (random) or in [0, {self.num_rephrases}), got {self.rephrase_index}")
 
@@ -338,11 +352,18 @@ class VerifiedPolicy:
         with torch.inference_mode():  # grad mode is thread-local
             if self._stream is not None:
                 with torch.cuda.stream(self._stream):
-                    ctx = self.verifier.encode_context(images, [instruction])
+                    ctx = self._encode_context(images, instruction)
                 self._stream.synchronize()
             else:
-                ctx = self.verifier.encode_context(images, [instruction])
+                ctx = self._encode_context(images, instruction)
         return ctx, start, time.perf_counter()
+
+    def _encode_context(self, images: torch.Tensor, instruction: str) -> torch.Tensor:
+        """(1, D) context the candidates are scored against (see `VerifyConfig.score_text`)."""
+        if self.config.score_text == "rephrases" and len(self.rephrases) > 1:
+            # the mean of K unit contexts: its cosine with a is proportional to the mean of the K cosines
+            return self.verifier.encode_context_texts(images, list(self.rephrases)).mean(0, keepdim=True)
+        return self.verifier.encode_context(images, [instruction])
 
     def _sample_and_context(
         self, images: torch.Tensor, states: torch.Tensor, instructions: list[str], prompt: str
@@ -474,6 +495,8 @@ class VerifiedPolicy:
         if self.config.rephrase_memory:
             k, j, self._rephrase_totals = select_accumulated(grid, self._rephrase_totals)
             return k, j
+        if self.config.rephrase_margin > 0:
+            return select_margin(grid, self.config.rephrase_margin)
         return select_hierarchical(grid)
 
     def _oracle(self, chunks: torch.Tensor, obs: dict[str, Any], start: float) -> dict[str, Any]:

@@ -6,7 +6,7 @@ import logging
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from cover.inference.verified import VERIFIED_MODES, Mode, VerifyConfig
+from cover.inference.verified import VERIFIED_MODES, Mode, ScoreText, VerifyConfig
 from cover.rephrase.vlm import VLMConfig, VLMRephraser
 from cover.serving.server import ServeConfig, serve
 from cover.serving.sessions import VerifiedSessions
@@ -31,6 +31,8 @@ class LaunchConfig:
     num_rephrases: int = 8  # K, the user's instruction included
     num_samples: int = 5  # M chunks per rephrase
     rephrase_memory: bool = False  # mode cover: k* by the rephrase scores summed over the episode so far
+    rephrase_margin: float = 0.0  # mode cover: leave the instruction only for a rephrase z std. errors better
+    score_text: ScoreText = "instruction"  # score against the instruction, or the mean of all K phrasings
     seed: int = 0  # candidate-noise seed
     device: str = "cpu"  # torch device of the policy and verifier ("cuda" on a GPU host)
     vlm_base_url: str | None = (
@@ -113,7 +115,8 @@ def build_agent(cfg: LaunchConfig) -> VerifiedSessions:
     )
     verify = VerifyConfig(
         mode=cfg.mode, num_rephrases=cfg.num_rephrases, num_samples=cfg.num_samples, seed=cfg.seed,
-        rephrase_memory=cfg.rephrase_memory,
+        rephrase_memory=cfg.rephrase_memory, rephrase_margin=cfg.rephrase_margin,
+        score_text=cfg.score_text,
     )
     return VerifiedSessions(policy, verifier, verify, VLMRephraser(vlm), boot_timeout_s=cfg.boot_timeout_s)
 
