@@ -31,21 +31,28 @@ def observation(policy: FlowPolicy, episode: int, step: int) -> dict:
     }
 
 
-def agents(policy, verifier, mode: str, n: int) -> list[VerifiedPolicy]:
+def agents(policy, verifier, mode: str, n: int, **options) -> list[VerifiedPolicy]:
     out = []
     for e in range(n):
-        cfg = VerifyConfig(mode=mode, num_rephrases=3, num_samples=4, seed=100 + e, gaussian_candidates=6)
+        cfg = VerifyConfig(mode=mode, num_rephrases=3, num_samples=4, seed=100 + e, gaussian_candidates=6, **options)
         a = VerifiedPolicy(policy, verifier if mode != "base" else None, cfg, rephrase_source=FixedRephrases(REPHRASES))
         a.reset()
         out.append(a)
     return out
 
 
-@pytest.mark.parametrize("mode", ["base", "random_rephrase", "gaussian", "cover", "flat", "softmax", "gated"])
-def test_infer_batch_matches_infer_per_episode(models, mode):
+CASES = [(m, {}) for m in ("base", "random_rephrase", "gaussian", "cover", "flat", "softmax", "gated")] + [
+    ("cover", {"score_text": "rephrases"}),
+    ("cover", {"rephrase_margin": 0.5}),
+    ("cover", {"rephrase_memory": True}),
+]
+
+
+@pytest.mark.parametrize(("mode", "options"), CASES, ids=[m + "".join(f"-{k}" for k in o) for m, o in CASES])
+def test_infer_batch_matches_infer_per_episode(models, mode, options):
     policy, verifier = models
     n, steps = 3, 3
-    alone, together = agents(policy, verifier, mode, n), agents(policy, verifier, mode, n)
+    alone, together = agents(policy, verifier, mode, n, **options), agents(policy, verifier, mode, n, **options)
     for t in range(steps):
         obs = [observation(policy, e, t) for e in range(n)]
         want = [a.infer(o) for a, o in zip(alone, obs)]
@@ -66,6 +73,9 @@ def test_infer_batch_rejects_mixed_agents(models):
     mixed = agents(policy, verifier, "cover", 1) + agents(policy, verifier, "flat", 1)
     with pytest.raises(ValueError, match="sharing one policy"):
         infer_batch(mixed, [observation(policy, e, 0) for e in range(2)])
+    texts = agents(policy, verifier, "cover", 1) + agents(policy, verifier, "cover", 1, score_text="rephrases")
+    with pytest.raises(ValueError, match="score_text"):
+        infer_batch(texts, [observation(policy, e, 0) for e in range(2)])
     with pytest.raises(ValueError, match="2 agents but 1 observations"):
         infer_batch(mixed, [observation(policy, 0, 0)])
 

@@ -556,9 +556,12 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
     if not agents:
         return []
     lead = agents[0]
-    shared = lambda a: (a.policy, a.verifier, a.config.mode, a.config.num_rephrases, a.config.num_samples)  # noqa: E731
+    shared = lambda a: (a.policy, a.verifier, a.config.mode, a.config.num_rephrases, a.config.num_samples,  # noqa: E731
+                        a.config.score_text)
     if any(not isinstance(a, VerifiedPolicy) or shared(a) != shared(lead) for a in agents):
-        raise ValueError("infer_batch needs VerifiedPolicy agents sharing one policy, verifier, mode, K and M")
+        raise ValueError(
+            "infer_batch needs VerifiedPolicy agents sharing one policy, verifier, mode, K, M and score_text"
+        )
     mode = lead.config.mode
     start = time.perf_counter()
     batch = [a._begin(obs) for a, obs in zip(agents, observations)]  # (images (1,H,W,3), states (1,S), prompt)
@@ -598,7 +601,10 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
         return [a._end(a._oracle(c, obs, start)) for a, c, obs in zip(agents, per_agent, observations)]
 
     verifier = lead.verifier
-    ctx = verifier.encode_context(torch.cat([im for im, _, _ in batch]), [p for _, _, p in batch])  # (N, D)
+    if lead.config.score_text == "rephrases":  # each agent's own phrasings: one image pass per agent
+        ctx = torch.cat([a._encode_context(im, p) for a, (im, _, p) in zip(agents, batch)])  # (N, D)
+    else:
+        ctx = verifier.encode_context(torch.cat([im for im, _, _ in batch]), [p for _, _, p in batch])  # (N, D)
     context_end = time.perf_counter()
     if mode == "gaussian":
         per_agent = [a._gaussian_draws(c) for a, c in zip(agents, per_agent)]  # (G, T, A) each
