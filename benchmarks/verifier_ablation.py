@@ -94,6 +94,9 @@ def main() -> None:
     ap.add_argument("--rephrased", type=int, default=None, help="override every row's samples under rephrases")
     ap.add_argument("--set-negatives", nargs="*", default=[], metavar="FIELD=VALUE",
                     help="override NegativesConfig fields of rows that use negatives, e.g. rank_weight=3 policy=16")
+    ap.add_argument("--extra-data", nargs="*", default=[], metavar="LEROBOT_ROOT",
+                    help="more training-mix datasets (e.g. policy-driven, expert-labelled: cover data generate "
+                         "--driver) added to the demo's training windows before the split")
     ap.add_argument("--closed-loop-episodes", type=int, default=0, help="> 0: rollouts per (row, task, seed)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threads", type=int, default=1)
@@ -112,7 +115,21 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     demo_cfg = json.loads((Path(args.demo) / "demo_config.json").read_text())
     split_cfg = DemoConfig(verifier_split=demo_cfg.get("verifier_split", "template"), seed=args.seed)
-    train, val = split_for_verifier(split_cfg, state.train)  # the demo's own split
+    windows = state.train
+    if args.extra_data:
+        from cover.data.lerobot import load_windows
+        from cover.data.windows import concat_windows
+        from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
+
+        extra = []
+        for root in args.extra_data:
+            part = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
+            # the training mix is combinatorial: a template the demo's data never drew has no bank rephrases
+            known = np.isin(np.asarray(part.tasks)[part.task_index], state.train.tasks)
+            print(f"{root}: {len(part)} windows, {int(known.sum())} of templates the demo's bank rephrases")
+            extra.append(part.subset(np.flatnonzero(known)))
+        windows = concat_windows([state.train, *extra])
+    train, val = split_for_verifier(split_cfg, windows)  # the demo's own split rule
     policy = load_policy(manifest, "base")
     results = []
     for name, settings in row_configs(args.rows):

@@ -54,7 +54,7 @@ def test_perturbed_rollouts_record_the_expert_command_not_the_executed_action():
     env = TabletopEnv("train", image_size=32)
     drift = {}
     for perturbation in (0.0, 0.02):
-        episode = rollout((11, 32, None, 0.0, perturbation, False))
+        episode = rollout((11, 32, None, 0.0, perturbation, False, "", 0.0))
         assert episode is not None  # the expert still succeeds under perturbation
         env.reset(seed=11, options={"task": "train"})
         replayed = [env.step(a)[0]["state"] for a in episode.actions[:-1]]
@@ -99,7 +99,7 @@ def test_scene_labels_leave_the_rollout_unchanged_and_hold_imagined_chunks():
     from cover.sim.objects import OBJECTS
 
     job = (5, 32, "redbull_on_plate", 0.0, 0.02)
-    plain, labelled = rollout((*job, False)), rollout((*job, True))
+    plain, labelled = rollout((*job, False, "", 0.0)), rollout((*job, True, "", 0.0))
     assert plain is not None and labelled is not None and plain.objects is None
     for name in ("images", "states", "actions", "keypoints", "positions"):
         np.testing.assert_array_equal(getattr(plain, name), getattr(labelled, name), err_msg=name)
@@ -140,3 +140,43 @@ def test_generated_scene_labels_round_trip_through_lerobot(tmp_path):
     assert OBJECTS_KEY not in read_meta(without.root).features
     plain = load_windows(without.root)
     assert plain.objects is None and plain.counterfactuals is None and plain.counterfactual_mask is None
+
+
+def test_driven_rollouts_execute_the_driver_and_record_the_expert_from_each_state(tmp_path):
+    """DAgger-style data: with driver share 1 every chunk is the driver policy's (replaying them reproduces the
+    recorded states), every frame's action is what a fresh expert resumed at that state commands, and the
+    episode is kept although the untrained driver fails."""
+    import torch
+
+    from cover.data.generate import _driver_chunk, generate_dataset, rollout
+    from cover.data.windows import ActionStats
+    from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+    from cover.sim.env import STATE_DIM, TabletopEnv
+    from cover.sim.expert import ScriptedExpert
+
+    torch.manual_seed(0)
+    cfg = POLICY_PRESETS["tiny"].replace(state_dim=STATE_DIM)
+    policy = FlowPolicy(cfg, ActionStats(np.zeros(7, np.float32), np.full(7, 0.02, np.float32)),
+                        ActionStats(np.zeros(STATE_DIM, np.float32), np.ones(STATE_DIM, np.float32)))
+    policy.save_pretrained(tmp_path / "driver")
+    episode = rollout((11, 32, None, 0.0, 0.0, False, str(tmp_path / "driver"), 1.0))
+    assert episode is not None  # kept: an untrained driver does not finish the task
+    env = TabletopEnv("train", image_size=32)
+    obs, _ = env.reset(seed=11, options={"task": "train"})
+    driver = FlowPolicy.from_pretrained(tmp_path / "driver")
+    label_replay_differs = False
+    for t in range(len(episode.actions)):
+        np.testing.assert_array_equal(obs["state"], episode.states[t])
+        expert = ScriptedExpert()
+        expert.resume(env)
+        np.testing.assert_allclose(episode.actions[t], expert.act(env), atol=1e-6)
+        if t % 4 == 0:
+            chunk = _driver_chunk(driver, obs, env.task.instruction, 11 * 997 + t)
+        label_replay_differs |= not np.allclose(chunk[t % 4], episode.actions[t], atol=1e-4)
+        obs, *_ = env.step(chunk[t % 4])
+    env.close()
+    assert label_replay_differs  # the recorded labels are not what was executed
+    with pytest.raises(ValueError, match="driver_share"):
+        generate_dataset(tmp_path / "d", 1, driver=tmp_path / "driver", driver_share=0.0)
+    with pytest.raises(FileNotFoundError, match="driver policy"):
+        generate_dataset(tmp_path / "d", 1, driver=tmp_path / "missing")

@@ -174,3 +174,29 @@ def test_split_by_template_shares_no_template_or_episode():
     assert val_templates and train_templates and not train_templates & val_templates
     assert not set(train.episode.tolist()) & set(val.episode.tolist())
     assert len(train) + len(val) == len(data)
+
+
+def test_concat_windows_merges_tasks_by_instruction_and_keeps_episodes_apart():
+    from cover.data.windows import concat_windows
+
+    data = make_synthetic(SyntheticConfig(episodes=12, seed=3))
+    a, b = data.subset(np.flatnonzero(data.episode < 6)), data.subset(np.flatnonzero(data.episode >= 6))
+    # b as an independent dataset: its own task order and episode ids from 0, as a second generated dataset has
+    order = list(reversed(b.tasks)) + ["an instruction no window uses"]
+    b = type(b)(**{**b._arrays(), "task_index": np.asarray([order.index(b.tasks[t]) for t in b.task_index]),
+                   "episode": b.episode - 6}, tasks=order)
+    merged = concat_windows([a, b])
+    assert len(merged) == len(a) + len(b) == len(data)
+    # every window keeps its own instruction, whatever the parts' task orders were
+    assert [merged.instruction(i) for i in range(len(merged))] == [data.instruction(i) for i in range(len(data))]
+    assert merged.tasks[: len(a.tasks)] == a.tasks and "an instruction no window uses" in merged.tasks
+    # b's episodes 0..5 were a's ids too: after the offset no id is shared, and each episode stays one id
+    ea, eb = merged.episode[: len(a)], merged.episode[len(a):]
+    assert not set(ea.tolist()) & set(eb.tolist())
+    assert len(np.unique(eb)) == len(np.unique(b.episode)) and eb.min() == a.episode.max() + 1
+    np.testing.assert_array_equal(merged.chunks, data.chunks)
+    labelled = type(a)(**a._arrays(), keypoints=np.zeros((len(a), 4), np.float32), tasks=a.tasks)
+    with pytest.raises(ValueError, match="same labels"):
+        concat_windows([labelled, b])  # keypoints in one part only
+    with pytest.raises(ValueError, match="at least one"):
+        concat_windows([])

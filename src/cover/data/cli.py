@@ -12,7 +12,7 @@ import tyro
 
 @dataclass(frozen=True)
 class GenerateConfig:
-    """Roll the scripted expert and write its successful episodes."""
+    """Roll the scripted expert (or a driver policy it labels) and write the episodes."""
 
     out: str  # dataset folder to create (must not exist unless --overwrite)
     episodes: int = 100  # successful episodes to write
@@ -26,6 +26,8 @@ class GenerateConfig:
     overwrite: bool = False  # replace an existing dataset at --out
     scene_labels: bool = True  # record every object's position and two counterfactual expert chunks per frame
     suite: Literal["tabletop", "simpler"] = "tabletop"  # the embedded MuJoCo suite, or SIMPLER scenes (needs MS_ASSET_DIR)
+    driver: str | None = None  # FlowPolicy checkpoint that executes a share of the chunks (expert-labelled, DAgger)
+    driver_share: float = 0.5  # with --driver: the share of chunks the driver executes
 
 
 def generate(argv: list[str]) -> None:

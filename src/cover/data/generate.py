@@ -91,8 +91,32 @@ def _env(image_size: int) -> Any:
 
 
 PERTURBED_SHARE = 1 / 3  # share of moving steps whose executed Δxyz is perturbed (`perturbation` > 0)
-# seed, image size, eval task id or None, noise, perturbation, scene labels (objects + counterfactuals)
-Job = tuple[int, int, str | None, float, float, bool]
+# seed, image size, eval task id or None, noise, perturbation, scene labels (objects + counterfactuals),
+# driver policy checkpoint or "" (none), share of chunks the driver executes
+Job = tuple[int, int, str | None, float, float, bool, str, float]
+_DRIVERS: dict[str, Any] = {}  # driver policy per checkpoint folder, one per process
+
+
+def _driver(path: str) -> Any:
+    if path not in _DRIVERS:
+        from cover.policies.flow import FlowPolicy
+
+        _DRIVERS[path] = FlowPolicy.from_pretrained(path)
+    return _DRIVERS[path]
+
+
+def _driver_chunk(policy: Any, obs: dict[str, Any], instruction: str, seed: int) -> np.ndarray:
+    """One sampled chunk (T, 7) of the driver policy from the current observation (seeded noise)."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    chunk = policy.sample_chunks(
+        torch.from_numpy(np.ascontiguousarray(obs["image"]))[None],
+        torch.from_numpy(np.asarray(obs["state"], dtype=np.float32))[None],
+        [instruction],
+        generator=gen,
+    )
+    return chunk[0].numpy().astype(np.float32)
 
 
 def counterfactual_tasks(task: Any, rng: np.random.Generator) -> list[Any]:
@@ -127,16 +151,25 @@ def counterfactual_tasks(task: Any, rng: np.random.Generator) -> list[Any]:
 
 def rollout(job: Job) -> Rollout | None:
     """Run the expert once: (episode seed, image size, eval task id or None, action noise, perturbation, scene
-    labels) -> Rollout, or None when the expert failed (the episode is then not written).
+    labels, driver, driver share) -> Rollout, or None when the expert failed (the episode is then not written).
 
     `perturbation` > 0 is DART-style noise injection (Laskey et al., 2017): the executed Δxyz gets Gaussian
     noise of that std (m) on a random `PERTURBED_SHARE` of the moving steps, while the recorded action stays
     the expert's command at the recorded state. The data then shows states off the expert's own path — a gripper a few centimetres beside
     the object — labelled with the correction, which a cloned policy needs once its own errors take it there.
+
+    A driver policy (DAgger-style relabelling, Ross et al., 2011) executes a seeded random `driver share` of
+    the chunks instead of the expert, so the data visits the states that policy reaches — its own near misses;
+    every frame is still labelled with the expert's action from that frame's state (`ScriptedExpert.resume`
+    takes over where the driver left the scene). Driven episodes are kept whether or not they succeed: their
+    labels are the expert's, not the driver's.
     """
     from cover.sim.expert import ScriptedExpert, imagine_chunk
 
-    seed, image_size, task_id, noise, perturbation, scene_labels = job
+    seed, image_size, task_id, noise, perturbation, scene_labels, driver_path, driver_share = job
+    driver = _driver(driver_path) if driver_path else None
+    driver_rng = np.random.default_rng([seed, 3])
+    driven_chunk: np.ndarray | None = None
     perturb_rng = np.random.default_rng([seed, 1])
     env = _env(image_size)
     expert = ScriptedExpert(noise=noise, seed=seed)
@@ -148,7 +181,14 @@ def rollout(job: Job) -> Rollout | None:
     images, states, actions, keypoints, positions = [], [], [], [], []
     objects, counterfactuals = [], []
     success = False
+    step = 0
     while True:
+        if driver is not None and step % DEFAULT_CHUNK == 0:  # a chunk boundary: who executes the next chunk
+            driven = driver_rng.random() < driver_share
+            driven_chunk = _driver_chunk(driver, obs, env.unwrapped.task.instruction, seed * 997 + step) if driven else None
+            expert.resume(env)  # the driver may have moved the scene on since the expert's last action
+        if driven_chunk is not None:
+            expert.resume(env)  # label = the expert's action from this state
         action = np.asarray(expert.act(env), dtype=np.float32)
         images.append(obs["image"])
         states.append(np.asarray(obs["state"], dtype=np.float32))
@@ -160,16 +200,17 @@ def rollout(job: Job) -> Rollout | None:
             counterfactuals.append(
                 [np.zeros((DEFAULT_CHUNK, 7), np.float32) if t is None else imagine_chunk(env, t, DEFAULT_CHUNK) for t in alternatives]
             )
-        executed = action
+        executed = action if driven_chunk is None else driven_chunk[step % DEFAULT_CHUNK]
         # gripper-only steps (close, open) stay exact; unperturbed steps let the expert reach its 4 mm tolerance
-        if perturbation > 0 and np.any(action[:3] != 0) and perturb_rng.random() < PERTURBED_SHARE:
+        if driven_chunk is None and perturbation > 0 and np.any(action[:3] != 0) and perturb_rng.random() < PERTURBED_SHARE:
             executed = action.copy()
             executed[:3] += perturb_rng.normal(0.0, perturbation, 3).astype(np.float32)
         obs, _, terminated, truncated, info = env.step(executed)
+        step += 1
         success = bool(info.get("success", False))
         if terminated or truncated:
             break
-    if not success:
+    if not success and driver is None:
         return None
     task = env.unwrapped.task
     labels = {}
@@ -192,12 +233,15 @@ def rollout(job: Job) -> Rollout | None:
     )
 
 
-def _jobs(seed: int, image_size: int, split: Split, noise: float, perturbation: float, scene_labels: bool) -> Iterator[Job]:
+def _jobs(
+    seed: int, image_size: int, split: Split, noise: float, perturbation: float, scene_labels: bool,
+    driver: str = "", driver_share: float = 0.0,
+) -> Iterator[Job]:
     eval_ids = _eval_task_ids() if split == "eval" else None
     i = 0
     while True:
         task_id = eval_ids[i % len(eval_ids)] if eval_ids else None
-        yield (seed * 1_000_003 + i, image_size, task_id, noise, perturbation, scene_labels)
+        yield (seed * 1_000_003 + i, image_size, task_id, noise, perturbation, scene_labels, driver, driver_share)
         i += 1
 
 
@@ -216,6 +260,8 @@ def generate_dataset(
     progress: Callable[[int], None] | None = None,
     scene_labels: bool = True,
     suite: Literal["tabletop", "simpler"] = "tabletop",
+    driver: str | Path | None = None,
+    driver_share: float = 0.5,
 ) -> GenerateSummary:
     """Write `episodes` successful expert episodes to a LeRobot v3.0 dataset at `out`.
 
@@ -228,11 +274,21 @@ def generate_dataset(
 
     `suite="simpler"` rolls SIMPLER scenes (`cover.sim.simpler.data`: training scenes or the SIMPLER tasks'
     episode configurations) instead of the embedded MuJoCo suite; no scene labels, no perturbation there.
+
+    `driver` (a FlowPolicy checkpoint folder) executes a `driver_share` of the chunks, every frame labelled by
+    the expert (`rollout`); driven episodes are written whether or not they succeed.
     """
     if suite == "simpler":
         if perturbation > 0:
             raise ValueError("perturbation is not supported for suite='simpler'; use expert_noise")
+        if driver is not None:
+            raise ValueError("a driver policy is not supported for suite='simpler'")
         scene_labels = False
+    if driver is not None:
+        if not Path(driver).is_dir():
+            raise FileNotFoundError(f"driver policy {driver} does not exist; pass a FlowPolicy checkpoint folder")
+        if not 0.0 < driver_share <= 1.0:
+            raise ValueError(f"driver_share must be in (0, 1], got {driver_share}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if split not in ("train", "eval"):
@@ -262,7 +318,9 @@ def generate_dataset(
 
             jobs, roll = simpler_jobs(seed, image_size, split, expert_noise), simpler_rollout
         else:
-            jobs, roll = _jobs(seed, image_size, split, expert_noise, perturbation, scene_labels), rollout
+            jobs = _jobs(seed, image_size, split, expert_noise, perturbation, scene_labels,
+                         str(driver) if driver is not None else "", driver_share if driver is not None else 0.0)
+            roll = rollout
         bounded = (next(jobs) for _ in range(max_attempts))
         results = pool.imap(roll, bounded, chunksize=1) if pool else map(roll, bounded)
         for result in results:

@@ -197,6 +197,43 @@ class WindowDataset:
         return cls(**arrays, tasks=tasks)
 
 
+def concat_windows(parts: list[WindowDataset]) -> WindowDataset:
+    """One WindowDataset from several (e.g. expert demos + policy-driven, expert-labelled episodes).
+
+    Tasks are merged by instruction (the first part's order, then new ones), task indices remapped to them, and
+    each part's episode ids offset past the previous parts' so no two episodes share an id (a split by episode
+    stays a split by episode). Every part must carry the same optional labels and array shapes."""
+    if not parts:
+        raise ValueError("concat_windows needs at least one WindowDataset")
+    names = set(parts[0]._arrays())
+    for i, part in enumerate(parts[1:], 1):
+        if set(part._arrays()) != names:
+            raise ValueError(
+                f"part {i} has arrays {sorted(set(part._arrays()))}, part 0 has {sorted(names)}: "
+                "every part must carry the same labels (generate them with the same scene_labels setting)"
+            )
+    tasks: list[str] = []
+    for part in parts:
+        tasks += [t for t in part.tasks if t not in tasks]
+    arrays: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    offset = 0
+    for part in parts:
+        remap = np.asarray([tasks.index(t) for t in part.tasks], dtype=np.int64)
+        for n, a in part._arrays().items():
+            if n == "task_index":
+                a = remap[a]
+            elif n == "episode":
+                a = a + offset
+            arrays[n].append(a)
+        if len(part):
+            offset = int(arrays["episode"][-1].max()) + 1
+    try:
+        merged = {n: np.concatenate(a) for n, a in arrays.items()}
+    except ValueError as e:
+        raise ValueError(f"the parts' array shapes differ ({e}); they need the same image size and window") from e
+    return WindowDataset(**merged, tasks=tasks)
+
+
 def build_windows(
     actions: np.ndarray, history: int, chunk: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
