@@ -1,0 +1,507 @@
+"""Inference contracts: the exact output and timing dicts of `infer`, what `reset()` clears, config bounds, the margin rule and the trace a `ScoreMonitor` keeps and writes."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import cover.inference.verified as verified
+from cover.inference.monitor import ScoreMonitor, StepScore
+from cover.inference.selection import reference_rmse, select_margin
+from cover.inference.verified import (
+    EXECUTED_KEY,
+    EXPERT_CHUNK_KEY,
+    MODES,
+    VERIFIED_MODES,
+    VerifiedPolicy,
+    VerifyConfig,
+    infer_batch,
+)
+from cover.rephrase.boot import FixedRephrases
+from test_infer_verified import ORIGINAL, REPHRASES, FakePolicy, FakeVerifier, obs
+
+TIMING_KEYS = {"policy_ms", "context_ms", "actions_ms", "overlap_ms", "overlap", "wait_ms", "total_ms", "verify_ms"}
+OUT_KEYS = {"actions", "rephrase", "k", "j", "scores", "score", "timing"}
+UNVERIFIED = ("base", "random_rephrase", "oracle")
+
+
+def agent_for(mode: str, policy=None, verifier=None, monitor=None, **cfg) -> VerifiedPolicy:
+    """K = 4 rephrases x M = 3 samples; a verifier only for the modes that need one."""
+    policy = policy or FakePolicy()
+    verifier = (verifier or FakeVerifier()) if mode in VERIFIED_MODES else None
+    config = VerifyConfig(mode=mode, num_rephrases=4, num_samples=3, **cfg)
+    return VerifiedPolicy(policy, verifier, config, rephrase_source=FixedRephrases(REPHRASES[1:]), monitor=monitor)
+
+
+def full_obs(seed: int = 0) -> dict:
+    """An observation every mode accepts (the oracle's privileged reference included; the others ignore it)."""
+    return {**obs(seed=seed), EXPERT_CHUNK_KEY: np.full((3, 2), 2.0, np.float32)}
+
+
+# ----------------------------------------------------------------------------------------------- infer outputs
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_infer_output_has_float32_arrays_python_scalars_and_the_same_timing_keys_in_every_mode(mode):
+    agent = agent_for(mode)
+    agent.reset()
+    for seed in range(2):
+        out = agent.infer(full_obs(seed))
+        assert set(out) == OUT_KEYS | ({"rmse"} if mode == "oracle" else set())
+        assert out["actions"].dtype == np.float32 and out["actions"].shape == (3, 2)
+        assert type(out["k"]) is int and type(out["j"]) is int
+        assert out["scores"].dtype == np.float32
+        if mode in UNVERIFIED:
+            assert out["scores"].shape == (0, 0) and out["score"] is None
+        else:
+            assert out["scores"].shape == ((1, 40) if mode == "gaussian" else (4, 3))
+            assert type(out["score"]) is float and out["score"] == float(out["scores"][out["k"], out["j"]])
+        if mode == "oracle":
+            assert out["rmse"].dtype == np.float32 and out["rmse"].shape == (4, 3)
+        t = out["timing"]
+        assert set(t) == TIMING_KEYS  # "_start" never leaks out
+        assert all(type(v) is float and math.isfinite(v) and v >= 0 for v in t.values())
+        assert 0.0 <= t["overlap"] <= 1.0 and t["overlap_ms"] <= t["context_ms"] + 1e-9
+        assert t["verify_ms"] == pytest.approx(t["total_ms"] - t["policy_ms"])
+        if mode in UNVERIFIED:  # no verifier ran: nothing to time but the policy
+            assert [t[key] for key in ("context_ms", "actions_ms", "overlap_ms", "overlap", "wait_ms")] == [0.0] * 5
+    agent.close()
+
+
+class ManualClock:
+    """Stands in for the `time` module of cover.inference.verified: time moves only when a fake component works."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def advance(self, ms: float) -> None:
+        self.now += ms / 1e3
+
+
+class ClockPolicy(FakePolicy):
+    """Every sample_chunks call takes 10 ms of the manual clock."""
+
+    def __init__(self, clock: ManualClock):
+        super().__init__()
+        self.clock = clock
+
+    def sample_chunks(self, images, states, instructions, noise=None, generator=None):
+        out = super().sample_chunks(images, states, instructions, noise, generator)
+        self.clock.advance(10.0)
+        return out
+
+
+class ClockVerifier(FakeVerifier):
+    """encode_context takes 3 ms, every encode_actions call 2 ms; the dot products are free."""
+
+    def __init__(self, clock: ManualClock):
+        super().__init__()
+        self.clock = clock
+
+    def encode_context(self, images, instructions):
+        out = super().encode_context(images, instructions)
+        self.clock.advance(3.0)
+        return out
+
+    def encode_actions(self, histories, chunks, history_mask, chunk_mask=None):
+        out = super().encode_actions(histories, chunks, history_mask, chunk_mask)
+        self.clock.advance(2.0)
+        return out
+
+
+def _ms(policy=0.0, context=0.0, actions=0.0, wait=0.0, **extra) -> dict[str, float]:
+    """Expected timing of a sequential (no worker) step in milliseconds: no overlap, verify = total - policy."""
+    total = policy + context + actions
+    return {"policy_ms": policy, "context_ms": context, "actions_ms": actions, "overlap_ms": 0.0, "overlap": 0.0,
+            "wait_ms": wait, "total_ms": total, "verify_ms": total - policy, **extra}
+
+
+SEARCH = _ms(policy=10.0, context=3.0, actions=2.0, wait=3.0)  # the context runs after the policy: all of it waited
+POLICY_ONLY = _ms(policy=10.0)
+
+
+@pytest.mark.parametrize(
+    ("mode", "cfg", "expected"),
+    [
+        ("cover", {}, SEARCH),
+        ("cover", {"rephrase_margin": 1.0}, SEARCH),
+        ("cover", {"rephrase_memory": True}, SEARCH),
+        ("flat", {}, SEARCH),
+        ("softmax", {}, SEARCH),
+        ("gaussian", {}, SEARCH),
+        ("gated", {"gate_threshold": -10.0}, SEARCH),  # confident: (1, 1) alone is scored
+        ("gated", {"gate_threshold": 10.0}, _ms(policy=10.0, context=3.0, actions=4.0, wait=3.0)),  # + the full grid
+        ("base", {}, POLICY_ONLY),
+        ("random_rephrase", {}, POLICY_ONLY),
+        ("oracle", {}, POLICY_ONLY),
+    ],
+)
+def test_timing_is_each_phase_of_the_step_in_milliseconds(monkeypatch, mode, cfg, expected):
+    clock = ManualClock()
+    monkeypatch.setattr(verified, "time", clock)
+    agent = agent_for(mode, ClockPolicy(clock), ClockVerifier(clock), concurrent_context=False, **cfg)
+    agent.reset()
+    for seed in range(2):
+        timing = agent.infer(full_obs(seed))["timing"]
+        assert set(timing) == set(expected)
+        for key, value in expected.items():
+            assert timing[key] == pytest.approx(value, abs=1e-6), key
+
+
+@pytest.mark.parametrize(
+    ("mode", "expected"),
+    [
+        ("cover", _ms(policy=10.0, context=3.0, actions=2.0, batch=2.0)),  # context after the policy, one call
+        ("gaussian", _ms(policy=10.0, context=3.0, actions=2.0, batch=2.0)),
+        ("base", _ms(policy=10.0, batch=2.0)),
+    ],
+)
+def test_lockstep_timing_is_that_of_the_whole_batched_call(monkeypatch, mode, expected):
+    clock = ManualClock()
+    monkeypatch.setattr(verified, "time", clock)
+    policy, verifier = ClockPolicy(clock), ClockVerifier(clock)
+    agents = [agent_for(mode, policy, verifier, concurrent_context=False, seed=s) for s in (0, 1)]
+    for a in agents:
+        a.reset()
+    outs = infer_batch(agents, [obs(seed=0), obs(seed=1)])
+    assert len(policy.calls) == 1
+    for out in outs:
+        assert set(out["timing"]) == set(expected)
+        for key, value in expected.items():
+            assert out["timing"][key] == pytest.approx(value, abs=1e-6), key
+    assert outs[0]["timing"] is not outs[1]["timing"]  # each episode owns its dict
+
+
+@pytest.mark.parametrize(
+    "noise",
+    [
+        np.full((3, 2), 0.1),  # float64
+        [[1, 2], [3, 4], [5, 6]],  # Python ints
+        np.full((3, 2), 0.5, np.float16),
+        torch.full((3, 2), 0.25, dtype=torch.float64),
+    ],
+)
+def test_request_noise_reaches_the_policy_as_float32_whatever_its_dtype(noise):
+    expected = np.asarray(noise, dtype=np.float32)
+    policy = FakePolicy()
+    agent = VerifiedPolicy(policy, None, VerifyConfig(mode="base"))
+    agent.reset()
+    out = agent.infer({**obs(), "noise": noise})
+    sent = policy.calls[0]["noise"]
+    assert sent.dtype == torch.float32 and tuple(sent.shape) == (1, 3, 2)
+    np.testing.assert_array_equal(sent[0].numpy(), expected)
+    np.testing.assert_array_equal(out["actions"], np.float32(0.5) * expected)  # level 0 + 0.5 * noise
+    # lockstep: one episode's own noise next to another's generator draw, still one float32 batch
+    policy = FakePolicy()
+    agents = [VerifiedPolicy(policy, None, VerifyConfig(mode="base", seed=s)) for s in (0, 1)]
+    for a in agents:
+        a.reset()
+    infer_batch(agents, [{**obs(), "noise": noise}, obs(seed=1)])
+    sent = policy.calls[0]["noise"]
+    assert sent.dtype == torch.float32 and tuple(sent.shape) == (2, 3, 2)
+    np.testing.assert_array_equal(sent[0].numpy(), expected)
+
+
+# ----------------------------------------------------------------------------------------------- episode state
+
+
+def test_reset_clears_the_episode_and_the_next_infer_boots_again():
+    monitor = ScoreMonitor()
+    policy, verifier = FakePolicy(), FakeVerifier()
+    agent = agent_for("cover", policy, verifier, monitor=monitor, concurrent_context=False)
+    assert agent.rephrases == [] and agent.boot_latency_s == 0.0 and type(agent.boot_latency_s) is float
+    agent.reset()
+    assert agent.rephrases == [] and policy.resets == 1
+    agent.infer(obs(seed=0))
+    agent.infer(obs(seed=1))
+    assert agent.rephrases == REPHRASES and verifier.cached == REPHRASES  # booted once for two steps
+    assert verifier.action_calls[-1]["hmask"].any()
+    agent.reset()
+    assert agent.rephrases == [] and policy.resets == 2  # the old episode's rephrases are gone
+    with pytest.raises(ValueError, match=EXECUTED_KEY):  # no chunk is pending after a reset
+        agent.infer({**obs(), EXECUTED_KEY: 1})
+    agent.infer(obs(seed=2))  # the same instruction, yet a new episode: boot runs again
+    assert verifier.cached == REPHRASES * 2 and agent.rephrases == REPHRASES
+    assert not verifier.action_calls[-1]["hmask"].any()  # and h_t starts empty
+    assert [(s.episode, s.step) for s in monitor.steps] == [(0, 0), (0, 1), (1, 0)]
+
+
+def test_reset_with_the_instruction_boots_at_once_and_records_the_boot_time():
+    agent = agent_for("cover", concurrent_context=False)
+    verifier = agent.verifier
+    agent.reset(ORIGINAL, obs())
+    assert agent.rephrases == REPHRASES and verifier.cached == REPHRASES
+    assert type(agent.boot_latency_s) is float and agent.boot_latency_s >= 0.0
+    agent.infer(obs())
+    assert verifier.cached == REPHRASES  # the first infer with that instruction does not boot again
+    base = VerifiedPolicy(FakePolicy(), None, VerifyConfig(mode="base"))
+    assert base.boot_latency_s == 0.0
+    base.reset(ORIGINAL)
+    assert base.rephrases == [ORIGINAL] and base.boot_latency_s == 0.0
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_rephrase_index_pins_that_rephrase_including_the_instruction_itself(index):
+    for seed in (0, 1, 2):
+        policy = FakePolicy()
+        agent = agent_for("random_rephrase", policy, rephrase_index=index, seed=seed)
+        for _ in range(2):  # every episode
+            agent.reset()
+            outs = [agent.infer(obs(seed=s)) for s in range(3)]
+            assert {(o["k"], o["rephrase"]) for o in outs} == {(index, REPHRASES[index])}
+        assert all(c["instructions"] == [REPHRASES[index]] for c in policy.calls)
+
+
+def test_random_rephrase_without_an_index_never_uses_the_instruction_itself():
+    picks = set()
+    for seed in range(8):
+        agent = agent_for("random_rephrase", seed=seed)
+        agent.reset()
+        picks |= {agent.infer(obs(seed=s))["k"] for s in range(2)}
+    assert picks <= {1, 2, 3} and len(picks) > 1
+
+
+# ----------------------------------------------------------------------------------------------- config
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        {"num_rephrases": 1, "num_samples": 1},
+        {"gaussian_fit_samples": 2, "gaussian_candidates": 1},
+        {"temperature": 1e-9},
+        {"context_threads": 0},
+        {"rephrase_margin": 0.0, "rephrase_memory": True},
+        {"rephrase_index": -1},
+        {"num_rephrases": 3, "rephrase_index": 0},
+        {"num_rephrases": 3, "rephrase_index": 2},
+    ],
+)
+def test_config_accepts_its_boundary_values(cfg):
+    VerifyConfig(**cfg)
+    VerifyConfig(mode="gaussian", **cfg)
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        {"num_rephrases": 0},
+        {"num_samples": 0},
+        {"gaussian_fit_samples": 1},
+        {"gaussian_candidates": 0},
+        {"temperature": 0.0},
+        {"temperature": float("nan")},
+        {"context_threads": -1},
+        {"rephrase_margin": float("nan")},
+        {"num_rephrases": 3, "rephrase_index": -2},
+        {"num_rephrases": 3, "rephrase_index": 3},
+    ],
+)
+def test_config_rejects_values_past_its_bounds(cfg):
+    with pytest.raises(ValueError):
+        VerifyConfig(**cfg)
+
+
+def test_num_candidates_is_what_one_chunk_boundary_samples():
+    sizes = {"num_rephrases": 3, "num_samples": 2, "gaussian_fit_samples": 4}
+    expected = {"cover": 6, "flat": 6, "gated": 6, "softmax": 6, "oracle": 6, "gaussian": 4, "base": 1,
+                "random_rephrase": 1}
+    assert {m: VerifyConfig(mode=m, **sizes).num_candidates for m in MODES} == expected
+
+
+def test_gaussian_mode_with_one_candidate_verifies_that_single_draw():
+    agent = agent_for("gaussian", gaussian_fit_samples=2, gaussian_candidates=1, concurrent_context=False)
+    policy, verifier = agent.policy, agent.verifier
+    agent.reset()
+    out = agent.infer(obs())
+    assert policy.calls[0]["n"] == 2 and out["scores"].shape == (1, 1) and (out["k"], out["j"]) == (0, 0)
+    drawn = verifier.action_calls[0]["chunks"]
+    assert drawn.shape[0] == 1 and np.array_equal(out["actions"], drawn[0].numpy())
+
+
+# ----------------------------------------------------------------------------------------------- selection
+
+
+def _naive_margin(grid: np.ndarray, z: float) -> tuple[int, int]:
+    """select_margin's docstring, written out: switch to the best-mean row only past z standard errors."""
+    kk, m = grid.shape
+    means = grid.mean(axis=1)
+    k = int(np.argmax(means))
+    if k != 0 and z > 0:
+        if m == 1:
+            k = 0
+        else:
+            sigma = math.sqrt(float(((grid - means[:, None]) ** 2).sum()) / (kk * (m - 1)))
+            if not means[k] - means[0] > z * sigma * math.sqrt(2.0 / m):
+                k = 0
+    return k, int(np.argmax(grid[k]))
+
+
+def test_margin_with_two_samples_uses_their_pooled_spread():
+    # deviations +-0.05 in both rows: sigma = sqrt(4 * 0.0025 / (2 * (2 - 1))) = 0.0707 = the standard error (M = 2)
+    grid = torch.tensor([[0.1, 0.2], [0.9, 1.0]])  # row 1 is 0.8 above row 0: 11.3 standard errors
+    assert select_margin(grid, 1.0) == (1, 1)
+    assert select_margin(grid, 11.0) == (1, 1)  # 0.8 > 11 * 0.0707 = 0.778
+    assert select_margin(grid, 12.0) == (0, 1)  # 0.8 < 12 * 0.0707 = 0.849
+    assert select_margin(torch.tensor([[0.1, 0.2], [0.15, 0.25]]), 1.0) == (0, 1)  # 0.05 < 0.0707
+
+
+def test_margin_matches_a_naive_reference_on_random_grids():
+    rng = np.random.default_rng(0)
+    branches = {m: set() for m in (1, 2, 3, 6)}
+    for _ in range(12):
+        for kk in (1, 2, 3, 5):
+            for m in branches:
+                grid = rng.normal(size=(kk, m)) * 0.1 + rng.normal(size=(kk, 1)) * 0.1
+                for z in (0.0, 0.5, 1.0, 3.0, math.inf):
+                    expected = _naive_margin(grid, z)
+                    assert select_margin(torch.from_numpy(grid), z) == expected, (grid, z)
+                    if z > 0 and int(np.argmax(grid.mean(axis=1))) != 0:
+                        branches[m].add(expected[0] != 0)  # True: switched, False: kept row 0
+    assert branches[1] == {False} and all(branches[m] == {True, False} for m in (2, 3, 6))
+
+
+@pytest.mark.parametrize(
+    "as_ref",
+    [
+        lambda r: torch.tensor(r, dtype=torch.float64),
+        lambda r: torch.tensor(r, dtype=torch.float32),
+        lambda r: torch.tensor(r, dtype=torch.float16),
+        lambda r: torch.tensor(r, dtype=torch.int64),
+        lambda r: torch.tensor(r, dtype=torch.bool),
+        lambda r: np.asarray(r, dtype=np.float32),
+        lambda r: r.tolist(),
+    ],
+    ids=["float64", "float32", "float16", "int64", "bool", "numpy", "list"],
+)
+def test_reference_rmse_computes_in_float64_for_any_real_reference(as_ref):
+    chunks = torch.tensor([[[0.0, 1.0], [1.0, 1.0]], [[2.0, 0.0], [0.5, 1.0]], [[0.25, 0.75], [3.0, -1.0]]])
+    ref = np.array([[1.0, 0.0], [1.0, 1.0]])  # 0/1 entries: every dtype holds them exactly
+    naive = [math.sqrt(sum((c[t][a] - ref[t][a]) ** 2 for t in range(2) for a in range(2)) / 4) for c in chunks.tolist()]
+    out = reference_rmse(chunks, as_ref(ref))
+    assert out.dtype == torch.float64 and out.device.type == "cpu" and tuple(out.shape) == (3,)
+    np.testing.assert_allclose(out.numpy(), naive, rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------- monitor
+
+
+def test_monitor_episode_returns_the_steps_of_the_requested_episode():
+    monitor = ScoreMonitor()
+    for e in range(3):
+        monitor.new_episode()
+        for s in range(e + 1):
+            monitor.record([[float(10 * e + s)]], 0, 0, f"episode {e}")
+    assert [s.selected for s in monitor.episode(0)] == [0.0]
+    assert [s.selected for s in monitor.episode(1)] == [10.0, 11.0]
+    assert [s.selected for s in monitor.episode(2)] == [20.0, 21.0, 22.0] and monitor.episode() == monitor.episode(2)
+    assert monitor.episode(7) == [] and monitor.episode(-1) == []
+    assert [(s.episode, s.step) for s in monitor.steps] == [(0, 0), (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)]
+
+
+def test_monitor_record_keeps_the_given_selected_score_and_excludes_unscored_cells():
+    monitor = ScoreMonitor(threshold=0.8)
+    grid = [[0.25, np.nan, 0.5], [0.75, 0.125, np.nan]]  # dyadic values: every mean below is exact
+    first = monitor.record(grid, np.int64(1), np.int64(1), "r", selected=0.3)
+    assert first == StepScore(episode=0, step=0, selected=0.3, best=0.75, mean=0.40625, k=1, j=1, rephrase="r",
+                              low_confidence=True)
+    assert type(first.k) is int and type(first.j) is int
+    second = monitor.record(grid, 0, 2, "s")  # no selected score given: the grid's (k, j) cell
+    assert second == StepScore(episode=0, step=1, selected=0.5, best=0.75, mean=0.40625, k=0, j=2, rephrase="s",
+                               low_confidence=True)
+    assert ScoreMonitor(threshold=0.75).record(grid, 0, 0, "t").low_confidence is False  # best == threshold
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float16])
+def test_monitor_statistics_of_a_low_precision_grid_are_float64(dtype):
+    grid = np.random.default_rng(0).uniform(-1, 1, (8, 5)).astype(dtype)  # the agent hands over float32 grids
+    values = [float(v) for v in grid.ravel()]
+    exact = math.fsum(values) / len(values)
+    assert abs(float(grid.mean()) - exact) > 1e-9  # the case tells low-precision accumulation from float64
+    entry = ScoreMonitor().record(grid, 3, 4, "r")
+    assert entry.mean == pytest.approx(exact, rel=1e-12, abs=1e-15)
+    assert entry.best == max(values) and entry.selected == float(grid[3, 4])
+
+
+def _naive_slope(ys: list[float]) -> float:
+    n = len(ys)
+    xm, ym = (n - 1) / 2, sum(ys) / n
+    return sum((x - xm) * (y - ym) for x, y in enumerate(ys)) / sum((x - xm) ** 2 for x in range(n))
+
+
+def test_monitor_trend_is_the_least_squares_slope_of_the_last_five_steps_by_default():
+    series = [5.0, 0.0, 1.0, 3.0, 2.0, 4.0, 4.5]
+    monitor = ScoreMonitor()
+    for y in series:
+        monitor.record([[y, -9.0]], 0, 0, "r")
+    assert _naive_slope(series[-5:]) != pytest.approx(_naive_slope(series[-6:]))  # the window matters here
+    assert monitor.trend() == pytest.approx(_naive_slope(series[-5:]), abs=1e-12)
+    for window in (2, 3, 6, 100):
+        assert monitor.trend(window) == pytest.approx(_naive_slope(series[-window:]), abs=1e-12)
+
+
+def test_monitor_trend_needs_two_steps_of_the_current_episode():
+    monitor = ScoreMonitor()
+    assert math.isnan(monitor.trend())
+    for y in (0.1, 0.2, 0.3):
+        monitor.record([[y]], 0, 0, "r")
+    monitor.new_episode()  # the previous episode's steps do not count
+    assert math.isnan(monitor.trend())
+    monitor.record([[0.9]], 0, 0, "r")
+    assert math.isnan(monitor.trend())
+    monitor.record([[0.5]], 0, 0, "r")
+    assert monitor.trend() == pytest.approx(-0.4, abs=1e-12)  # two steps: their difference
+
+
+def test_save_json_writes_exactly_this_text_creating_missing_folders(tmp_path):
+    monitor = ScoreMonitor(threshold=0.5)
+    monitor.record([[0.25, 0.75]], 0, 1, "café")
+    target = tmp_path / "runs" / "episode" / "trace.json"  # two missing levels
+    assert monitor.save_json(str(target)) == target
+    expected = (
+        '{\n "threshold": 0.5,\n "steps": [\n  {\n   "episode": 0,\n   "step": 0,\n   "selected": 0.75,\n'
+        '   "best": 0.75,\n   "mean": 0.5,\n   "k": 0,\n   "j": 1,\n   "rephrase": "caf\\u00e9",\n'
+        '   "low_confidence": false\n  }\n ]\n}'
+    )
+    assert target.read_bytes() == expected.encode("ascii")
+    assert ScoreMonitor().save_json(target).read_text() == '{\n "threshold": 0.0,\n "steps": []\n}'  # replaced
+    assert sorted(os.listdir(target.parent)) == ["trace.json"]
+
+
+def test_save_json_renames_a_hidden_tmp_file_from_beside_the_target(tmp_path, monkeypatch):
+    moves: list[tuple[Path, Path]] = []
+    real_replace = os.replace
+
+    def spy(src, dst):
+        moves.append((Path(src), Path(dst)))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", spy)
+    monitor = ScoreMonitor()
+    monitor.record([[0.5]], 0, 0, "r")
+    target = tmp_path / "trace.json"
+    monitor.save_json(target)
+    [(src, dst)] = moves
+    assert dst == target and src.parent == target.parent and not src.exists()
+    assert src.name.startswith(".trace.json.") and src.name.endswith(".tmp") and len(src.name) > len(".trace.json..tmp")
+    assert sorted(os.listdir(tmp_path)) == ["trace.json"]
+
+
+def test_save_json_that_fails_keeps_the_old_file_and_leaves_no_tmp_file(tmp_path):
+    target = tmp_path / "trace.json"
+    good = ScoreMonitor()
+    good.record([[0.5]], 0, 0, "r")
+    before = good.save_json(target).read_bytes()
+    bad = ScoreMonitor()
+    bad.record([[0.5]], 0, 0, object())  # type: ignore[arg-type]  # not JSON-serialisable
+    with pytest.raises(TypeError):
+        bad.save_json(target)
+    assert target.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["trace.json"]

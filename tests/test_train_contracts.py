@@ -1,0 +1,524 @@
+"""Trainer contracts: metrics sinks line by line, what saves leave on disk, device resolution, and input tensors."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from cover.data.augment import rephrase_pairs
+from cover.data.features import FeatureCache, FeatureCacheConfig, TokenTable
+from cover.data.synthetic import SyntheticConfig, make_synthetic, rephrase_bank
+from cover.data.windows import WindowDataset
+from cover.training import checkpoint as ckpt
+from cover.training import distributed, trainer
+from cover.training.config import TrainConfig
+from cover.training.inputs import ActionTensors, ContextSource
+from cover.training.trainer import PairSampler, save_privileged, train_verifier
+from cover.types import ActionSpec
+from cover.verifier import CheckpointError, Verifier, VerifierHead, read_checkpoint
+from tiny_backbone import TinyBackbone, tiny_backbones
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+# a device other than the CPU that needs no accelerator: tensors placed there show where they went
+META = torch.device("meta")
+TRAIN_KEYS = ["loss", "top1_context_to_action", "top1_action_to_context", "logit_scale", "lr", "grad_norm"]
+
+
+def _cfg(tmp_path, **overrides) -> TrainConfig:
+    base = dict(
+        steps=2, batch_size=16, micro_batch_size=4, interrupt_at=0, checkpoint_every=0, tensorboard=False,
+        cache=FeatureCacheConfig(root=str(tmp_path / "cache")), device="cpu",
+    )  # fmt: skip
+    base.update(overrides)
+    return TrainConfig.preset("debug", **base)
+
+
+def _lines(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def _naive_lr(step: int, cfg: TrainConfig) -> float:
+    """Warmup to lr over warmup_steps (step is 0-based), then cosine to lr * min_lr_ratio at cfg.steps."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    t = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+    low = cfg.lr * cfg.min_lr_ratio
+    return low + (cfg.lr - low) * (1 + math.cos(math.pi * t)) / 2
+
+
+def _hand_windows(n: int = 4, history: int = 2, chunk: int = 3, dim: int = 2) -> WindowDataset:
+    """n windows whose every value says where it came from: histories[i, c, a] = 100 i + 10 c + a (float64)."""
+    i, c, a = np.meshgrid(np.arange(n), np.arange(history), np.arange(dim), indexing="ij")
+    histories = (100.0 * i + 10.0 * c + a).astype(np.float64)
+    i, t, a = np.meshgrid(np.arange(n), np.arange(chunk), np.arange(dim), indexing="ij")
+    chunks = (-100.0 * i - 10.0 * t - a).astype(np.float64)
+    images = (np.arange(n * 2 * 2 * 3) % 251).astype(np.uint8).reshape(n, 2, 2, 3)
+    history_mask = np.arange(history)[None, :] >= (np.arange(n) % (history + 1))[:, None]
+    chunk_mask = np.arange(chunk)[None, :] < (chunk - np.arange(n) % chunk)[:, None]
+    return WindowDataset(
+        images=images, states=np.zeros((n, 3), np.float32), histories=histories, history_mask=history_mask,
+        chunks=chunks, chunk_mask=chunk_mask, task_index=np.zeros(n, np.int64), episode=np.arange(n),
+        timestep=np.zeros(n, np.int64), tasks=["push the block"],
+    )  # fmt: skip
+
+
+# -- device and action layout ------------------------------------------------------------------------------------
+def test_device_resolution_follows_the_config_and_the_local_rank(monkeypatch):
+    world = distributed.World(rank=1, size=2, local_rank=1)
+    for visible in (False, True):
+        monkeypatch.setattr(torch.cuda, "is_available", lambda visible=visible: visible)
+        assert trainer._device(TrainConfig(device="cpu"), world) == torch.device("cpu")
+        expected = torch.device("cuda", 1) if visible else torch.device("cpu")
+        assert trainer._device(TrainConfig(device="auto"), world) == expected
+    assert trainer._device(TrainConfig(device="cuda"), world) == torch.device("cuda", 1)
+    assert trainer._device(TrainConfig(device="cuda"), distributed.World()) == torch.device("cuda", 0)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(RuntimeError, match="no CUDA device"):
+        trainer._device(TrainConfig(device="cuda"), world)
+
+
+def test_the_action_layout_is_taken_from_the_data(tmp_path):
+    data = _hand_windows(history=2, chunk=3, dim=5)
+    cfg = TrainConfig.preset("debug")
+    assert cfg.verifier.actions != ActionSpec(dim=5, history=2, chunk=3)
+    resolved = trainer._resolve_actions(cfg, data)
+    assert resolved.verifier.actions == ActionSpec(dim=5, history=2, chunk=3)
+    unchanged = dataclasses.replace(resolved.verifier, actions=cfg.verifier.actions)
+    assert unchanged == cfg.verifier  # only the layout changed
+    assert trainer._resolve_actions(resolved, data) is resolved  # already matching: the config as given
+    # end to end: a run on windows of 3 past and 2 future steps saves a verifier built for that layout
+    synthetic = make_synthetic(
+        SyntheticConfig(episodes=4, episode_length=8, image_size=32, history=3, chunk=2)
+    )
+    with tiny_backbones():
+        result = train_verifier(_cfg(tmp_path, steps=1), synthetic, None, None, tmp_path / "run")
+        saved = Verifier.from_pretrained(result.verifier_dir)
+    assert saved.config.actions == ActionSpec(dim=synthetic.action_dim, history=3, chunk=2)
+
+
+# -- the tensors the head gets ---------------------------------------------------------------------------------
+def test_action_tensors_hold_the_dataset_windows_as_float_and_bool():
+    data = _hand_windows()
+    actions = ActionTensors.of(data, torch.device("cpu"))
+    torch.testing.assert_close(
+        actions.histories, torch.tensor(data.histories, dtype=torch.float32), rtol=0, atol=0
+    )
+    torch.testing.assert_close(actions.chunks, torch.tensor(data.chunks, dtype=torch.float32), rtol=0, atol=0)
+    assert actions.history_mask.dtype == torch.bool and actions.chunk_mask.dtype == torch.bool
+    assert actions.history_mask.tolist() == data.history_mask.tolist()
+    assert actions.chunk_mask.tolist() == data.chunk_mask.tolist()
+    histories, chunks, history_mask, chunk_mask = actions.rows(torch.tensor([2, 0]))  # encode_actions' order
+    assert histories[0, 1, 1].item() == 211.0 and histories[1, 0, 0].item() == 0.0
+    assert chunks[0, 2, 1].item() == -221.0
+    assert history_mask.tolist() == data.history_mask[[2, 0]].tolist()
+    assert chunk_mask.tolist() == data.chunk_mask[[2, 0]].tolist()
+
+
+def test_action_tensors_move_every_field_to_the_training_device():
+    on_device = ActionTensors.of(_hand_windows(), META)
+    fields = dataclasses.asdict(on_device)
+    assert {k: v.device for k, v in fields.items()} == {k: META for k in fields}
+    assert on_device.histories.dtype == torch.float32 and on_device.chunk_mask.dtype == torch.bool
+
+
+def _hand_cache(n: int, with_images: bool = True) -> FeatureCache:
+    """Image row i holds tokens i + [0, 0.5, ...]; text row r holds -(r + 1); masks say how many tokens are real."""
+    image_tokens = (np.arange(n)[:, None, None] + 0.5 * np.arange(6).reshape(1, 2, 3)).astype(np.float16)
+    image_mask = np.array([[True, i % 2 == 0] for i in range(n)])
+    text_tokens = -(np.arange(3)[:, None, None] + 1 + np.zeros((1, 2, 4))).astype(np.float16)
+    text_mask = np.array([[True, False], [True, True], [True, False]])
+    return FeatureCache(
+        images=TokenTable(image_tokens, image_mask, Path("img")) if with_images else None,
+        texts=TokenTable(text_tokens, text_mask, Path("txt")),
+        text_index={"go left": 0, "pick it up": 1, "stop": 2},
+    )
+
+
+class RecordingBackbone:
+    """The towers' interface: records what it is given, returns tokens that name the frame or string it saw."""
+
+    def __init__(self) -> None:
+        self.frames: list[torch.Tensor] = []
+        self.texts: list[list[str]] = []
+
+    def encode_images(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        self.frames.append(frames)
+        tokens = frames.float().flatten(1)[:, None, :]  # (B, 1, 12)
+        return tokens, torch.ones(tokens.shape[:2], dtype=torch.bool, device=frames.device)
+
+    def encode_texts(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        self.texts.append(list(texts))
+        tokens = torch.tensor([[[float(len(t))]] for t in texts])
+        return tokens, torch.ones(len(texts), 1, dtype=torch.bool)
+
+
+def test_context_source_gathers_cached_rows_and_instructions():
+    data = _hand_windows()
+    cache = _hand_cache(len(data))
+    image, image_mask, text, text_mask = ContextSource(data, torch.device("cpu"), None, cache).context(
+        np.array([3, 1, 3]), ["stop", "go left", "pick it up"]
+    )
+    offsets = 0.5 * torch.arange(6.0).reshape(1, 2, 3)
+    expected_image = torch.tensor([3.0, 1.0, 3.0])[:, None, None] + offsets
+    torch.testing.assert_close(image, expected_image, rtol=0, atol=0)
+    assert image_mask.tolist() == [[True, False], [True, False], [True, False]]
+    torch.testing.assert_close(
+        text, -torch.tensor([3.0, 1.0, 2.0])[:, None, None].expand(3, 2, 4), rtol=0, atol=0
+    )
+    assert text_mask.tolist() == [[True, False], [True, False], [True, True]]
+    assert image.dtype == text.dtype == torch.float32 and image_mask.dtype == text_mask.dtype == torch.bool
+    with pytest.raises(KeyError, match="not in the text cache"):
+        ContextSource(data, torch.device("cpu"), None, cache).context(np.array([0]), ["jump"])
+    with pytest.raises(ValueError, match="needs a feature cache, a backbone"):
+        ContextSource(data, torch.device("cpu"))
+
+
+def test_context_source_encodes_frames_and_strings_with_the_backbone():
+    data = _hand_windows()
+    backbone = RecordingBackbone()
+    rows = np.array([2, 0])
+    image, image_mask, text, text_mask = ContextSource(data, torch.device("cpu"), backbone, None).context(
+        rows, ["stop", "go left"]
+    )
+    assert len(backbone.frames) == 1 and backbone.frames[0].dtype == torch.uint8
+    assert torch.equal(backbone.frames[0], torch.from_numpy(data.images[rows]))  # the rows' frames, as stored
+    torch.testing.assert_close(image, torch.from_numpy(data.images[rows]).float().reshape(2, 1, 12))
+    assert backbone.texts == [["stop", "go left"]] and text[:, 0, 0].tolist() == [4.0, 7.0]
+    # frames from the tower, instructions from the cache (end-to-end mode)
+    backbone = RecordingBackbone()
+    mixed = ContextSource(data, torch.device("cpu"), backbone, _hand_cache(len(data), with_images=False))
+    _, _, text, text_mask = mixed.context(rows, ["pick it up", "stop"])
+    assert len(backbone.frames) == 1 and backbone.texts == []
+    assert text[:, 0, 0].tolist() == [-2.0, -3.0] and text_mask.tolist() == [[True, True], [True, False]]
+
+
+def test_context_source_returns_every_input_on_its_device():
+    data = _hand_windows()
+    rows, texts = np.array([1, 2]), ["stop", "go left"]
+    cached = ContextSource(data, META, None, _hand_cache(len(data))).context(rows, texts)
+    assert [t.device for t in cached] == [META] * 4
+    backbone = RecordingBackbone()
+    mixed = ContextSource(data, META, backbone, _hand_cache(len(data), with_images=False)).context(
+        rows, texts
+    )
+    assert backbone.frames[0].device == META  # the frames go to the device before the tower sees them
+    assert [t.device for t in mixed] == [META] * 4
+
+
+# -- one training step -----------------------------------------------------------------------------------------
+def _naive_sigmoid(
+    ctx: torch.Tensor, act: torch.Tensor, scale: float, bias: float, windows: np.ndarray
+) -> float:
+    """SigLIP pair by pair: label +1 for the same window (its rephrases included), -1 otherwise; sum / B."""
+    total = 0.0
+    for i in range(len(ctx)):
+        for j in range(len(act)):
+            label = 1.0 if windows[i] == windows[j] else -1.0
+            z = label * (scale * float(ctx[i] @ act[j]) + bias)
+            total += math.log1p(math.exp(-z))
+    return total / len(ctx)
+
+
+def _naive_top1(ctx: torch.Tensor, act: torch.Tensor, windows: np.ndarray) -> tuple[float, float]:
+    """Row i's best action (and action j's best context) is a hit when it belongs to the same window."""
+    n = len(ctx)
+    sims = [[float(ctx[i] @ act[j]) for j in range(n)] for i in range(n)]
+    f2a = sum(windows[max(range(n), key=lambda j: sims[i][j])] == windows[i] for i in range(n)) / n
+    a2f = sum(windows[max(range(n), key=lambda i: sims[i][j])] == windows[j] for j in range(n)) / n
+    return f2a, a2f
+
+
+@pytest.mark.parametrize("loss", ["info_nce", "sigmoid"])
+def test_step_metrics_match_a_naive_loss_and_top1_of_the_batch(tmp_path, tiny_split, monkeypatch, loss):
+    train, _ = tiny_split
+    bank = rephrase_bank()
+    seen: list[dict] = []
+    name = "sigmoid_loss" if loss == "sigmoid" else "info_nce"
+    real = getattr(trainer, name)
+
+    def spy(context, actions, scale, *args, **kwargs):
+        bias = float(torch.as_tensor(args[0]).detach()) if args else 0.0
+        seen.append({"ctx": context.detach().clone(), "act": actions.detach().clone(),
+                     "scale": float(torch.as_tensor(scale).detach()), "bias": bias})  # fmt: skip
+        return real(context, actions, scale, *args, **kwargs)
+
+    monkeypatch.setattr(trainer, name, spy)
+    infos: list[trainer.StepInfo] = []
+    cfg = _cfg(tmp_path, loss=loss)
+    with tiny_backbones():
+        train_verifier(cfg, train, None, bank, tmp_path / "run", on_step=infos.append)
+    assert len(seen) == len(infos) == cfg.steps
+    pairs = rephrase_pairs(train, bank, cfg.max_rephrases)
+    sampler = PairSampler(len(pairs), cfg.batch_size, cfg.seed)
+    for step, (record, info) in enumerate(zip(seen, infos)):
+        windows = pairs.window[sampler.batch(step)]
+        assert len(np.unique(windows)) < len(windows), "the batch must hold two rephrases of one window"
+        if loss == "sigmoid":
+            expected = _naive_sigmoid(record["ctx"], record["act"], record["scale"], record["bias"], windows)
+            assert info.loss == pytest.approx(expected, rel=1e-5)
+            unmasked = _naive_sigmoid(
+                record["ctx"], record["act"], record["scale"], record["bias"], np.arange(len(windows))
+            )
+            assert abs(unmasked - expected) > 1e-3  # rephrases as negatives would change the number
+        f2a, a2f = _naive_top1(record["ctx"], record["act"], windows)
+        assert isinstance(info.top1_context_to_action, float) and isinstance(
+            info.top1_action_to_context, float
+        )
+        assert (info.top1_context_to_action, info.top1_action_to_context) == pytest.approx((f2a, a2f))
+        assert (info.member, info.step, info.steps) == (0, step + 1, cfg.steps)
+        assert info.lr == pytest.approx(_naive_lr(step, cfg))
+
+
+def test_micro_batch_size_splits_each_local_batch(tmp_path, tiny_split, monkeypatch):
+    train, _ = tiny_split
+    sizes: list[list[int]] = []
+
+    class Enough(Exception):
+        pass
+
+    def spy(embed, micro, loss_fn, device=None):
+        sizes.append([len(m) for m in micro])
+        raise Enough
+
+    monkeypatch.setattr(trainer, "grad_cache_step", spy)
+    expected = {0: [16], 1: [1] * 16, 5: [5, 5, 5, 1], 15: [15, 1], 16: [16], 40: [16]}
+    with tiny_backbones():
+        for micro_batch_size in expected:
+            with pytest.raises(Enough):
+                train_verifier(
+                    _cfg(tmp_path, micro_batch_size=micro_batch_size), train, None, None, tmp_path / "run"
+                )
+    assert dict(zip(expected, sizes)) == expected
+
+
+def test_the_step_loss_is_averaged_over_ranks_on_the_training_device(tmp_path, tiny_split, monkeypatch):
+    train, _ = tiny_split
+    devices: list[object] = []
+    real = distributed.all_mean
+
+    def spy(value, world, *args, **kwargs):
+        devices.append(args[0] if args else kwargs.get("device", "not given"))
+        return real(value, world, *args, **kwargs)
+
+    # under NCCL a reduction works on CUDA tensors only: the trainer must name its device, not rely on the default
+    monkeypatch.setattr(distributed, "all_mean", spy)
+    with tiny_backbones():
+        train_verifier(_cfg(tmp_path), train, None, None, tmp_path / "run")
+    assert devices == [torch.device("cpu")] * 2
+
+
+# -- what a run writes -----------------------------------------------------------------------------------------
+def test_metrics_jsonl_holds_each_logged_step_then_its_validation(tmp_path, tiny_split):
+    train, val = tiny_split
+    infos: list[trainer.StepInfo] = []
+    cfg = _cfg(tmp_path, steps=5, log_every=2, val_every=2)
+    with tiny_backbones():
+        result = train_verifier(cfg, train, val, None, tmp_path / "run", on_step=infos.append)
+    lines = _lines(tmp_path / "run" / "member-0" / "metrics.jsonl")
+    # log_every 2: steps 2, 4 and the last; val_every 2: after steps 2 and 4, then the final validation
+    assert [(line["step"], sorted(line)) for line in lines] == [
+        (2, sorted(["step", *TRAIN_KEYS])), (2, ["step", "val_top1"]),
+        (4, sorted(["step", *TRAIN_KEYS])), (4, ["step", "val_top1"]),
+        (5, sorted(["step", *TRAIN_KEYS])), (5, ["step", "val_top1"]),
+    ]  # fmt: skip
+    for line in lines:
+        if "loss" in line:
+            info = infos[line["step"] - 1]
+            assert line == {"step": info.step, "loss": info.loss, "top1_context_to_action": info.top1_context_to_action,
+                            "top1_action_to_context": info.top1_action_to_context, "logit_scale": info.logit_scale,
+                            "lr": info.lr, "grad_norm": info.grad_norm}  # fmt: skip
+            assert all(isinstance(line[k], float) for k in TRAIN_KEYS)
+            assert (
+                0.0 <= line["top1_context_to_action"] <= 1.0 and 0.0 <= line["top1_action_to_context"] <= 1.0
+            )
+            assert line["lr"] == pytest.approx(_naive_lr(line["step"] - 1, cfg))
+        else:
+            assert 0.0 <= line["val_top1"] <= 1.0
+    assert lines[-1]["val_top1"] == result.members[0].val_top1
+
+
+def test_result_counts_the_training_pairs_and_validation_windows(tmp_path, tiny_split):
+    train, val = tiny_split
+    bank = rephrase_bank()
+    # every window under its template and each distinct rephrase of it
+    per_window = [len({train.instruction(i), *bank[train.instruction(i)]}) for i in range(len(train))]
+    with tiny_backbones():
+        result = train_verifier(_cfg(tmp_path, steps=1), train, val, bank, tmp_path / "run")
+        alone = train_verifier(_cfg(tmp_path, steps=1), train, None, None, tmp_path / "alone")
+    assert (result.train_pairs, result.val_windows) == (sum(per_window), len(val))
+    assert result.val_pool == 8 and result.chance == pytest.approx(1 / 8) and result.val_top1 is not None
+    on_disk = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert (on_disk["train_pairs"], on_disk["val_windows"]) == (sum(per_window), len(val))
+    assert (alone.train_pairs, alone.val_windows, alone.val_top1) == (len(train), 0, None)
+    assert json.loads((tmp_path / "alone" / "result.json").read_text())["val_windows"] == 0
+
+
+def test_online_mode_runs_the_towers_and_writes_no_feature_cache(tmp_path, tiny_split):
+    train, val = tiny_split
+    with tiny_backbones():
+        result = train_verifier(_cfg(tmp_path, mode="online"), train, val, None, tmp_path / "run")
+    cache = tmp_path / "cache"
+    assert not cache.exists() or not any(cache.iterdir())
+    assert result.val_top1 is not None and len(result.members) == 1
+    assert (Path(result.verifier_dir) / "model.safetensors").is_file()
+
+
+def test_every_training_log_record_renders(tmp_path, tiny_split, caplog):
+    train, _ = tiny_split
+    caplog.set_level(logging.INFO, logger="cover.training")
+    with tiny_backbones():
+        train_verifier(_cfg(tmp_path, steps=3), train, None, None, tmp_path / "run")
+    messages = [r.getMessage() for r in caplog.records]  # a record whose arguments do not fit raises here
+    for step in (1, 2, 3):
+        assert any(f"member 0 step {step}/3 " in m for m in messages), messages
+
+
+def test_checkpoints_record_seed_and_last_loss_and_a_finished_run_resumes_to_them(tmp_path, tiny_split):
+    train, _ = tiny_split
+    losses: dict[int, list[float]] = {0: [], 1: []}
+    cfg = _cfg(tmp_path, steps=3, ensemble=2, checkpoint_every=1, keep_checkpoints=2)
+    with tiny_backbones():
+        first = train_verifier(
+            cfg, train, None, None, tmp_path / "run", on_step=lambda i: losses[i.member].append(i.loss)
+        )
+        for member in (0, 1):
+            root = tmp_path / "run" / f"member-{member}" / "checkpoints"
+            assert [p.name for p in ckpt.list_checkpoints(root)] == ["step-00000002", "step-00000003"]
+            state = ckpt.load_trainer_state(root / "step-00000003")
+            assert state.step == 3 and state.meta["seed"] == member
+            assert state.meta["last_loss"] == losses[member][-1] == first.members[member].final_loss
+            assert (
+                json.loads((root / "step-00000003" / ckpt.STATE_JSON).read_text())["last_loss"]
+                == losses[member][-1]
+            )
+        again = train_verifier(
+            cfg, train, None, None, tmp_path / "run", on_step=lambda i: losses[i.member].append(i.loss)
+        )
+    assert [len(v) for v in losses.values()] == [3, 3]  # nothing left to train
+    assert [m.final_loss for m in again.members] == [losses[0][-1], losses[1][-1]]
+
+
+def test_an_end_to_end_checkpoint_carries_the_trained_image_tower(tmp_path, tiny_split):
+    train, _ = tiny_split
+    cfg = _cfg(tmp_path, steps=2, mode="end_to_end")
+    with tiny_backbones():
+        train_verifier(cfg, train, None, None, tmp_path / "run")
+        fresh = TinyBackbone(cfg.verifier.backbone).image_tower.state_dict()
+    folder = ckpt.latest_checkpoint(tmp_path / "run" / "member-0" / "checkpoints")
+    assert folder is not None and folder.name == "step-00000002"
+    saved = load_file(str(folder / "model.safetensors"))
+    final = load_file(str(tmp_path / "run" / "verifier" / "model.safetensors"))
+    tower = {k: v for k, v in saved.items() if k.startswith("backbone.image_tower.")}
+    assert set(tower) == {"backbone.image_tower." + k for k in fresh}
+    for k, v in tower.items():
+        torch.testing.assert_close(
+            v, final[k], rtol=0, atol=0, msg=k
+        )  # the checkpoint holds the trained tower
+    init = [torch.equal(v, fresh[k.removeprefix("backbone.image_tower.")]) for k, v in tower.items()]
+    assert not all(init)  # ... not the one it started from
+
+
+def test_save_privileged_writes_every_head_under_a_privileged_checkpoint(tmp_path):
+    from cover.eval.privileged import PrivilegedVerifier
+
+    cfg = TrainConfig.preset("debug", ensemble_combine="scores")
+    backbone = TinyBackbone(cfg.verifier.backbone).freeze()
+    heads = []
+    for seed in (3, 4):
+        torch.manual_seed(seed)
+        heads.append(VerifierHead(cfg.verifier, 9, backbone.text_dim))
+    directory = save_privileged(tmp_path / "priv", cfg, backbone, heads)
+    assert directory == tmp_path / "priv"
+    assert sorted(p.name for p in directory.iterdir()) == ["config.json", "model.safetensors"]
+    meta, tensors = read_checkpoint(directory, expected_type="privileged")
+    assert (meta["type"], meta["members"], meta["image_dim"], meta["combine"]) == (
+        "privileged",
+        2,
+        9,
+        "scores",
+    )
+    assert meta["backbone_cache_key"] == backbone.cache_key and meta["config"] == cfg.verifier
+    expected = {f"members.{i}.{k}": v for i, h in enumerate(heads) for k, v in h.state_dict().items()}
+    assert set(tensors) == set(expected)  # the heads only: a frozen tower is not copied
+    for k, v in expected.items():
+        torch.testing.assert_close(tensors[k], v, rtol=0, atol=0, msg=k)
+    loaded = PrivilegedVerifier(directory, [], backbone=backbone)
+    assert loaded.combine == "scores" and len(loaded.heads) == 2
+    assert torch.equal(
+        loaded.heads[1].state_dict()["action_out.weight"], heads[1].state_dict()["action_out.weight"]
+    )
+    with pytest.raises(CheckpointError, match="privileged"):
+        Verifier.from_pretrained(directory, backbone=backbone)  # never served as a verifier
+
+
+# -- the sinks -------------------------------------------------------------------------------------------------
+class FakeWandb(types.ModuleType):
+    """The part of `wandb` the sinks use: init -> a run that records log() and finish()."""
+
+    def __init__(self) -> None:
+        super().__init__("wandb")
+        self.inits: list[dict] = []
+        self.logged: list[tuple[dict, int]] = []
+        self.finished = 0
+
+    def init(self, **kwargs):
+        self.inits.append(kwargs)
+        return self
+
+    def log(self, values, step=None):
+        self.logged.append((dict(values), step))
+
+    def finish(self):
+        self.finished += 1
+
+
+def _tensorboard_scalars(folder: Path) -> list[tuple[str, int, float]]:
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    out = []
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        for event in EventFileLoader(str(path)).Load():
+            for value in event.summary.value:  # the loader turns simple_value scalars into 0-d tensors
+                number = value.tensor.float_val[0] if value.HasField("tensor") else value.simple_value
+                out.append((value.tag, int(event.step), round(float(number), 6)))
+    return out
+
+
+def test_sinks_write_the_same_values_to_jsonl_tensorboard_and_wandb(tmp_path, monkeypatch):
+    fake = FakeWandb()
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    cfg = TrainConfig.preset("debug", tensorboard=True, wandb_project="proj")
+    out = tmp_path / "not" / "yet" / "run"  # no folder exists yet
+    sinks = trainer._Sinks(cfg, out, 1, active=True)
+    sinks.write(3, {"loss": 0.5, "lr": 0.25})
+    sinks.write(7, {"val_top1": 0.125})
+    sinks.close()
+    assert _lines(out / "member-1" / "metrics.jsonl") == [
+        {"step": 3, "loss": 0.5, "lr": 0.25},
+        {"step": 7, "val_top1": 0.125},
+    ]
+    assert sorted(_tensorboard_scalars(out / "tensorboard" / "member-1")) == [
+        ("loss", 3, 0.5),
+        ("lr", 3, 0.25),
+        ("val_top1", 7, 0.125),
+    ]
+    assert fake.logged == [({"loss": 0.5, "lr": 0.25}, 3), ({"val_top1": 0.125}, 7)]
+    assert (
+        fake.inits == [{"project": "proj", "config": cfg.to_dict(), "name": "run-m1"}] and fake.finished == 1
+    )
+    # off the main rank: nothing is written, nothing is started
+    idle = trainer._Sinks(cfg, tmp_path / "other", 0, active=False)
+    idle.write(1, {"loss": 1.0})
+    idle.close()
+    assert not (tmp_path / "other").exists() and len(fake.inits) == 1 and fake.finished == 1
