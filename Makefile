@@ -79,7 +79,7 @@ demo-quick: install
 	$(BIN)/cover demo --preset quick
 
 test: install simpler-deps lerobot-venv lerobot-policy-venv
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks scripts
 	COVER_LEROBOT_PYTHON=$(CURDIR)/$(LEROBOT_VENV)/bin/python \
 	COVER_LEROBOT_POLICY_PYTHON=$(CURDIR)/$(LEROBOT_POLICY_VENV)/bin/python $(BIN)/python -m pytest -q
 
@@ -87,32 +87,19 @@ test-slow: install
 	$(BIN)/python -m pytest -q -m slow
 
 # Mutation testing of the core modules (mutmut, config in pyproject.toml [tool.mutmut]); not part of `make test`.
-# One module at a time, niced, one torch thread; the per-module score and every surviving mutant's diff go to
-# mutation-report.txt. Narrow it with e.g. `make mutation MUTATION_MODULES=cover.loss`.
-MUTATION_MODULES ?= cover.training.inputs cover.inference.selection cover.loss cover.ensemble \
-	cover.inference.verified cover.inference.monitor cover.verifier cover.training.trainer
-MUTMUT := $(BIN)/mutmut
+# A seeded sample of MUTATION_PER_MODULE mutants per module (scripts/mutation.py; about 10-20 min on 2 cores), niced,
+# one torch thread; the per-module score with its 95 % interval and every surviving mutant's diff go to
+# mutation-report.txt. Narrow it with e.g. `make mutation MUTATION_ARGS="--modules cover.loss --per-module 200"`,
+# or run every mutant (hours) with MUTATION_ARGS=--all.
+MUTATION_PER_MODULE ?= 60
+MUTATION_ARGS ?=
 
 mutation: install
 	$(BIN)/python -m pip install -q "mutmut==3.10.0"
-	mkdir -p mutants
-	for m in $(MUTATION_MODULES); do \
-	  OMP_NUM_THREADS=1 nice -n 15 $(MUTMUT) run "$$m.*" > mutants/run-$$m.log 2>&1 \
-	    || { tail -c 2000 mutants/run-$$m.log; exit 1; }; \
-	done
-	$(MUTMUT) results --all true | awk -F': ' \
-	  '$$2 != "not checked" { name = $$1; gsub(/^ +/, "", name); mod = name; sub(/\.[^.]*$$/, "", mod); \
-	     total[mod]++; if ($$2 == "killed" || $$2 == "timeout") killed[mod]++ } \
-	   END { for (m in total) printf "%-28s %5d / %5d killed  %5.1f%%\n", m, killed[m], total[m], \
-	         100 * killed[m] / total[m] }' | sort > mutation-report.txt.tmp
-	echo "" >> mutation-report.txt.tmp
-	$(MUTMUT) results | grep -v ': not checked$$' | while read -r name status; do \
-	  echo "== $${name%:} ($$status)"; $(MUTMUT) show "$${name%:}"; done >> mutation-report.txt.tmp
-	mv mutation-report.txt.tmp mutation-report.txt
-	cat mutation-report.txt | head -20
+	OMP_NUM_THREADS=1 nice -n 15 $(BIN)/python scripts/mutation.py --per-module $(MUTATION_PER_MODULE) $(MUTATION_ARGS)
 
 lint: install
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks scripts
 
 clean:
 	rm -rf $(VENV) $(LEROBOT_VENV) $(LEROBOT_POLICY_VENV) runs outputs artifacts

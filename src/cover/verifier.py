@@ -15,6 +15,7 @@ import os
 import shutil
 import tempfile
 import threading
+import uuid
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -487,12 +488,16 @@ def write_checkpoint(directory: str | Path, meta: dict[str, Any], tensors: dict[
         meta = {**meta, SHA256_KEY: {WEIGHTS_FILE: file_sha256(tmp / WEIGHTS_FILE)}}  # checked on load
         (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
         old = None
-        if directory.exists():
-            old = directory.with_name(f".{directory.name}.old.{os.getpid()}")
+        if directory.exists() or directory.is_symlink():
+            # a fresh name each time: a copy that could not be removed never blocks the next save
+            old = directory.with_name(f".{directory.name}.old.{os.getpid()}.{uuid.uuid4().hex[:8]}")
             os.replace(directory, old)
         os.replace(tmp, directory)
         if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+            if old.is_symlink():
+                old.unlink()  # a link to a checkpoint elsewhere: drop the link, spare its target
+            else:
+                shutil.rmtree(old, ignore_errors=True)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

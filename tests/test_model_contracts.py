@@ -1,0 +1,462 @@
+"""Verifier, ensemble and loss contracts at their edges: dtypes, devices, masks, error classes, checkpoints, presets."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+from pathlib import Path
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+from cover.backbones import BackboneConfig
+from cover.ensemble import VerifierEnsemble, load_verifier, score_embedding
+from cover.loss import _GatherWithGrad, chunk_distance, info_nce, sigmoid_loss
+from cover.types import ActionSpec
+from cover.verifier import (
+    PRESETS,
+    CheckpointError,
+    CrossAttentionBlock,
+    Verifier,
+    VerifierConfig,
+    VerifierHead,
+    cosine_scores,
+    masked_mean,
+)
+from tiny_backbone import TinyBackbone, tiny_backbones
+
+SPEC = ActionSpec(dim=3, history=2, chunk=3)  # C != T, so a history mask can never pass for a chunk mask
+CFG = VerifierConfig.preset("debug", actions=SPEC)
+
+
+@pytest.fixture(scope="module")
+def backbone() -> TinyBackbone:
+    return TinyBackbone(CFG.backbone).freeze()
+
+
+def _heads(backbone: TinyBackbone, n: int) -> list[VerifierHead]:
+    out = []
+    for seed in range(n):
+        torch.manual_seed(seed)
+        out.append(VerifierHead(CFG, backbone.image_dim, backbone.text_dim).eval())
+    return out
+
+
+def _model(kind: str, backbone: TinyBackbone, members: int = 2) -> Verifier | VerifierEnsemble:
+    if kind == "verifier":
+        return Verifier(CFG, backbone=backbone, head=_heads(backbone, 1)[0])
+    return VerifierEnsemble(backbone, _heads(backbone, members), CFG)
+
+
+def _actions(b: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Histories, chunks and masks with padding in both (first history step, last chunk step of some rows)."""
+    g = torch.Generator().manual_seed(seed)
+    h = torch.randn(b, SPEC.history, SPEC.dim, generator=g)
+    c = torch.randn(b, SPEC.chunk, SPEC.dim, generator=g)
+    hm = torch.ones(b, SPEC.history, dtype=torch.bool)
+    cm = torch.ones(b, SPEC.chunk, dtype=torch.bool)
+    hm[0, 0] = False
+    cm[1:, -1] = False
+    return h, c, hm, cm
+
+
+def _rewrite_digest(path: Path) -> None:
+    """Record the weights file's current sha256 in config.json (hashlib, not the code under test)."""
+    meta = json.loads((path / "config.json").read_text())
+    meta["sha256"] = {
+        "model.safetensors": hashlib.sha256((path / "model.safetensors").read_bytes()).hexdigest()
+    }
+    (path / "config.json").write_text(json.dumps(meta))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# loss
+# ----------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("positive", "extras"),
+    [
+        ((2, 4, 3), (1, 5, 4, 3)),  # batch 1 vs 2: would broadcast silently
+        ((2, 4, 3), (3, 5, 4, 3)),  # batch 3 vs 2
+        ((2, 3), (2, 5, 3)),  # (B, N, A) extras against (B, A): batch and trailing dims agree, ndim does not
+        ((2, 4, 3), (2, 5, 4, 2)),  # action dim
+        ((2, 4, 3), (2, 5, 3, 3)),  # chunk length
+    ],
+)
+def test_chunk_distance_rejects_every_shape_mismatch_with_value_error(positive, extras) -> None:
+    mask = torch.ones(positive[:2], dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"extras must be \(B, N, T, A\)"):
+        chunk_distance(torch.zeros(positive), torch.zeros(extras), mask)
+
+
+def test_losses_build_their_targets_on_the_embeddings_device_not_the_default_one() -> None:
+    """A default device other than the inputs' (as after torch.set_default_device("cuda")) changes nothing."""
+    g = torch.Generator().manual_seed(0)
+    ctx = F.normalize(torch.randn(4, 5, generator=g), dim=-1)
+    act = F.normalize(torch.randn(4, 5, generator=g), dim=-1)
+    extra = F.normalize(torch.randn(4, 2, 5, generator=g), dim=-1)
+    ids = torch.tensor([0, 0, 1, 2])
+    calls = [
+        lambda: info_nce(ctx, act, 5.0),
+        lambda: info_nce(ctx, act, 5.0, window_ids=ids, extra_actions=extra),
+        lambda: sigmoid_loss(ctx, act, 5.0, -1.0, window_ids=ids),
+    ]
+    expected = [call() for call in calls]
+    # any tensor made without the inputs' device lands on "meta" and cannot mix with them
+    with torch.device("meta"):
+        got = [call() for call in calls]
+    for loss, want in zip(got, expected):
+        assert loss.device.type == "cpu"
+        torch.testing.assert_close(loss, want, rtol=0, atol=0)
+
+
+@pytest.fixture
+def one_process_group(tmp_path: Path):
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'store'}", rank=0, world_size=1)
+    try:
+        yield
+    finally:
+        dist.destroy_process_group()
+
+
+def test_gather_with_grad_is_the_identity_in_a_one_process_group(one_process_group) -> None:
+    x = torch.arange(6.0).reshape(3, 2).requires_grad_()
+    y = _GatherWithGrad.apply(x)
+    assert y.shape == (3, 2)
+    torch.testing.assert_close(y.detach(), x.detach(), rtol=0, atol=0)
+    upstream = torch.tensor([[1.0, -2.0], [3.0, 0.5], [-1.0, 4.0]])
+    y.backward(upstream)
+    torch.testing.assert_close(x.grad, upstream, rtol=0, atol=0)
+
+
+def test_gather_with_grad_places_rank_1_second_and_returns_its_slice_of_the_summed_gradient(
+    monkeypatch,
+) -> None:
+    """Rank 1 of 2, with the peer's collectives simulated: rank-major gather, reduce-scatter backward."""
+    peer_x = torch.tensor([[10.0, 11.0], [12.0, 13.0]])
+    peer_grad = torch.arange(8.0).reshape(4, 2) * 100  # what rank 0's loss sends to every gathered row
+
+    def all_gather(parts, x):
+        parts[0].copy_(peer_x)
+        parts[1].copy_(x)
+
+    monkeypatch.setattr(dist, "get_world_size", lambda *a, **k: 2)
+    monkeypatch.setattr(dist, "get_rank", lambda *a, **k: 1)
+    monkeypatch.setattr(dist, "all_gather", all_gather)
+    monkeypatch.setattr(dist, "all_reduce", lambda grad, *a, **k: grad.add_(peer_grad))
+    x = torch.tensor([[1.0, 2.0], [3.0, 4.0]], requires_grad=True)
+    y = _GatherWithGrad.apply(x)
+    torch.testing.assert_close(
+        y.detach(), torch.tensor([[10.0, 11], [12, 13], [1, 2], [3, 4]]), rtol=0, atol=0
+    )
+    own = torch.tensor([[1.0, 1], [2, 2], [3, 3], [4, 4]])
+    y.backward(own)
+    torch.testing.assert_close(x.grad, torch.tensor([[403.0, 503], [604, 704]]), rtol=0, atol=0)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# verifier: helpers, config, presets
+# ----------------------------------------------------------------------------------------------------------------
+def test_masked_mean_of_hand_made_rows() -> None:
+    x = torch.tensor([[[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]]).repeat(3, 1, 1)
+    mask = torch.tensor([[False, True, False], [True, False, True], [False, False, False]])
+    expected = torch.tensor([[3.0, 4.0], [3.0, 4.0], [0.0, 0.0]])  # one token; mean of two; nothing -> zeros
+    torch.testing.assert_close(masked_mean(x, mask), expected, rtol=0, atol=0)
+
+
+def test_cosine_scores_accept_actions_of_another_dtype_and_answer_in_the_contexts() -> None:
+    g = torch.Generator().manual_seed(0)
+    ctx = torch.randn(2, 4, generator=g)
+    act = torch.randn(2, 3, 4, generator=g, dtype=torch.float64)
+    ref = torch.stack([F.cosine_similarity(ctx[i].double()[None], act[i], dim=-1) for i in range(2)])
+    for actions in (act, act.to(torch.bfloat16)):
+        s = cosine_scores(ctx, actions)
+        assert s.dtype == torch.float32
+        torch.testing.assert_close(
+            s, ref.float(), rtol=0, atol=1e-2 if actions.dtype == torch.bfloat16 else 1e-6
+        )
+    assert cosine_scores(ctx[0], act[0]).dtype == torch.float32
+
+
+@pytest.mark.parametrize("dropout", [-0.1, 1.0, 1.5])
+def test_config_rejects_dropout_outside_zero_one(dropout: float) -> None:
+    with pytest.raises(ValueError, match=r"dropout must be in \[0, 1\)"):
+        VerifierConfig(dropout=dropout)
+
+
+def test_config_accepts_dropout_just_below_one() -> None:
+    assert VerifierConfig(dropout=0.999).dropout == 0.999
+
+
+def test_paper_presets_have_the_appendix_head_sizes() -> None:
+    # (hf model, text tokens, width = embed_dim, fusion layers, action layers, heads of both attentions)
+    table = {
+        "clip-b16": ("openai/clip-vit-base-patch16", 77, 384, 1, 2, 6),
+        "siglip2-b16": ("google/siglip2-base-patch16-224", 64, 384, 1, 2, 6),
+        "siglip2-l16": ("google/siglip2-large-patch16-256", 64, 512, 1, 2, 8),
+    }
+    for name, (model, tokens, width, fusion, action, heads) in table.items():
+        cfg = VerifierConfig.preset(name)
+        assert cfg.backbone == BackboneConfig(kind="hf", model=model, max_text_tokens=tokens), name
+        got = (
+            cfg.width,
+            cfg.embed_dim,
+            cfg.fusion_layers,
+            cfg.action_layers,
+            cfg.fusion_heads,
+            cfg.action_heads,
+        )
+        assert got == (width, width, fusion, action, heads, heads), name
+
+
+def test_every_preset_uses_one_head_count_for_both_attentions() -> None:
+    assert (PRESETS["debug"].fusion_heads, PRESETS["debug"].action_heads) == (2, 2)
+    for name, cfg in PRESETS.items():
+        assert cfg.action_heads == cfg.fusion_heads and cfg.embed_dim == cfg.width, name
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# verifier: head
+# ----------------------------------------------------------------------------------------------------------------
+def test_fusion_block_applies_dropout_in_its_mlp_in_training_mode() -> None:
+    torch.manual_seed(0)
+    block = CrossAttentionBlock(8, 2, dropout=0.5)
+    with torch.no_grad():  # no value path: the attention output is its bias whatever attention dropout does
+        block.attn.in_proj_weight[16:] = 0.0
+        block.attn.in_proj_bias[16:] = 0.0
+    q, p = torch.randn(2, 3, 8), torch.randn(2, 4, 8)
+    pad = torch.zeros(2, 4, dtype=torch.bool)
+    with torch.no_grad():
+        block.train()
+        torch.manual_seed(1)
+        first = block(q, p, pad)
+        torch.manual_seed(2)
+        second = block(q, p, pad)
+        block.eval()
+        assert torch.equal(block(q, p, pad), block(q, p, pad))
+    assert (first - second).abs().max() > 1e-3
+
+
+def _naive_encode_actions(head: VerifierHead, h, c, hm, cm) -> torch.Tensor:
+    """Pre-norm GELU transformer over [CLS, history, chunk] written out from the head's own weights."""
+    w, n_heads = head.config.width, head.config.action_heads
+    steps = (torch.cat([h, c], 1).float() - head.action_mean) / head.action_std
+    x = F.linear(steps, head.action_in.weight, head.action_in.bias)
+    segment = torch.tensor([0] * SPEC.history + [1] * SPEC.chunk)
+    x = x + head.action_pos + head.action_segment.weight[segment]
+    x = torch.cat([head.action_cls.expand(len(x), -1, -1), x], 1)
+    valid = torch.cat([torch.ones(len(x), 1, dtype=torch.bool), hm, cm], 1)
+    b, length, dh = x.shape[0], x.shape[1], w // n_heads
+
+    def split(t: torch.Tensor) -> torch.Tensor:
+        return t.reshape(b, length, n_heads, dh).transpose(1, 2)
+
+    for layer in head.action_encoder.layers:
+        y = F.layer_norm(x, (w,), layer.norm1.weight, layer.norm1.bias, layer.norm1.eps)
+        q, k, v = F.linear(y, layer.self_attn.in_proj_weight, layer.self_attn.in_proj_bias).chunk(3, dim=-1)
+        logits = split(q) @ split(k).transpose(-1, -2) / math.sqrt(dh)
+        attn = logits.masked_fill(~valid[:, None, None, :], float("-inf")).softmax(-1) @ split(v)
+        attn = attn.transpose(1, 2).reshape(b, length, w)
+        x = x + F.linear(attn, layer.self_attn.out_proj.weight, layer.self_attn.out_proj.bias)
+        y = F.layer_norm(x, (w,), layer.norm2.weight, layer.norm2.bias, layer.norm2.eps)
+        x = x + layer.linear2(F.gelu(layer.linear1(y)))
+    x = head.action_encoder.norm(x)
+    return F.normalize(head.action_out(x[:, 0]), dim=-1)
+
+
+def test_action_encoder_is_a_pre_norm_gelu_transformer(backbone) -> None:
+    (head,) = _heads(backbone, 1)
+    with torch.no_grad():
+        head.action_mean.copy_(torch.tensor([0.5, -1.0, 0.0]))
+        head.action_std.copy_(torch.tensor([2.0, 0.5, 1.0]))
+        h, c, hm, cm = _actions(3)
+        torch.testing.assert_close(
+            head.encode_actions(h, c, hm, cm), _naive_encode_actions(head, h, c, hm, cm), rtol=1e-5, atol=1e-5
+        )
+
+
+def test_every_row_of_the_action_embedding_tables_is_trained(backbone) -> None:
+    (head,) = _heads(backbone, 1)
+    head.train()
+    h, c, _, _ = _actions(4)
+    a = head.encode_actions(h, c)
+    (a @ torch.randn(a.shape[-1], generator=torch.Generator().manual_seed(3))).sum().backward()
+    for name in ("action_segment.weight", "action_pos", "action_cls"):
+        grad = dict(head.named_parameters())[name].grad.reshape(-1, head.config.width)
+        assert (grad.abs().sum(-1) > 0).all(), name  # no row that training can never reach
+
+
+def test_encode_actions_casts_float64_inputs_to_float32(backbone) -> None:
+    (head,) = _heads(backbone, 1)
+    h, c, hm, cm = _actions(3)
+    with torch.no_grad():
+        ref = head.encode_actions(h, c, hm, cm)
+        got = head.encode_actions(h.double(), c.double(), hm, cm)
+    assert got.dtype == torch.float32
+    torch.testing.assert_close(got, ref, rtol=1e-6, atol=1e-6)
+
+
+def test_padded_patches_never_reach_the_context_and_valid_ones_do(backbone) -> None:
+    (head,) = _heads(backbone, 1)
+    g = torch.Generator().manual_seed(4)
+    tokens = torch.randn(2, 6, backbone.image_dim, generator=g)
+    mask = torch.ones(2, 6, dtype=torch.bool)
+    mask[0, 4:], mask[1, 2:] = False, False
+    text = torch.randn(2, 3, backbone.text_dim, generator=g)
+    text_mask = torch.tensor([[True, True, True], [True, False, False]])
+    with torch.no_grad():
+        padded = head.fuse(tokens, mask, text, text_mask)
+        garbage = tokens.clone()
+        garbage[~mask] = 100.0 * torch.randn(int((~mask).sum()), backbone.image_dim, generator=g)
+        torch.testing.assert_close(head.fuse(garbage, mask, text, text_mask), padded, rtol=1e-5, atol=1e-5)
+        for i, n in enumerate((4, 2)):  # the same image with its padding cut off: all patches valid
+            alone = head.fuse(
+                tokens[i : i + 1, :n], mask[i : i + 1, :n], text[i : i + 1], text_mask[i : i + 1]
+            )
+            torch.testing.assert_close(alone[0], padded[i], rtol=1e-5, atol=1e-5)
+        other = tokens.clone()
+        other[:, 0] += torch.randn(backbone.image_dim, generator=g)  # a valid patch changes
+        assert (head.fuse(other, mask, text, text_mask) - padded).abs().max(-1).values.min() > 1e-3
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# checkpoints
+# ----------------------------------------------------------------------------------------------------------------
+def test_non_finite_weights_raise_checkpoint_error(tmp_path: Path, backbone) -> None:
+    _model("verifier", backbone).save_pretrained(tmp_path / "v")
+    _model("ensemble", backbone).save_pretrained(tmp_path / "e")
+    for path, key in (
+        (tmp_path / "v", "head.action_out.weight"),
+        (tmp_path / "e", "members.1.action_in.bias"),
+    ):
+        tensors = load_file(str(path / "model.safetensors"))
+        tensors[key][0] = float("nan")
+        save_file(tensors, str(path / "model.safetensors"))
+        _rewrite_digest(path)  # the digest matches: only the finiteness check can catch it
+        with pytest.raises(CheckpointError, match=f"{key}.*non-finite"):
+            load_verifier(path, backbone=backbone)
+
+
+def test_saving_over_a_symlinked_checkpoint_replaces_the_link_and_spares_its_target(
+    tmp_path: Path, backbone
+) -> None:
+    first, second = (Verifier(CFG, backbone=backbone, head=h) for h in _heads(backbone, 2))
+    first.save_pretrained(tmp_path / "run1")
+    os.symlink(tmp_path / "run1", tmp_path / "latest")
+    assert second.save_pretrained(tmp_path / "latest") == tmp_path / "latest"
+    assert (tmp_path / "latest").is_dir() and not (tmp_path / "latest").is_symlink()
+    for path, want in ((tmp_path / "latest", second), (tmp_path / "run1", first)):
+        got = Verifier.from_pretrained(path, backbone=backbone).head.state_dict()
+        for k, v in want.head.state_dict().items():
+            torch.testing.assert_close(got[k], v, rtol=0, atol=0, msg=f"{path.name}: {k}")
+    # saving there again in the same process works too, and no old copy is left behind
+    assert first.save_pretrained(tmp_path / "latest") == tmp_path / "latest"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["latest", "run1"]
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_load_verifier_moves_the_model_to_the_requested_device(tmp_path: Path, backbone, kind: str) -> None:
+    model = _model(kind, backbone, 2)
+    model.save_pretrained(tmp_path / kind)
+    with tiny_backbones():  # its own backbone: a shared fixture must not move
+        loaded = load_verifier(tmp_path / kind, device="meta")
+    assert {p.device.type for p in loaded.parameters()} == {"meta"}
+    assert {b.device.type for b in loaded.buffers()} == {"meta"}
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_loaded_model_is_in_eval_mode_but_a_shared_backbone_keeps_its_mode(
+    tmp_path: Path, backbone, kind
+) -> None:
+    model = _model(kind, backbone, 2)
+    model.save_pretrained(tmp_path / kind)
+    with tiny_backbones():
+        own = load_verifier(tmp_path / kind)
+    assert not any(m.training for m in own.modules())
+    before = backbone.training
+    backbone.train()
+    try:
+        shared = load_verifier(tmp_path / kind, backbone=backbone)
+        assert backbone.training  # the owner's mode, untouched
+        heads = [shared.head] if kind == "verifier" else list(shared.heads)
+        assert not any(m.training for h in heads for m in h.modules())
+    finally:
+        backbone.train(before)
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_a_foreign_backbone_warning_names_the_checkpoint_folder(
+    tmp_path: Path, backbone, kind, caplog
+) -> None:
+    model = _model(kind, backbone, 1)
+    path = model.save_pretrained(tmp_path / "ckpt")
+    foreign = TinyBackbone(BackboneConfig(**{**CFG.backbone.to_dict(), "seed": 7})).freeze()
+    with caplog.at_level(logging.WARNING, logger="cover.verifier"):
+        load_verifier(path, backbone=foreign)
+    assert any("differs" in r.getMessage() and str(path) in r.getMessage() for r in caplog.records)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# ensemble
+# ----------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("shape", [(4,), (2, 4), (2, 3, 4)])
+def test_score_embedding_concatenates_members_on_the_last_axis_scaled_to_unit_norm(shape) -> None:
+    g = torch.Generator().manual_seed(0)
+    ctx = [F.normalize(torch.randn(shape, generator=g, dtype=torch.float64), dim=-1) for _ in range(2)]
+    act = [F.normalize(torch.randn(shape, generator=g, dtype=torch.float64), dim=-1) for _ in range(2)]
+    sc, sa = score_embedding(ctx), score_embedding(act)
+    assert sc.shape == (*shape[:-1], 8)
+    torch.testing.assert_close(sc[..., 4:] * math.sqrt(2), ctx[1], rtol=0, atol=1e-12)
+    torch.testing.assert_close(sc.norm(dim=-1), torch.ones(shape[:-1], dtype=torch.float64))
+    mean_cosine = ((ctx[0] * act[0]).sum(-1) + (ctx[1] * act[1]).sum(-1)) / 2
+    torch.testing.assert_close((sc * sa).sum(-1), mean_cosine)
+
+
+def test_score_embedding_of_hand_made_members() -> None:
+    c = score_embedding([torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0]), torch.tensor([1.0, 0.0])])
+    a = score_embedding([torch.tensor([1.0, 0.0]), torch.tensor([1.0, 0.0]), torch.tensor([0.0, -1.0])])
+    s = 1 / math.sqrt(3)
+    torch.testing.assert_close(c, torch.tensor([s, 0.0, 0.0, s, s, 0.0]))
+    assert float(c @ a) == pytest.approx((1 + 0 + 0) / 3)
+
+
+def test_ensemble_passes_both_masks_to_every_member(backbone) -> None:
+    members = _heads(backbone, 2)
+    h, c, hm, cm = _actions(3)
+    with torch.no_grad():
+        for combine in ("embeddings", "scores"):
+            got = VerifierEnsemble(backbone, members, CFG, combine=combine).encode_actions(h, c, hm, cm)
+            own = [m.encode_actions(h, c, hm, cm) for m in members]
+            if combine == "embeddings":
+                ref = F.normalize((own[0] + own[1]) / 2, dim=-1)
+            else:
+                ref = torch.cat(own, dim=-1) / math.sqrt(2)
+            torch.testing.assert_close(got, ref, rtol=1e-6, atol=1e-6)
+        only_history = VerifierEnsemble(backbone, members, CFG).encode_actions(h, c, hm)
+        ref = F.normalize(sum(m.encode_actions(h, c, hm) for m in members) / 2, dim=-1)
+        torch.testing.assert_close(only_history, ref, rtol=1e-6, atol=1e-6)
+
+
+def test_from_verifiers_keeps_the_requested_combine_rule(backbone) -> None:
+    verifiers = [Verifier(CFG, backbone=backbone, head=h) for h in _heads(backbone, 2)]
+    ens = VerifierEnsemble.from_verifiers(verifiers, combine="scores")
+    assert ens.combine == "scores"
+    h, c, _, _ = _actions(2)
+    with torch.no_grad():
+        assert ens.encode_actions(h, c).shape == (2, 2 * CFG.embed_dim)
+
+
+def test_an_ensemble_checkpoint_without_a_combine_field_loads_with_the_papers_rule(
+    tmp_path: Path, backbone
+) -> None:
+    path = VerifierEnsemble(backbone, _heads(backbone, 2), CFG).save_pretrained(tmp_path / "old")
+    meta = json.loads((path / "config.json").read_text())
+    del meta["combine"]  # written before the field existed
+    (path / "config.json").write_text(json.dumps(meta))
+    assert VerifierEnsemble.from_pretrained(path, backbone=backbone).combine == "embeddings"
+    assert load_verifier(path, backbone=backbone, combine="scores").combine == "scores"
