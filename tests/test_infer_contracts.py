@@ -68,8 +68,9 @@ def test_infer_output_has_float32_arrays_python_scalars_and_the_same_timing_keys
         assert all(type(v) is float and math.isfinite(v) and v >= 0 for v in t.values())
         assert 0.0 <= t["overlap"] <= 1.0 and t["overlap_ms"] <= t["context_ms"] + 1e-9
         assert t["verify_ms"] == pytest.approx(t["total_ms"] - t["policy_ms"])
-        if mode in UNVERIFIED:  # no verifier ran: nothing to time but the policy
-            assert [t[key] for key in ("context_ms", "actions_ms", "overlap_ms", "overlap", "wait_ms")] == [0.0] * 5
+        if mode in UNVERIFIED:  # no verifier ran: nothing to time but the policy (and the oracle's RMSE choice)
+            idle = ("context_ms", "overlap_ms", "overlap", "wait_ms") + (() if mode == "oracle" else ("actions_ms",))
+            assert [t[key] for key in idle] == [0.0] * len(idle)
     agent.close()
 
 
@@ -162,6 +163,7 @@ def test_timing_is_each_phase_of_the_step_in_milliseconds(monkeypatch, mode, cfg
         ("cover", _ms(policy=10.0, context=3.0, actions=2.0, batch=2.0)),  # context after the policy, one call
         ("gaussian", _ms(policy=10.0, context=3.0, actions=2.0, batch=2.0)),
         ("base", _ms(policy=10.0, batch=2.0)),
+        ("oracle", _ms(policy=10.0, batch=2.0)),  # the RMSE choice takes no fake time
     ],
 )
 def test_lockstep_timing_is_that_of_the_whole_batched_call(monkeypatch, mode, expected):
@@ -171,7 +173,7 @@ def test_lockstep_timing_is_that_of_the_whole_batched_call(monkeypatch, mode, ex
     agents = [agent_for(mode, policy, verifier, concurrent_context=False, seed=s) for s in (0, 1)]
     for a in agents:
         a.reset()
-    outs = infer_batch(agents, [obs(seed=0), obs(seed=1)])
+    outs = infer_batch(agents, [full_obs(0), full_obs(1)])
     assert len(policy.calls) == 1
     for out in outs:
         assert set(out["timing"]) == set(expected)

@@ -263,7 +263,7 @@ class VerifiedPolicy:
             chunks = self.policy.sample_chunks(
                 images.expand(n, -1, -1, -1), states.expand(n, -1), instructions, noise=self._noise(n)
             )
-            out = self._oracle(torch.as_tensor(chunks).float(), obs, start)
+            out = self._oracle(torch.as_tensor(chunks).float(), obs, start, time.perf_counter())
         else:
             out = self._search(images, states, prompt)
         return self._end(out)
@@ -499,18 +499,24 @@ class VerifiedPolicy:
             return select_margin(grid, self.config.rephrase_margin)
         return select_hierarchical(grid)
 
-    def _oracle(self, chunks: torch.Tensor, obs: dict[str, Any], start: float) -> dict[str, Any]:
-        """Diagnostic mode "oracle": the candidate (K·M, T, A) nearest to the observation's privileged reference."""
+    def _oracle(
+        self, chunks: torch.Tensor, obs: dict[str, Any], start: float, policy_end: float,
+        extra: dict[str, float] | None = None,
+    ) -> dict[str, Any]:
+        """Diagnostic mode "oracle": the candidate (K·M, T, A) nearest to the observation's privileged reference.
+        Timing: the policy call up to `policy_end`; the RMSE choice counts as verification (`actions_ms`)."""
         if EXPERT_CHUNK_KEY not in obs:
             raise KeyError(
                 f"mode 'oracle' needs the privileged reference chunk {EXPERT_CHUNK_KEY!r} in every observation; "
                 "the closed-loop harness adds it for agents with privileged_reference_steps > 0"
             )
+        t0 = time.perf_counter()
         reference = np.asarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32)
         rmse = reference_rmse(chunks, torch.from_numpy(reference)).reshape(len(self.rephrases), -1)  # (K, M)
         k, j = select_flat(-rmse)  # nearest; ties to the lowest index
-        timing = {"policy_ms": 1e3 * (time.perf_counter() - start), "context_ms": 0.0, "actions_ms": 0.0,
-                  "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0, "_start": start}
+        timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0,
+                  "actions_ms": 1e3 * (time.perf_counter() - t0), "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0,
+                  **(extra or {}), "_start": start}
         out = self._finish(chunks[k * rmse.shape[1] + j], self.rephrases[k], k, j, torch.zeros(0), timing)
         out["rmse"] = rmse.numpy().astype(np.float32)
         return out
@@ -598,7 +604,8 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
         ]
         return [a._end(out) for a, out in zip(agents, outs)]
     if mode == "oracle":
-        return [a._end(a._oracle(c, obs, start)) for a, c, obs in zip(agents, per_agent, observations)]
+        return [a._end(a._oracle(c, obs, start, policy_end, {"batch": float(len(agents))}))
+                for a, c, obs in zip(agents, per_agent, observations)]
 
     verifier = lead.verifier
     if lead.config.score_text == "rephrases":  # each agent's own phrasings: one image pass per agent
