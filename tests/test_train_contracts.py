@@ -16,7 +16,7 @@ import torch
 from safetensors.torch import load_file
 
 from cover.data.augment import rephrase_pairs
-from cover.data.features import FeatureCache, FeatureCacheConfig, TokenTable
+from cover.data.features import FeatureCache, TokenTable
 from cover.data.synthetic import SyntheticConfig, make_synthetic, rephrase_bank
 from cover.data.windows import WindowDataset
 from cover.training import checkpoint as ckpt
@@ -26,6 +26,7 @@ from cover.training.inputs import ActionTensors, ContextSource
 from cover.training.trainer import PairSampler, save_privileged, train_verifier
 from cover.types import ActionSpec
 from cover.verifier import CheckpointError, Verifier, VerifierHead, read_checkpoint
+from test_train_wiring import _cfg
 from tiny_backbone import TinyBackbone, tiny_backbones
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -33,15 +34,6 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 # a device other than the CPU that needs no accelerator: tensors placed there show where they went
 META = torch.device("meta")
 TRAIN_KEYS = ["loss", "top1_context_to_action", "top1_action_to_context", "logit_scale", "lr", "grad_norm"]
-
-
-def _cfg(tmp_path, **overrides) -> TrainConfig:
-    base = dict(
-        steps=2, batch_size=16, micro_batch_size=4, interrupt_at=0, checkpoint_every=0, tensorboard=False,
-        cache=FeatureCacheConfig(root=str(tmp_path / "cache")), device="cpu",
-    )  # fmt: skip
-    base.update(overrides)
-    return TrainConfig.preset("debug", **base)
 
 
 def _lines(path: Path) -> list[dict]:
