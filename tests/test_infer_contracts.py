@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -507,3 +510,270 @@ def test_save_json_that_fails_keeps_the_old_file_and_leaves_no_tmp_file(tmp_path
     with pytest.raises(TypeError):
         bad.save_json(target)
     assert target.read_bytes() == before and sorted(os.listdir(tmp_path)) == ["trace.json"]
+
+
+# ----------------------------------------------------------------------------------------------- devices and dtypes
+
+
+def _names_cpu(arg) -> bool:
+    return isinstance(arg, (str, torch.device)) and torch.device(arg).type == "cpu"
+
+
+class OnAccelerator(torch.Tensor):
+    """A tensor on another device (a GPU), emulated on a CPU-only machine: results of its ops stay on that device
+    (stay `OnAccelerator`), mixing it with a non-scalar CPU tensor raises as a device mismatch does, and only
+    `.to("cpu", ...)` / `.cpu()` bring it back as a plain CPU tensor."""
+
+    @classmethod
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        moved = func is torch.Tensor.cpu or (
+            func is torch.Tensor.to and (any(_names_cpu(a) for a in args[1:]) or _names_cpu(kwargs.get("device")))
+        )
+        if moved:
+            with torch._C.DisableTorchFunctionSubclass():
+                return func(*args, **kwargs).as_subclass(torch.Tensor)
+        given = [t for a in (*args, *kwargs.values()) for t in (a if isinstance(a, (list, tuple)) else [a])]
+        if any(type(t) is torch.Tensor and t.ndim > 0 for t in given):
+            raise RuntimeError(f"Expected all tensors to be on the same device, but {func.__name__} got cpu too")
+        return super().__torch_function__(func, types, args, kwargs)
+
+
+def test_the_accelerator_stand_in_behaves_like_a_tensor_on_another_device():
+    x = torch.tensor([1.0, 2.0]).as_subclass(OnAccelerator)
+    assert type(x.to(torch.float64)) is OnAccelerator and type(x.mean()) is OnAccelerator  # still on the device
+    assert type(x.to("cpu", torch.float64)) is torch.Tensor and type(x.cpu()) is torch.Tensor
+    assert type(x + torch.tensor(1.0)) is OnAccelerator  # a 0-dim CPU tensor may join, as on CUDA
+    with pytest.raises(RuntimeError, match="same device"):
+        x + torch.zeros(2)
+
+
+def test_selection_rules_take_score_grids_from_another_device_and_answer_on_the_cpu():
+    from cover.inference.selection import (
+        rephrase_scores,
+        select_accumulated,
+        select_flat,
+        select_hierarchical,
+        select_softmax,
+    )
+
+    rows = [[0.25, 0.75, 0.5], [0.5, 1.0, 0.0], [0.125, 0.25, 0.0]]  # dyadic: every mean below is exact
+    grid = torch.tensor(rows, dtype=torch.float32).as_subclass(OnAccelerator)
+    means = [sum(r) / 3 for r in rows]  # [0.5, 0.5, 0.125]: rows 0 and 1 tie
+    s = rephrase_scores(grid)
+    assert type(s) is torch.Tensor and s.device.type == "cpu" and s.dtype == torch.float64
+    assert s.tolist() == means
+    assert select_hierarchical(grid) == (0, 1) and select_flat(grid) == (1, 1) and select_margin(grid, 1.0) == (0, 1)
+    assert select_softmax(grid, 1e-3, torch.Generator().manual_seed(0)) in {(0, 1), (1, 1)}  # a tied row, its best
+    # the episode's totals so far live on the CPU (the previous decision's answer); this grid comes from the device
+    k, j, totals = select_accumulated(grid, torch.tensor([0.0, 0.5, 0.0]))
+    assert (k, j) == (1, 1) and type(totals) is torch.Tensor and totals.dtype == torch.float64
+    assert totals.tolist() == [means[0], means[1] + 0.5, means[2]]
+    k, j, again = select_accumulated(grid, totals)
+    assert (k, j) == (1, 1) and type(again) is torch.Tensor and again.tolist() == [1.0, 1.5, 0.25]
+
+
+def test_reference_rmse_takes_chunks_and_reference_from_any_device_and_answers_on_the_cpu():
+    chunks = [[[0.0, 1.0], [1.0, 1.0], [4.0, 4.0]], [[2.0, 0.0], [0.5, 1.0], [0.0, 0.0]]]  # T = 3
+    ref = [[1.0, 0.0], [1.0, 1.0]]  # T' = 2: the common steps are the first two
+    naive = [math.sqrt(sum((c[t][a] - ref[t][a]) ** 2 for t in range(2) for a in range(2)) / 4) for c in chunks]
+    far = lambda x: torch.tensor(x).as_subclass(OnAccelerator)  # noqa: E731
+    for c, r in [(far(chunks), torch.tensor(ref)), (torch.tensor(chunks), far(ref)), (far(chunks), far(ref))]:
+        out = reference_rmse(c, r)
+        assert type(out) is torch.Tensor and out.dtype == torch.float64 and out.device.type == "cpu"
+        np.testing.assert_allclose(out.numpy(), naive, rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "as_chunks",
+    [
+        lambda c: torch.tensor(c, dtype=torch.float64),
+        lambda c: torch.tensor(c, dtype=torch.float16),
+        lambda c: torch.tensor(c, dtype=torch.int64),
+        lambda c: torch.tensor(c, dtype=torch.bool),
+        lambda c: np.asarray(c, dtype=np.float64),
+        lambda c: np.asarray(c, dtype=np.uint8),
+    ],
+    ids=["float64", "float16", "int64", "bool", "numpy-float64", "numpy-uint8"],
+)
+def test_reference_rmse_computes_in_float64_for_any_real_chunks(as_chunks):
+    chunks = [[[0.0, 1.0], [1.0, 1.0]], [[1.0, 0.0], [0.0, 0.0]], [[1.0, 1.0], [1.0, 0.0]]]  # 0/1: any dtype holds them
+    ref = [[0.1, 0.7], [0.3, 1.0 / 3.0]]  # not float32 values: a float32 step anywhere shows at 1e-8
+    naive = [math.sqrt(sum((c[t][a] - ref[t][a]) ** 2 for t in range(2) for a in range(2)) / 4) for c in chunks]
+    out = reference_rmse(as_chunks(chunks), torch.tensor(ref, dtype=torch.float64))
+    assert out.dtype == torch.float64 and out.device.type == "cpu" and tuple(out.shape) == (3,)
+    np.testing.assert_allclose(out.numpy(), naive, rtol=1e-13)
+    fine = np.array(chunks) + 0.1  # float64 candidates not representable in float32 either
+    naive = [math.sqrt(sum((c[t][a] - ref[t][a]) ** 2 for t in range(2) for a in range(2)) / 4) for c in fine.tolist()]
+    np.testing.assert_allclose(reference_rmse(torch.from_numpy(fine), torch.tensor(ref, dtype=torch.float64)).numpy(),
+                               naive, rtol=1e-13)
+
+
+def test_the_verifier_gets_bool_history_and_chunk_masks_right_aligned_to_what_ran():
+    policy, verifier = FakePolicy(), FakeVerifier(history=4, chunk=5)  # C = 4; T = 5 > the policy's 3 steps
+    agent = agent_for("cover", policy, verifier, concurrent_context=False)
+    agent.reset()
+    agent.infer(obs(seed=0))
+    agent.infer({**obs(seed=1), EXECUTED_KEY: 2})  # 2 steps ran
+    agent.infer({**obs(seed=2), EXECUTED_KEY: 1})  # 3 steps ran in all
+    agent.infer(obs(seed=3))  # + the whole last chunk: 6 steps ran, the last 4 kept
+    expected = [[False] * 4, [False, False, True, True], [False, True, True, True], [True] * 4]
+    for call, want in zip(verifier.action_calls, expected):
+        hmask, cmask = call["hmask"], call["cmask"]
+        assert hmask.dtype == torch.bool and tuple(hmask.shape) == (12, 4)
+        assert hmask.tolist() == [want] * 12
+        assert cmask.dtype == torch.bool and cmask.tolist() == [[True] * 3 + [False] * 2] * 12
+        assert call["hist"].dtype == torch.float32 and not call["hist"][~hmask].any()  # padding is zero
+    # lockstep: each episode's own mask, still bool
+    verifier = FakeVerifier()
+    agents = [agent_for("cover", policy, verifier, concurrent_context=False, seed=s) for s in (0, 1)]
+    for a in agents:
+        a.reset()
+    infer_batch(agents, [obs(seed=0), obs(seed=1)])
+    infer_batch(agents, [{**obs(seed=2), EXECUTED_KEY: 1}, obs(seed=3)])
+    hmask = verifier.action_calls[-1]["hmask"]
+    assert hmask.dtype == torch.bool and hmask.tolist() == [[False, False, False, True]] * 12 + [
+        [False, True, True, True]
+    ] * 12
+
+
+# ----------------------------------------------------------------------------------------------- instruction change
+
+
+def test_a_new_instruction_mid_episode_reboots_keeps_h_t_and_is_logged_once(caplog):
+    verifier = FakeVerifier()
+    agent = agent_for("cover", verifier=verifier, concurrent_context=False)
+    changed = "move the carrot next to the plate"
+
+    def notes() -> list[logging.LogRecord]:
+        return [r for r in caplog.records if r.name == verified.logger.name]
+
+    with caplog.at_level(logging.INFO, logger=verified.logger.name):
+        agent.reset()
+        agent.infer(obs(seed=0))  # the episode's first boot: nothing changed
+        agent.infer(obs(seed=1))
+        assert notes() == []
+        first = agent.infer({**obs(seed=2), "prompt": changed})
+        [note] = notes()
+        assert note.levelno == logging.INFO and changed in note.getMessage()
+        agent.infer({**obs(seed=3), "prompt": changed})  # the same new instruction: no boot, no note
+        assert len(notes()) == 1
+        agent.reset(changed, obs())  # a reset that boots: not a change either
+        agent.infer({**obs(seed=4), "prompt": changed})
+        assert len(notes()) == 1
+    assert agent.rephrases[0] == changed and verifier.cached.count(changed) == 2
+    assert [c["instructions"] for c in verifier.context_calls[2:4]] == [[changed], [changed]]
+    assert verifier.action_calls[2]["hmask"].all()  # h_t kept across the change (2 chunks of 3 ran, C = 4)
+    assert first["scores"].shape == (4, 3) and agent.rephrases == [changed, *REPHRASES[1:]]
+
+
+# ----------------------------------------------------------------------------------------------- context worker
+
+
+class ThreadBudgetVerifier(FakeVerifier):
+    """Records the torch intra-op thread count of the thread that encodes the context."""
+
+    def __init__(self):
+        super().__init__()
+        self.threads: list[int] = []
+
+    def encode_context(self, images, instructions):
+        self.threads.append(torch.get_num_threads())
+        return super().encode_context(images, instructions)
+
+
+@pytest.mark.usefixtures("one_torch_thread")  # restores the caller's budget should the code under test change it
+def test_the_context_worker_runs_under_its_own_thread_budget_and_never_sets_the_callers():
+    fresh: list[int] = []
+    probe = threading.Thread(target=lambda: fresh.append(torch.get_num_threads()))
+    probe.start()
+    probe.join()
+    before = torch.get_num_threads()
+    budget = max(fresh[0], before) + 2  # differs from what any thread has unless the worker sets it
+    verifier = ThreadBudgetVerifier()
+    agent = agent_for("cover", verifier=verifier, context_threads=budget)
+    agent.reset()
+    for seed in range(2):
+        agent.infer(obs(seed=seed))
+    agent.close()
+    assert verifier.threads == [budget, budget]
+    assert [c["thread"].startswith("cover-context") for c in verifier.context_calls] == [True, True]
+    assert torch.get_num_threads() == before  # never the caller's budget
+    verifier = ThreadBudgetVerifier()  # no worker: the context is encoded on the caller's thread, under its budget
+    agent = agent_for("cover", verifier=verifier, context_threads=budget, concurrent_context=False)
+    agent.reset()
+    agent.infer(obs())
+    assert verifier.threads == [before] and torch.get_num_threads() == before
+    assert verifier.context_calls[0]["thread"] == threading.current_thread().name
+
+
+class FakeCuda:
+    """Stands in for torch.cuda's streams on a CPU-only machine and logs their use in order."""
+
+    def __init__(self) -> None:
+        self.events: list[tuple] = []
+        self.current = "default"
+        cuda = self
+
+        class Stream:
+            def __init__(self, device=None):
+                self.device = torch.device(device)
+                cuda.events.append(("new stream", self.device.type))
+
+            def synchronize(self):
+                cuda.events.append(("synchronize", cuda.current))
+
+        self.Stream = Stream
+
+    @contextlib.contextmanager
+    def stream(self, stream):
+        before, self.current = self.current, stream
+        try:
+            yield
+        finally:
+            self.current = before
+
+    def current_stream(self, device=None):
+        return ("current", self.current)
+
+
+class CudaVerifier(FakeVerifier):
+    """A FakeVerifier that says it lives on a CUDA device; logs which stream each context is encoded on."""
+
+    device = "cuda"
+
+    def __init__(self, cuda: FakeCuda):
+        super().__init__()
+        self.cuda = cuda
+
+    def encode_context(self, images, instructions):
+        self.cuda.events.append(("encode", self.cuda.current))
+        return super().encode_context(images, instructions)
+
+
+def test_a_cuda_verifier_encodes_each_context_on_its_side_stream_from_the_frame_and_instruction(monkeypatch):
+    cuda = FakeCuda()
+    for name in ("Stream", "stream", "current_stream"):
+        monkeypatch.setattr(torch.cuda, name, getattr(cuda, name))
+    recorded: list[tuple] = []
+    monkeypatch.setattr(torch.Tensor, "record_stream", lambda t, s: recorded.append((t.clone(), s)), raising=False)
+    verifier = CudaVerifier(cuda)
+    agent = agent_for("cover", verifier=verifier)
+    [(_, kind)] = cuda.events
+    side = agent._stream
+    assert kind == "cuda" and side is not None
+    plain = agent_for("cover", concurrent_context=False)  # the same agent on the CPU: the same answers
+    agent.reset()
+    plain.reset()
+    for seed in range(2):
+        out, want = agent.infer(obs(seed=seed)), plain.infer(obs(seed=seed))
+        np.testing.assert_array_equal(out["scores"], want["scores"])
+        assert (out["k"], out["j"]) == (want["k"], want["j"])
+        np.testing.assert_array_equal(out["actions"], want["actions"])
+    agent.close()
+    assert cuda.events[1:] == [("encode", side), ("synchronize", "default")] * 2  # encoded on the side stream
+    assert [c["instructions"] for c in verifier.context_calls] == [[ORIGINAL]] * 2
+    assert [c["shape"] for c in verifier.context_calls] == [(1, 8, 8, 3)] * 2
+    # the context is handed to the caller's stream before use there
+    assert [s for _, s in recorded] == [("current", "default")] * 2
+    assert all(torch.equal(t, torch.tensor([[2.0, 0.0]])) for t, _ in recorded)

@@ -7,6 +7,8 @@ import json
 import logging
 import math
 import os
+import re
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -23,9 +25,11 @@ from cover.verifier import (
     PRESETS,
     CheckpointError,
     CrossAttentionBlock,
+    TextFeatureCache,
     Verifier,
     VerifierConfig,
     VerifierHead,
+    _embedded,
     cosine_scores,
     masked_mean,
 )
@@ -460,3 +464,171 @@ def test_an_ensemble_checkpoint_without_a_combine_field_loads_with_the_papers_ru
     (path / "config.json").write_text(json.dumps(meta))
     assert VerifierEnsemble.from_pretrained(path, backbone=backbone).combine == "embeddings"
     assert load_verifier(path, backbone=backbone, combine="scores").combine == "scores"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# second mutation sample: loss masks off the embeddings' device, preset builder, checkpoint errors and format,
+# forward masks, the text cache's device, from_verifiers' backbone
+# ----------------------------------------------------------------------------------------------------------------
+E2E = replace(CFG, backbone=replace(CFG.backbone, train_image_encoder=True))  # image tower trained end-to-end
+
+
+def _e2e_verifier(seed: int) -> Verifier:
+    bb = TinyBackbone(E2E.backbone).freeze()
+    torch.manual_seed(seed)
+    return Verifier(E2E, backbone=bb, head=VerifierHead(E2E, bb.image_dim, bb.text_dim).eval())
+
+
+def _naive_info_nce(ctx: torch.Tensor, act: torch.Tensor, scale: float, same: torch.Tensor) -> float:
+    """Bidirectional InfoNCE written out row by row; same[i, j] (i != j) leaves both denominators."""
+    b, total = len(ctx), 0.0
+    for i in range(b):
+        for logits in (scale * ctx[i] @ act.T, scale * act[i] @ ctx.T):
+            keep = [j for j in range(b) if j == i or not bool(same[i, j])]
+            total += float(torch.logsumexp(logits[keep], 0) - logits[i]) / 2
+    return total / b
+
+
+def test_info_nce_with_a_same_target_mask_of_any_dtype_matches_a_naive_reference() -> None:
+    g = torch.Generator().manual_seed(5)
+    ctx = F.normalize(torch.randn(4, 6, generator=g, dtype=torch.float64), dim=-1)
+    act = F.normalize(torch.randn(4, 6, generator=g, dtype=torch.float64), dim=-1)
+    same = torch.eye(4, dtype=torch.bool)
+    same[0, 2] = same[2, 0] = True  # rows 0 and 2: two rephrases of one window
+    want = _naive_info_nce(ctx, act, 3.0, same)
+    assert want != pytest.approx(_naive_info_nce(ctx, act, 3.0, torch.eye(4, dtype=torch.bool)))
+    for mask in (same, same.to(torch.uint8), same.long()):
+        assert float(info_nce(ctx, act, 3.0, mask)) == pytest.approx(want, rel=1e-12), mask.dtype
+
+
+def test_losses_move_a_same_target_mask_to_the_embeddings_device() -> None:
+    """Embeddings on another device than the (data loader's CPU) mask: the mask follows them."""
+    ctx = torch.empty(4, 5, device="meta")
+    act = torch.empty(4, 5, device="meta")
+    same = torch.eye(4, dtype=torch.bool)
+    same[1, 3] = same[3, 1] = True
+    for mask in (same, same.to(torch.uint8)):
+        for loss in (info_nce(ctx, act, 5.0, mask), sigmoid_loss(ctx, act, 5.0, -1.0, mask)):
+            assert loss.device.type == "meta" and loss.shape == ()
+
+
+def test_embedded_preset_builder_puts_every_size_in_its_field() -> None:
+    cfg = _embedded(width=48, fusion=2, action=3, heads=4, image_width=40, image_size=64)
+    assert cfg == VerifierConfig(
+        backbone=BackboneConfig(kind="minilm_convnet", image_size=64, image_width=40),
+        embed_dim=48,
+        width=48,
+        fusion_heads=4,
+        fusion_layers=2,
+        action_layers=3,
+        action_heads=4,
+    )
+    assert _embedded(width=16, fusion=1, action=1, heads=1, image_width=8).backbone == BackboneConfig(
+        image_size=128, image_width=8
+    )
+    # "debug / tiny / small / base (embedded backbone, growing head)", docs/architecture.md
+    sizes = [PRESETS[name] for name in ("debug", "tiny", "small", "base")]
+    assert {cfg.backbone.kind for cfg in sizes} == {"minilm_convnet"}
+    assert PRESETS["debug"].backbone.image_size == 32  # small enough for unit tests
+    widths = [cfg.width for cfg in sizes]
+    assert widths == sorted(set(widths)), widths
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_a_weights_file_that_no_longer_matches_its_digest_raises_checkpoint_error(
+    tmp_path: Path, backbone, kind
+) -> None:
+    path = _model(kind, backbone).save_pretrained(tmp_path / kind)
+    weights = path / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-1] ^= 0x01  # one bit of the last tensor's data
+    weights.write_bytes(bytes(data))
+    load_file(str(weights))  # still parses: only the recorded digest can tell
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_verifier(path, backbone=backbone)
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_a_broken_trained_image_tower_raises_checkpoint_error_naming_the_folder_and_key(
+    tmp_path: Path, kind
+) -> None:
+    v = _e2e_verifier(0)
+    model = v if kind == "verifier" else VerifierEnsemble(v.backbone, [v.head], E2E)
+    path = model.save_pretrained(tmp_path / kind)
+    saved = load_file(str(path / "model.safetensors"))
+    tower = sorted(k for k in saved if k.startswith("backbone.image_tower."))
+    assert tower  # a trained tower is saved with the head
+    for damage in ("missing", "shape"):
+        tensors = dict(saved)
+        if damage == "missing":
+            del tensors[tower[0]]
+        else:
+            tensors[tower[0]] = torch.zeros(tensors[tower[0]].numel() + 1)
+        save_file(tensors, str(path / "model.safetensors"))
+        _rewrite_digest(path)
+        with pytest.raises(CheckpointError, match=re.escape(f"{path}: key {tower[0]}")):
+            load_verifier(path, backbone=TinyBackbone(E2E.backbone).freeze())
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_config_json_is_written_indented_with_sorted_keys(tmp_path: Path, backbone, kind) -> None:
+    path = _model(kind, backbone).save_pretrained(tmp_path / kind)
+    text = (path / "config.json").read_text()
+    assert text == json.dumps(json.loads(text), indent=2, sort_keys=True) + "\n"
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_forward_applies_both_action_masks_and_encodes_the_context(backbone, kind) -> None:
+    model = _model(kind, backbone, 2)
+    heads = [model.head] if kind == "verifier" else list(model.heads)
+    g = torch.Generator().manual_seed(6)
+    images = torch.randint(0, 256, (3, 32, 32, 3), dtype=torch.uint8, generator=g)
+    instructions = ["pick up the red cup", "open the drawer", "push the block to the left"]
+    h, c, hm, cm = _actions(3)
+    with torch.no_grad():
+        f, a = model(images, instructions, h, c, hm, cm)
+        own = [_naive_encode_actions(head, h, c, hm, cm) for head in heads]
+        ref = F.normalize(sum(own) / len(own), dim=-1)
+        torch.testing.assert_close(a, ref, rtol=1e-5, atol=1e-5)
+        unmasked = F.normalize(
+            sum(_naive_encode_actions(hd, h, c, hm, torch.ones_like(cm)) for hd in heads), dim=-1
+        )
+        assert (a - unmasked).abs().max() > 1e-3  # the chunk mask matters for these inputs
+        torch.testing.assert_close(f, model.encode_context(images, instructions), rtol=0, atol=0)
+
+
+def test_text_cache_lookup_answers_on_the_backbones_current_device() -> None:
+    """Features cached on the CPU, then the model moved (as by .to("cuda")): hits and misses follow the backbone."""
+    bb = TinyBackbone(CFG.backbone).freeze()
+    cache = TextFeatureCache()
+    cache.add(bb, ["pick up the cup"])
+    texts = ["pick up the cup", "open the top drawer now", "pick up the cup"]  # hit, miss, hit again
+    cpu_tokens, cpu_mask = cache.lookup(bb, texts)
+    assert cpu_mask.tolist() == [[True] * 4 + [False], [True] * 5, [True] * 4 + [False]]
+    bb.to("meta")
+    for query in (texts, ["pick up the cup"]):
+        tokens, mask = cache.lookup(bb, query)
+        assert (tokens.device.type, mask.device.type) == ("meta", "meta"), query
+    assert tokens.shape == (1, 4, bb.text_dim)
+
+
+def test_from_verifiers_serves_every_member_with_the_first_ones_backbone(backbone) -> None:
+    twin = TinyBackbone(CFG.backbone).freeze()  # same towers, so the same cache key, but another object
+    assert twin.cache_key == backbone.cache_key and twin is not backbone
+    first, second = (
+        Verifier(CFG, backbone=bb, head=h) for bb, h in zip((backbone, twin), _heads(backbone, 2))
+    )
+    assert VerifierEnsemble.from_verifiers([first, second]).backbone is backbone
+    assert VerifierEnsemble.from_verifiers([second, first]).backbone is twin
+    alone = VerifierEnsemble.from_verifiers([first])
+    assert alone.backbone is backbone and len(alone) == 1
+
+
+def test_from_verifiers_lets_only_the_first_member_bring_a_trained_image_tower() -> None:
+    first, second, third = (_e2e_verifier(seed) for seed in range(3))
+    assert first.backbone.cache_key == second.backbone.cache_key  # so only the end-to-end rule can refuse
+    alone = VerifierEnsemble.from_verifiers([first])
+    assert alone.backbone is first.backbone and alone.backbone.image_trainable
+    for members in ([first, second], [first, second, third]):
+        with pytest.raises(ValueError, match="end-to-end trained image towers"):
+            VerifierEnsemble.from_verifiers(members)

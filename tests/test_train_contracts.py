@@ -514,3 +514,185 @@ def test_sinks_write_the_same_values_to_jsonl_tensorboard_and_wandb(tmp_path, mo
     idle.write(1, {"loss": 1.0})
     idle.close()
     assert not (tmp_path / "other").exists() and len(fake.inits) == 1 and fake.finished == 1
+
+
+# -- what train_verifier writes and returns (ensembles, privileged tokens, every sink) ---------------------------
+def test_write_json_creates_missing_folders_and_leaves_only_the_file(tmp_path):
+    target = tmp_path / "a" / "b" / "c" / "out.json"  # three folders that do not exist yet
+    trainer._write_json(target, {"name": "run", "sizes": [1, 2], "where": Path("x") / "y"})
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == [
+        "a", "a/b", "a/b/c", "a/b/c/out.json",
+    ]  # fmt: skip
+    # two-space indent, non-JSON values (a Path) as their str
+    assert target.read_text() == '{\n  "name": "run",\n  "sizes": [\n    1,\n    2\n  ],\n  "where": "x/y"\n}'
+    trainer._write_json(target, {"name": "again"})  # an existing file is replaced whole, not appended to
+    assert json.loads(target.read_text()) == {"name": "again"}
+    assert [p.name for p in target.parent.iterdir()] == ["out.json"]  # no temporary file left beside it
+    circular: list = []
+    circular.append(circular)
+    with pytest.raises(ValueError, match="Circular"):
+        trainer._write_json(target, {"bad": circular})
+    assert json.loads(target.read_text()) == {"name": "again"}  # a failed write leaves the old file intact
+
+
+def test_a_run_into_a_folder_several_levels_deep_writes_its_config_and_result(tmp_path, tiny_split):
+    train, _ = tiny_split
+    out = tmp_path / "runs" / "2024" / "exp" / "run"  # none of these folders exists yet
+    cfg = _cfg(tmp_path, steps=1)
+    with tiny_backbones():
+        result = train_verifier(cfg, train, None, None, out)
+    assert json.loads((out / "train_config.json").read_text()) == json.loads(
+        json.dumps(cfg.to_dict(), default=str)
+    )
+    assert json.loads((out / "result.json").read_text()) == json.loads(json.dumps(result.to_dict()))
+    assert result.out_dir == str(out) and result.verifier_dir == str(out / "verifier")
+
+
+@pytest.mark.parametrize("combine", ["embeddings", "scores"])
+def test_an_ensemble_is_saved_with_its_combine_rule_and_every_members_final_head(
+    tmp_path, tiny_split, combine
+):
+    from cover.ensemble import VerifierEnsemble, load_verifier
+
+    train, _ = tiny_split
+    cfg = _cfg(tmp_path, steps=1, ensemble=2, ensemble_combine=combine)
+    with tiny_backbones():
+        result = train_verifier(cfg, train, None, None, tmp_path / "run")
+        saved = load_verifier(result.verifier_dir)
+        finals = [
+            Verifier.from_pretrained(ckpt.latest_checkpoint(Path(m.checkpoint_dir))) for m in result.members
+        ]
+    assert json.loads((Path(result.verifier_dir) / "config.json").read_text())["combine"] == combine
+    assert isinstance(saved, VerifierEnsemble) and saved.combine == combine and len(saved) == 2
+    for head, final in zip(saved.heads, finals):
+        expected = final.head.state_dict()
+        for k, v in head.state_dict().items():
+            torch.testing.assert_close(v, expected[k], rtol=0, atol=0, msg=k)
+    # "scores" keeps each member's embedding side by side; "embeddings" averages them into one
+    histories = torch.zeros(3, cfg.verifier.actions.history, cfg.verifier.actions.dim)
+    chunks = torch.ones(3, cfg.verifier.actions.chunk, cfg.verifier.actions.dim)
+    with torch.no_grad():
+        width = saved.encode_actions(histories, chunks).shape[-1]
+    assert width == (2 if combine == "scores" else 1) * cfg.verifier.embed_dim
+
+
+def _token_table(n: int, tokens: int, width: int, seed: int) -> TokenTable:
+    rng = np.random.default_rng(seed)
+    mask = np.arange(tokens)[None, :] <= (np.arange(n) % tokens)[:, None]  # 1 .. P real tokens, first kept
+    return TokenTable(rng.normal(size=(n, tokens, width)).astype(np.float32), mask, Path(f"priv-{seed}"))
+
+
+def test_privileged_tokens_train_heads_of_their_own_width_saved_once_as_privileged(tmp_path, tiny_split):
+    train, val = tiny_split
+    width = 7  # not the backbone's image width (32): the heads must be built for the tokens
+    tokens = (_token_table(len(train), 3, width, 1), _token_table(len(val), 3, width, 2))
+    cfg = _cfg(tmp_path, steps=2, ensemble=2, ensemble_combine="scores", checkpoint_every=1)
+    assert cfg.verifier.backbone.image_width != width
+    with tiny_backbones():
+        result = train_verifier(cfg, train, val, None, tmp_path / "run", image_tokens=tokens)
+        with pytest.raises(ValueError, match="privileged image tokens replace cached features"):
+            train_verifier(
+                _cfg(tmp_path, mode="online"), train, val, None, tmp_path / "x", image_tokens=tokens
+            )
+    meta, tensors = read_checkpoint(result.verifier_dir, expected_type="privileged")
+    assert (meta["members"], meta["image_dim"], meta["combine"]) == (2, width, "scores")
+    for i in range(2):
+        assert tensors[f"members.{i}.image_proj.1.weight"].shape == (cfg.verifier.width, width)
+        torch.manual_seed(cfg.seed + i)  # what member i started from
+        init = VerifierHead(cfg.verifier, width, 12).state_dict()["image_proj.1.weight"]
+        assert not torch.equal(tensors[f"members.{i}.image_proj.1.weight"], init)  # trained
+    # a diagnostic head is never checkpointed for resumption
+    assert not any((tmp_path / "run" / f"member-{i}" / "checkpoints").exists() for i in range(2))
+    assert (
+        [m.steps for m in result.members] == [2, 2] and result.val_pool == 8 and result.val_top1 is not None
+    )
+    assert json.loads((tmp_path / "run" / "result.json").read_text()) == json.loads(
+        json.dumps(result.to_dict())
+    )
+
+
+def test_every_sink_gets_the_training_metrics_but_not_the_step_counters(tmp_path, tiny_split, monkeypatch):
+    train, val = tiny_split
+    fake = FakeWandb()
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    infos: list[trainer.StepInfo] = []
+    cfg = _cfg(tmp_path, steps=2, log_every=1, tensorboard=True, wandb_project="proj")
+    with tiny_backbones():
+        train_verifier(cfg, train, val, None, tmp_path / "run", on_step=infos.append)
+    expected = [({k: getattr(info, k) for k in TRAIN_KEYS}, info.step) for info in infos]
+    assert [(values, step) for values, step in fake.logged if "loss" in values] == expected
+    assert [sorted(values) for values, _ in fake.logged] == [sorted(TRAIN_KEYS)] * 2 + [["val_top1"]]
+    scalars = _tensorboard_scalars(tmp_path / "run" / "tensorboard" / "member-0")
+    assert sorted({tag for tag, _, _ in scalars}) == sorted([*TRAIN_KEYS, "val_top1"])
+    assert sorted((tag, step) for tag, step, _ in scalars) == sorted(
+        [(k, s) for s in (1, 2) for k in TRAIN_KEYS] + [("val_top1", 2)]
+    )
+    assert [sorted(line) for line in _lines(tmp_path / "run" / "member-0" / "metrics.jsonl")] == [
+        sorted(["step", *TRAIN_KEYS])
+    ] * 2 + [["step", "val_top1"]]
+
+
+# -- mixed precision and the pair sampler ------------------------------------------------------------------------
+def _run_on(device: str, precision: str) -> trainer._Run:
+    cfg = TrainConfig.preset("debug", precision=precision, device="cpu")
+    none = dict.fromkeys(
+        ["backbone", "pairs", "train_source", "train_actions", "val_source", "val_actions", "on_step"]
+    )
+    return trainer._Run(
+        cfg=cfg, out=Path("."), world=distributed.World(), device=torch.device(device), **none
+    )
+
+
+def test_autocast_is_bf16_when_asked_or_on_cuda_and_off_otherwise(monkeypatch):
+    a = torch.ones(2, 3)
+    default = torch.get_autocast_dtype("cpu")
+    # a changed process default must not change the trainer's dtype
+    torch.set_autocast_dtype("cpu", torch.float16)
+    try:
+        with _run_on("cpu", "bf16").autocast():
+            assert torch.is_autocast_enabled("cpu") and (a @ a.T).dtype == torch.bfloat16
+    finally:
+        torch.set_autocast_dtype("cpu", default)
+    for precision in ("fp32", "auto"):  # auto on the CPU: full precision
+        with _run_on("cpu", precision).autocast():
+            assert not torch.is_autocast_enabled("cpu") and (a @ a.T).dtype == torch.float32
+    with _run_on("cpu", "bf16").autocast():
+        assert (a @ a.T).dtype == torch.bfloat16
+    assert not torch.is_autocast_enabled("cpu")  # and it is off again after the block
+    # on CUDA (not entered: there may be no GPU here) auto and bf16 both autocast to bfloat16, not CUDA's float16
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for precision in ("auto", "bf16"):
+        with pytest.warns(UserWarning, match="CUDA is not available"):
+            ctx = _run_on("cuda", precision).autocast()
+        assert isinstance(ctx, torch.autocast) and (ctx.device, ctx.fast_dtype) == ("cuda", torch.bfloat16)
+    assert not isinstance(_run_on("cuda", "fp32").autocast(), torch.autocast)
+
+
+def _naive_batches(num_pairs: int, batch_size: int, seed: int, steps: int) -> list[list[int]]:
+    """Epoch e is rng([seed, e]).permutation(N) cut into N // B whole batches (the ragged tail dropped)."""
+    out: list[list[int]] = []
+    epoch = 0
+    while len(out) < steps:
+        order = np.random.default_rng([seed, epoch]).permutation(num_pairs).tolist()
+        out += [order[i * batch_size : (i + 1) * batch_size] for i in range(num_pairs // batch_size)]
+        epoch += 1
+    return out[:steps]
+
+
+def test_pair_sampler_batches_are_a_pure_function_of_seed_and_step():
+    n, b = 11, 3  # 3 whole batches per epoch, 2 pairs left out of each
+    expected = _naive_batches(n, b, 5, 9)
+    sampler = PairSampler(n, b, 5)
+    assert [sampler.batch(s).tolist() for s in range(9)] == expected
+    for s in (7, 0, 4, 4, 8, 1):  # any order, any repeat, a fresh sampler: the same batch
+        assert sampler.batch(s).tolist() == expected[s] == PairSampler(n, b, 5).batch(s).tolist()
+    for epoch in range(3):
+        seen = sum(expected[3 * epoch : 3 * epoch + 3], [])
+        assert len(seen) == len(set(seen)) == 9 and set(seen) <= set(range(n))  # no pair twice in an epoch
+    assert expected[:3] != expected[3:6]  # a fresh order every epoch
+    other_seed = [PairSampler(n, b, 6).batch(s).tolist() for s in range(3)]
+    assert other_seed != expected[:3]  # another seed, another order
+    assert sampler.batch(0).dtype == np.int64 and sampler.batch(0).shape == (b,)
+    assert [len(PairSampler(4, 4, 0).batch(s)) for s in range(3)] == [4, 4, 4]  # one batch per epoch
+    with pytest.raises(ValueError, match="exceeds the 4 training pairs"):
+        PairSampler(4, 5, 0)
