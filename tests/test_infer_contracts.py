@@ -777,3 +777,270 @@ def test_a_cuda_verifier_encodes_each_context_on_its_side_stream_from_the_frame_
     # the context is handed to the caller's stream before use there
     assert [s for _, s in recorded] == [("current", "default")] * 2
     assert all(torch.equal(t, torch.tensor([[2.0, 0.0]])) for t, _ in recorded)
+
+
+# ----------------------------------------------------------------------------------------------- boundaries (round 3)
+
+
+def test_reference_rmse_of_a_single_candidate_and_no_candidate():
+    chunk = [[[0.0, 1.0], [3.0, 1.0]]]  # N = 1
+    ref = [[1.0, 1.0], [1.0, 1.0]]
+    out = reference_rmse(torch.tensor(chunk), torch.tensor(ref))
+    assert tuple(out.shape) == (1,) and out.dtype == torch.float64
+    assert out.tolist() == [math.sqrt((1.0 + 0.0 + 4.0 + 0.0) / 4)]
+    with pytest.raises(ValueError, match="need chunks"):
+        reference_rmse(torch.zeros(0, 2, 2), torch.tensor(ref))  # N = 0: nothing to rank
+
+
+def test_oracle_with_a_single_candidate_executes_it():
+    policy = FakePolicy()
+    agent = VerifiedPolicy(policy, None, VerifyConfig(mode="oracle", num_rephrases=1, num_samples=1))
+    agent.reset()
+    out = agent.infer(full_obs())
+    assert (out["k"], out["j"], out["rephrase"]) == (0, 0, ORIGINAL) and out["rmse"].shape == (1, 1)
+    np.testing.assert_array_equal(out["actions"], policy.calls[0]["out"][0].numpy())
+    want = math.sqrt(sum((float(v) - 2.0) ** 2 for v in policy.calls[0]["out"][0].flatten()) / 6)
+    assert out["rmse"][0, 0] == pytest.approx(want, rel=1e-6)
+
+
+def test_margin_of_exactly_z_standard_errors_keeps_the_instruction():
+    # deviations +-3/8 and +-1/2: sigma = sqrt((2 * 9/64 + 2 * 1/4) / (2 * 1)) = 5/8 exactly; M = 2: sqrt(2/M) = 1
+    at = torch.tensor([[-0.375, 0.375], [0.125, 1.125]], dtype=torch.float64)  # S_1 - S_0 = 0.625 = 1 * sigma
+    assert select_margin(at, 1.0) == (0, 1)  # "clearly better" is strictly more than z standard errors
+    assert select_margin(at, 0.5) == (1, 1)
+    above = at + torch.tensor([[0.0], [2.0**-10]], dtype=torch.float64)  # the same spread, a hair higher
+    assert select_margin(above, 1.0) == (1, 1)
+    # M = 8 (sqrt(2/M) = 1/2), deviations +-1: sigma = sqrt(16 / 14), S_1 - S_0 = 1, so the switch point is z = 2 / sigma
+    rows = torch.tensor([[-1.0, 1.0] * 4, [0.0, 2.0] * 4], dtype=torch.float64)
+    sigma = math.sqrt(16 / 14)
+    assert select_margin(rows, 1.9 / sigma) == (1, 1) and select_margin(rows, 2.1 / sigma) == (0, 1)
+    # no spread at all: any finite z switches to the better row, z = inf never does
+    flat = torch.tensor([[0.0, 0.0], [1.0, 1.0]], dtype=torch.float64)
+    assert select_margin(flat, 1e6) == (1, 0) and select_margin(flat, math.inf) == (0, 0)
+
+
+def test_executed_steps_of_zero_are_accepted_and_commit_nothing():
+    agent = agent_for("cover", concurrent_context=False)
+    verifier = agent.verifier
+    agent.reset()
+    outs = [
+        agent.infer({**obs(seed=0), EXECUTED_KEY: 0}),  # nothing pending after a reset: 0 is the only valid count
+        agent.infer({**obs(seed=1), EXECUTED_KEY: np.int64(0)}),  # the first chunk did not run at all
+        agent.infer({**obs(seed=2), EXECUTED_KEY: 0}),
+        agent.infer({**obs(seed=3), EXECUTED_KEY: 3}),  # the whole third chunk ran
+    ]
+    masks = [c["hmask"][0].tolist() for c in verifier.action_calls]
+    assert masks == [[False] * 4, [False] * 4, [False] * 4, [False, True, True, True]]
+    np.testing.assert_array_equal(verifier.action_calls[3]["hist"][0, 1:].numpy(), outs[2]["actions"])
+    with pytest.raises(ValueError, match=EXECUTED_KEY):
+        agent.infer({**obs(seed=4), EXECUTED_KEY: -1})
+
+
+@pytest.mark.parametrize("mode", ["base", "random_rephrase"])
+def test_unverified_modes_report_the_one_sample_as_j_zero(mode):
+    agent = agent_for(mode)
+    agent.reset()
+    outs = [agent.infer(obs(seed=s)) for s in range(2)]
+    want_k = 0 if mode == "base" else agent._random_k
+    assert [(o["k"], o["j"]) for o in outs] == [(want_k, 0)] * 2
+    policy = FakePolicy()
+    agents = [agent_for(mode, policy, seed=s) for s in (0, 1)]  # lockstep reports the same
+    for a in agents:
+        a.reset()
+    assert [o["j"] for o in infer_batch(agents, [obs(seed=0), obs(seed=1)])] == [0, 0]
+
+
+def test_random_rephrase_with_one_rephrase_uses_the_instruction():
+    for seed in (0, 1):
+        policy = FakePolicy()
+        agent = VerifiedPolicy(policy, None, VerifyConfig(mode="random_rephrase", num_rephrases=1, seed=seed))
+        agent.reset()
+        outs = [agent.infer(obs(seed=s)) for s in range(2)]
+        assert [(o["k"], o["j"], o["rephrase"]) for o in outs] == [(0, 0, ORIGINAL)] * 2
+        assert [c["instructions"] for c in policy.calls] == [[ORIGINAL]] * 2
+        agent.reset(ORIGINAL, obs())  # booting in reset too
+        assert agent.infer(obs())["k"] == 0
+        twins = [VerifiedPolicy(policy, None, VerifyConfig(mode="random_rephrase", num_rephrases=1, seed=s))
+                 for s in (0, 1)]
+        for a in twins:
+            a.reset()
+        assert [(o["k"], o["rephrase"]) for o in infer_batch(twins, [obs(), obs(seed=1)])] == [(0, ORIGINAL)] * 2
+
+
+class RecordingRephrases(FixedRephrases):
+    """FixedRephrases that keeps the first image o_0 each boot was given."""
+
+    def __init__(self, table):
+        super().__init__(table)
+        self.images: list = []
+
+    def rephrase_set(self, instruction, k, image=None):
+        self.images.append(image)
+        return super().rephrase_set(instruction, k, image)
+
+
+def test_boot_hands_the_rephrase_source_the_first_frame():
+    source = RecordingRephrases(REPHRASES[1:])
+    agent = VerifiedPolicy(FakePolicy(), FakeVerifier(), VerifyConfig(num_rephrases=4, num_samples=3,
+                                                                      concurrent_context=False),
+                           rephrase_source=source)
+    first, later = obs(seed=5), obs(seed=6)
+    agent.reset(ORIGINAL, first)  # boot in reset: the given first observation's frame
+    agent.reset(ORIGINAL)  # no observation: no frame
+    agent.reset(ORIGINAL, {"prompt": ORIGINAL})  # an observation without a frame: none either
+    agent.reset()
+    agent.infer(later)  # boot at the first infer: that observation's frame
+    got = source.images
+    assert len(got) == 4 and got[1] is None and got[2] is None
+    for image, o in ((got[0], first), (got[3], later)):
+        assert isinstance(image, np.ndarray) and image.dtype == np.uint8
+        np.testing.assert_array_equal(image, o["observation/image"])
+
+
+class SpreadPolicy(FakePolicy):
+    """chunk = level + SCALE * noise with a per-step/dim SCALE; action dim 1 never varies."""
+
+    SCALE = torch.tensor([[1.0, 0.0], [0.25, 0.0], [2.0, 0.0]])
+
+    def sample_chunks(self, images, states, instructions, noise=None, generator=None):
+        out = super().sample_chunks(images, states, instructions, noise, generator)
+        levels = out - self.scale * noise
+        return levels + self.SCALE * noise
+
+
+def _naive_gaussian_draws(samples: list, eps: list, min_std: float) -> list:
+    """mean + max(std, min_std) * eps, per step t and action dim a, std the population one (ddof 0)."""
+    f, t_steps, dims = len(samples), len(samples[0]), len(samples[0][0])
+    out = []
+    for e in eps:
+        draw = []
+        for t in range(t_steps):
+            row = []
+            for a in range(dims):
+                vals = [samples[i][t][a] for i in range(f)]
+                mu = sum(vals) / f
+                sd = max(math.sqrt(sum((v - mu) ** 2 for v in vals) / f), min_std)
+                row.append(mu + sd * e[t][a])
+            draw.append(row)
+        out.append(draw)
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_gaussian_draws_are_the_seeded_per_step_and_dim_gaussian_of_the_samples(seed):
+    fit, n, min_std = 4, 6, 1e-3
+    policy, verifier = SpreadPolicy(), FakeVerifier()
+    agent = VerifiedPolicy(policy, verifier, VerifyConfig(mode="gaussian", gaussian_fit_samples=fit,
+                                                          gaussian_candidates=n, gaussian_min_std=min_std,
+                                                          seed=seed, concurrent_context=False))
+    agent.reset()
+    out = agent.infer(obs())
+    gen = torch.Generator().manual_seed(seed)  # the documented order: the policy's noise, then the draws' eps
+    noise = torch.randn(fit, 3, 2, generator=gen)
+    eps = torch.randn(n, 3, 2, generator=gen)
+    assert torch.equal(policy.calls[0]["noise"], noise)
+    samples = (SpreadPolicy.SCALE * noise).tolist()  # level 0 (the instruction) + SCALE * noise
+    want = _naive_gaussian_draws(samples, eps.tolist(), min_std)
+    drawn = verifier.action_calls[0]["chunks"]
+    np.testing.assert_allclose(drawn.numpy(), np.array(want), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out["actions"], np.array(want[out["j"]]), rtol=1e-5, atol=1e-6)
+
+
+def test_gaussian_draws_keep_a_dimension_the_policy_never_varies_within_the_std_floor():
+    policy, verifier = SpreadPolicy(), FakeVerifier()
+    agent = VerifiedPolicy(policy, verifier, VerifyConfig(mode="gaussian", gaussian_fit_samples=5,
+                                                          gaussian_candidates=200, concurrent_context=False))
+    agent.reset()
+    agent.infer(obs())
+    drawn = verifier.action_calls[0]["chunks"]  # (200, 3, 2)
+    assert drawn[:, :, 1].abs().max() < 1e-4 * 6  # dim 1 is 0 in every sample: only the 1e-4 floor spreads it
+    spread = drawn[:, :, 0].std(dim=0)  # the samples' spread differs by step: 1, 0.25, 2 times the noise
+    assert spread[2] > 3 * spread[1] and spread[0] > 2 * spread[1]
+
+
+class ChosenChunksPolicy(FakePolicy):
+    """Returns the given (N, 3, 2) candidates whatever it is asked."""
+
+    def __init__(self, chunks: torch.Tensor):
+        super().__init__()
+        self.chunks = chunks
+
+    def sample_chunks(self, images, states, instructions, noise=None, generator=None):
+        super().sample_chunks(images, states, instructions, noise, generator)
+        return self.chunks.clone()
+
+
+_R64 = 1.5 + 2.0**-25  # not a float32 value: float32 rounds it to 1.5
+_ULP = 2.0**-23  # float32's spacing on both sides of 1.5
+
+
+@pytest.mark.parametrize(
+    "as_ref",
+    [
+        lambda: np.full((3, 2), _R64),
+        lambda: np.full((3, 2), _R64).tolist(),
+        lambda: np.full((3, 2), _R64, dtype=np.longdouble),
+        lambda: np.full((3, 2), _R64)[::-1],  # a reversed view (negative strides)
+        lambda: torch.full((3, 2), _R64, dtype=torch.float64),
+    ],
+    ids=["float64", "list", "longdouble", "reversed-float64", "torch-float64"],
+)
+def test_oracle_takes_the_reference_in_float32_like_the_candidates(as_ref):
+    chunks = torch.full((12, 3, 2), 10.0)
+    chunks[4] = 1.5 - _ULP  # (k, j) = (1, 1): one float32 step below the float32 reference
+    chunks[7] = 1.5 + _ULP  # (2, 1): one step above, nearer the float64 value but tied in float32
+    agent = agent_for("oracle", ChosenChunksPolicy(chunks))
+    agent.reset()
+    out = agent.infer({**obs(), EXPERT_CHUNK_KEY: as_ref()})
+    assert (out["k"], out["j"]) == (1, 1)  # the float32 tie goes to the lower index
+    assert out["rmse"][1, 1] == out["rmse"][2, 1] == np.float32(_ULP) and out["rmse"][0, 0] == np.float32(8.5)
+
+
+def test_oracle_takes_a_reversed_float32_reference():
+    """A back-to-front view (negative strides) is read as the array it shows, as a contiguous copy would be."""
+    reference = np.arange(6, dtype=np.float32).reshape(3, 2)[::-1]
+    outs = []
+    for ref in (reference, reference.copy()):
+        agent = agent_for("oracle")
+        agent.reset()
+        outs.append(agent.infer({**obs(), EXPERT_CHUNK_KEY: ref}))
+    assert (outs[0]["k"], outs[0]["j"]) == (outs[1]["k"], outs[1]["j"])
+    np.testing.assert_array_equal(outs[0]["rmse"], outs[1]["rmse"])
+
+
+def test_reference_rmse_takes_a_reversed_numpy_reference():
+    chunks = np.arange(8, dtype=np.float64).reshape(2, 2, 2)
+    reference = np.array([[0.0, 1.0], [5.0, 3.0]])[::-1]  # rows (5, 3), (0, 1)
+    naive = [np.sqrt(np.mean((c - np.array([[5.0, 3.0], [0.0, 1.0]])) ** 2)) for c in chunks]
+    np.testing.assert_allclose(reference_rmse(chunks[::-1], reference).numpy(), naive[::-1], rtol=1e-12)
+
+
+class ParamsOnCuda(FakeVerifier):
+    """A verifier module with no `device` attribute whose first parameter lives on a CUDA device."""
+
+    def __init__(self):
+        super().__init__()
+        self.asked = 0
+
+    def parameters(self):
+        from types import SimpleNamespace
+
+        self.asked += 1
+        return iter([SimpleNamespace(device=torch.device("cuda", 0)), SimpleNamespace(device=torch.device("cpu"))])
+
+
+def test_the_verifier_device_comes_from_its_attribute_else_its_first_parameter(monkeypatch):
+    assert verified._device_of(torch.nn.Linear(2, 2, device="meta")) == torch.device("meta")
+    assert verified._device_of(torch.nn.ReLU()) == torch.device("cpu")  # no parameters
+    assert verified._device_of(object()) == torch.device("cpu")
+    module = torch.nn.Linear(2, 2, device="meta")
+    module.device = "cpu"  # an explicit device attribute wins over the parameters
+    assert verified._device_of(module) == torch.device("cpu")
+    cuda = FakeCuda()
+    for name in ("Stream", "stream", "current_stream"):
+        monkeypatch.setattr(torch.cuda, name, getattr(cuda, name))
+    verifier = ParamsOnCuda()
+    agent = agent_for("cover", verifier=verifier)
+    assert agent._stream is not None and cuda.events == [("new stream", "cuda")] and verifier.asked == 1
+    agent.close()
+    assert agent_for("cover", verifier=ParamsOnCuda(), concurrent_context=False)._stream is None  # no worker

@@ -19,7 +19,7 @@ from safetensors.torch import load_file, save_file
 
 from cover.backbones import BackboneConfig
 from cover.ensemble import VerifierEnsemble, load_verifier, score_embedding
-from cover.loss import _GatherWithGrad, chunk_distance, info_nce, sigmoid_loss
+from cover.loss import _GatherWithGrad, chunk_distance, info_nce, same_scene_ranking, sigmoid_loss
 from cover.types import ActionSpec
 from cover.verifier import (
     PRESETS,
@@ -30,6 +30,7 @@ from cover.verifier import (
     VerifierConfig,
     VerifierHead,
     _embedded,
+    _paper,
     cosine_scores,
     masked_mean,
 )
@@ -632,3 +633,168 @@ def test_from_verifiers_lets_only_the_first_member_bring_a_trained_image_tower()
     for members in ([first, second], [first, second, third]):
         with pytest.raises(ValueError, match="end-to-end trained image towers"):
             VerifierEnsemble.from_verifiers(members)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# third mutation sample: chunk distances of one step and of any mask dtype, ranking masks of any dtype, the paper
+# preset builder, saving into new folders, the action path's device, checkpoint types and member counts
+# ----------------------------------------------------------------------------------------------------------------
+def _naive_chunk_distance(
+    positive: torch.Tensor, extras: torch.Tensor, mask: torch.Tensor
+) -> list[list[float]]:
+    """RMS over the real steps and every dimension, element by element; 0 where a row has no real step."""
+    out = []
+    for b in range(extras.shape[0]):
+        steps = [t for t in range(extras.shape[2]) if bool(mask[b, t])]
+        row = []
+        for n in range(extras.shape[1]):
+            sq = [
+                float(extras[b, n, t, a] - positive[b, t, a]) ** 2
+                for t in steps
+                for a in range(extras.shape[3])
+            ]
+            row.append(math.sqrt(sum(sq) / len(sq)) if sq else 0.0)
+        out.append(row)
+    return out
+
+
+def test_chunk_distance_of_a_single_real_value_is_its_absolute_difference() -> None:
+    """One action dimension and one real step: a mean over one value, nothing to clamp."""
+    positive = torch.tensor([[[1.0], [7.0], [7.0]], [[0.0], [0.0], [0.0]]])  # (B=2, T=3, A=1)
+    extras = torch.tensor(
+        [[[[4.0], [-9.0], [9.0]], [[0.5], [0.0], [0.0]]], [[[2.0], [5.0], [1.0]], [[0.0]] * 3]]
+    )
+    mask = torch.tensor([[True, False, False], [False, False, False]])  # row 1: no real step at all
+    torch.testing.assert_close(chunk_distance(positive, extras, mask), torch.tensor([[3.0, 0.5], [0.0, 0.0]]))
+    g = torch.Generator().manual_seed(7)
+    for a in (1, 2):
+        positive = torch.randn(4, 3, a, generator=g)
+        extras = torch.randn(4, 2, 3, a, generator=g)
+        mask = torch.tensor([[True, False, False], [False, True, True], [True, True, True], [False] * 3])
+        want = torch.tensor(_naive_chunk_distance(positive, extras, mask))
+        torch.testing.assert_close(chunk_distance(positive, extras, mask), want, rtol=1e-6, atol=1e-6)
+
+
+def test_chunk_distance_weighs_with_a_mask_of_any_dtype_in_the_chunks_dtype() -> None:
+    g = torch.Generator().manual_seed(8)
+    positive = torch.randn(3, 4, 2, generator=g)
+    extras = torch.randn(3, 5, 4, 2, generator=g)
+    mask = torch.tensor([[True, True, False, False], [True, False, True, True], [False, True, False, False]])
+    want = torch.tensor(_naive_chunk_distance(positive, extras, mask))
+    for m in (mask, mask.to(torch.uint8), mask.long(), mask.double(), mask.half()):
+        got = chunk_distance(positive, extras, m)
+        assert got.dtype == torch.float32, m.dtype  # the chunks' dtype, not the mask's
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6, msg=str(m.dtype))
+    assert chunk_distance(positive.double(), extras.double(), mask.float()).dtype == torch.float64
+
+
+def _naive_ranking(ctx, act, extra, scale, distance, rankable, temperature) -> float:
+    """Row by row: CE of softmax(-d / temperature) over [true chunk, rankable extras] against softmax(scale * cos)."""
+    total = 0.0
+    for i in range(len(ctx)):
+        slots = [n for n in range(extra.shape[1]) if bool(rankable[i, n])]
+        cands = [act[i]] + [extra[i, n] for n in slots]
+        d = [0.0] + [float(distance[i, n]) for n in slots]
+        logits = [scale * float(F.cosine_similarity(ctx[i], c, dim=0)) for c in cands]
+        zt = sum(math.exp(-x / temperature) for x in d)
+        zl = math.log(sum(math.exp(x) for x in logits))
+        total -= sum(math.exp(-x / temperature) / zt * (lg - zl) for x, lg in zip(d, logits))
+    return total / len(ctx)
+
+
+@pytest.mark.parametrize(
+    "dtype",
+    [
+        torch.bool,
+        torch.uint8,
+        torch.int64,
+        torch.float32,
+    ],
+)
+def test_same_scene_ranking_matches_a_naive_reference_for_a_rankable_mask_of_any_dtype(dtype) -> None:
+    g = torch.Generator().manual_seed(9)
+    ctx = F.normalize(torch.randn(3, 4, generator=g, dtype=torch.float64), dim=-1)
+    act = F.normalize(torch.randn(3, 4, generator=g, dtype=torch.float64), dim=-1)
+    extra = F.normalize(torch.randn(3, 3, 4, generator=g, dtype=torch.float64), dim=-1)
+    distance = torch.tensor([[0.5, 2.0, 0.1], [1.0, 1.0, 3.0], [0.2, 0.4, 0.6]], dtype=torch.float64)
+    rankable = torch.tensor(
+        [[True, False, True], [False, False, False], [True, True, True]]
+    )  # row 1: one slot
+    want = _naive_ranking(ctx, act, extra, 4.0, distance, rankable, 0.7)
+    every = _naive_ranking(ctx, act, extra, 4.0, distance, torch.ones_like(rankable), 0.7)
+    assert want != pytest.approx(every)  # the mask matters for these inputs
+    got = same_scene_ranking(ctx, act, extra, 4.0, distance, rankable.to(dtype), 0.7)
+    assert float(got) == pytest.approx(want, rel=1e-10)
+
+
+def test_paper_preset_builder_puts_every_size_in_its_field() -> None:
+    """Called here, not only at import: a preset table built before any test runs tests nothing about the builder."""
+    cfg = _paper("org/some-tower", width=48, fusion=2, action=3, heads=4, text_tokens=20)
+    assert cfg == VerifierConfig(
+        backbone=BackboneConfig(kind="hf", model="org/some-tower", max_text_tokens=20),
+        embed_dim=48,
+        width=48,
+        fusion_heads=4,
+        fusion_layers=2,
+        action_layers=3,
+        action_heads=4,
+    )
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_save_pretrained_creates_every_missing_parent_folder(tmp_path: Path, backbone, kind) -> None:
+    model = _model(kind, backbone, 2)
+    path = tmp_path / "runs" / "2024" / "seed0" / "ckpt"  # none of these folders exist yet
+    assert model.save_pretrained(path) == path
+    assert sorted(p.name for p in path.iterdir()) == ["config.json", "model.safetensors"]
+    assert sorted(p.name for p in path.parent.iterdir()) == ["ckpt"]  # no temp folder left behind
+    loaded = load_verifier(path, backbone=backbone)
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[k], v, rtol=0, atol=0, msg=k)
+
+
+def test_encode_actions_moves_cpu_inputs_to_the_heads_device(backbone) -> None:
+    """The head moved (as by .to("cuda")) and the data loader's batch still on the CPU: inputs follow the head."""
+    (head,) = _heads(backbone, 1)
+    head.to("meta")  # tensors off the head's device cannot mix with its meta parameters
+    h, c, hm, cm = _actions(3)
+    for grad in (False, True):
+        with torch.set_grad_enabled(grad):
+            for masks in ((hm, cm), (None, None)):
+                a = head.encode_actions(h, c, *masks)
+                assert (a.device.type, a.shape, a.dtype) == ("meta", (3, CFG.embed_dim), torch.float32)
+
+
+@pytest.mark.parametrize(
+    ("loader", "saved", "relabel"),
+    [
+        ("ensemble", "ensemble", "privileged"),  # a privileged verifier's heads: the ensemble's key layout
+        ("ensemble", "ensemble", "verifier"),
+        ("verifier", "verifier", "privileged"),
+        ("verifier", "verifier", "ensemble"),
+    ],
+)
+def test_each_loader_refuses_a_checkpoint_of_another_type_even_when_its_weights_fit(
+    tmp_path: Path, backbone, loader, saved, relabel
+) -> None:
+    path = _model(saved, backbone, 2).save_pretrained(tmp_path / "ckpt")
+    meta = json.loads((path / "config.json").read_text())
+    meta["type"] = relabel  # the weights (and their digest) unchanged: only the type check can refuse
+    (path / "config.json").write_text(json.dumps(meta))
+    cls = VerifierEnsemble if loader == "ensemble" else Verifier
+    with pytest.raises(CheckpointError, match=f"holds a '{relabel}' checkpoint, not a '{loader}'"):
+        cls.from_pretrained(path, backbone=backbone)
+
+
+@pytest.mark.parametrize("members", [1, 2])
+def test_an_ensemble_whose_weights_hold_more_members_than_its_config_raises_checkpoint_error(
+    tmp_path: Path, backbone, members: int
+) -> None:
+    path = _model("ensemble", backbone, 3).save_pretrained(tmp_path / "ens")
+    meta = json.loads((path / "config.json").read_text())
+    meta["members"] = members  # the weights still hold members.0 .. members.2
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(
+        CheckpointError, match=f"weights hold member {members} but config.json says members={members}"
+    ):
+        VerifierEnsemble.from_pretrained(path, backbone=backbone)

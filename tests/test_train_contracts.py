@@ -23,6 +23,7 @@ from cover.training import checkpoint as ckpt
 from cover.training import distributed, trainer
 from cover.training.config import TrainConfig
 from cover.training.inputs import ActionTensors, ContextSource
+from cover.training.negatives import NegativeBank
 from cover.training.trainer import PairSampler, save_privileged, train_verifier
 from cover.types import ActionSpec
 from cover.verifier import CheckpointError, Verifier, VerifierHead, read_checkpoint
@@ -696,3 +697,175 @@ def test_pair_sampler_batches_are_a_pure_function_of_seed_and_step():
     assert [len(PairSampler(4, 4, 0).batch(s)) for s in range(3)] == [4, 4, 4]  # one batch per epoch
     with pytest.raises(ValueError, match="exceeds the 4 training pairs"):
         PairSampler(4, 5, 0)
+
+
+# -- the schedule, the write path, resume rules, negatives and clipping ------------------------------------------
+def test_lr_at_is_the_hand_computed_schedule_at_every_step_up_to_and_past_the_end():
+    # warmup 2 of 3 steps: one decay step, and the floor is reached exactly at cfg.steps
+    short = TrainConfig(steps=3, warmup_steps=2, lr=1.0, min_lr_ratio=0.1)
+    assert [trainer.lr_at(s, short) for s in range(5)] == pytest.approx([0.5, 1.0, 1.0, 0.1, 0.1])
+    no_warmup = TrainConfig(steps=1, warmup_steps=0, lr=1.0, min_lr_ratio=0.1)
+    assert [trainer.lr_at(s, no_warmup) for s in range(3)] == pytest.approx([1.0, 0.1, 0.1])
+    half = math.cos(math.pi / 4) / 2  # cosine at a quarter and three quarters of the decay
+    longer = TrainConfig(steps=5, warmup_steps=1, lr=2.0, min_lr_ratio=0.5)  # floor 1.0
+    assert [trainer.lr_at(s, longer) for s in range(7)] == pytest.approx(
+        [2.0, 2.0, 1.5 + half, 1.5, 1.5 - half, 1.0, 1.0]
+    )
+    for steps, warmup in [(1, 0), (2, 1), (3, 2), (4, 1), (7, 3), (10, 0), (12, 11)]:
+        cfg = TrainConfig(steps=steps, warmup_steps=warmup, lr=0.3, min_lr_ratio=0.2)
+        got = [trainer.lr_at(s, cfg) for s in range(steps + 3)]
+        assert got == pytest.approx([_naive_lr(s, cfg) for s in range(steps + 3)]), (steps, warmup)
+        assert got[steps] == pytest.approx(0.3 * 0.2)  # the floor at cfg.steps, and it stays there
+
+
+def test_write_json_stages_its_temporary_file_beside_the_target(tmp_path, monkeypatch):
+    import os
+    import tempfile
+
+    # an unusable system temp folder must not matter: the file is staged in the target's own folder, so the
+    # final rename is atomic and never crosses file systems
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "no-such-tmp"))
+    moves: list[tuple[Path, Path]] = []
+    real_replace = os.replace
+
+    def replace(src, dst):
+        moves.append((Path(src), Path(dst)))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    target = tmp_path / "out" / "result.json"
+    trainer._write_json(target, {"a": 1})
+    assert json.loads(target.read_text()) == {"a": 1}
+    assert len(moves) == 1 and moves[0][0].parent == target.parent and moves[0][1] == target
+    assert not (tmp_path / "no-such-tmp").exists()
+    assert [p.name for p in target.parent.iterdir()] == ["result.json"]
+
+
+def test_resume_refuses_a_checkpoint_whose_config_lacks_or_adds_a_setting(tmp_path, tiny_split):
+    train, _ = tiny_split
+    cfg = _cfg(tmp_path, steps=1)
+    with tiny_backbones():
+        train_verifier(cfg, train, None, None, tmp_path / "run")
+        state_json = tmp_path / "run" / "member-0" / "checkpoints" / "step-00000001" / ckpt.STATE_JSON
+        original = json.loads(state_json.read_text())
+        more = _cfg(tmp_path, steps=2)
+
+        def resume_with(config: dict | None) -> None:
+            meta = {k: v for k, v in original.items() if k != "config"}
+            if config is not None:
+                meta["config"] = config
+            state_json.write_text(json.dumps(meta))
+            train_verifier(more, train, None, None, tmp_path / "run")
+
+        # written by a version without a setting that changes what is computed, or with one since retired
+        without_loss = {k: v for k, v in original["config"].items() if k != "loss"}
+        with pytest.raises(ckpt.ResumeError, match="different loss;"):
+            resume_with(without_loss)
+        with pytest.raises(ckpt.ResumeError, match="different retired_option;"):
+            resume_with({**original["config"], "retired_option": 3})
+        with pytest.raises(ckpt.ResumeError, match="lr"):
+            resume_with(None)  # no recorded config at all: nothing says it is the same run
+        # a setting that may change between the runs may also be missing: the run goes on from step 1
+        resume_with({k: v for k, v in original["config"].items() if k != "log_every"})
+    latest = ckpt.latest_checkpoint(tmp_path / "run" / "member-0" / "checkpoints")
+    assert latest is not None and latest.name == "step-00000002"
+
+
+def _hand_bank() -> NegativeBank:
+    """3 windows x 2 slots of 2-step, 2-dim chunks whose values say where they came from."""
+    n, q, t, a = np.meshgrid(np.arange(3), np.arange(2), np.arange(2), np.arange(2), indexing="ij")
+    return NegativeBank(
+        chunks=(1000.0 * n + 100.0 * q + 10.0 * t + a + 0.25).astype(np.float64),
+        chunk_mask=np.array([[[1, 0], [1, 1]], [[0, 0], [1, 0]], [[1, 1], [1, 1]]], np.uint8),
+        valid=np.array([[1, 0], [0, 1], [1, 1]], np.int64),
+        kind=np.array([1, 2]),
+        distance=np.array([[0.5, 1.25], [2.0, 0.125], [3.5, 0.0]], np.float64),
+        rankable=np.array([[True, False], [False, False], [True, True]]),
+    )
+
+
+def test_negative_tensors_hold_the_bank_as_float_and_bool_on_the_training_device():
+    bank = _hand_bank()
+    neg = trainer.NegativeTensors.of(bank, torch.device("cpu"))
+    assert neg.chunks.dtype == neg.distance.dtype == torch.float32
+    assert neg.chunk_mask.dtype == neg.valid.dtype == neg.rankable.dtype == torch.bool
+    assert neg.chunks.shape == (3, 2, 2, 2) and neg.chunks[2, 1, 0, 1].item() == 2101.25
+    assert neg.chunks[0, 0, 1, 0].item() == 10.25
+    assert neg.distance.tolist() == [[0.5, 1.25], [2.0, 0.125], [3.5, 0.0]]
+    assert neg.chunk_mask.tolist() == [[[True, False], [True, True]], [[False, False], [True, False]],
+                                       [[True, True], [True, True]]]  # fmt: skip
+    assert neg.valid.tolist() == [[True, False], [False, True], [True, True]]
+    assert neg.rankable.tolist() == [[True, False], [False, False], [True, True]]
+    on_device = trainer.NegativeTensors.of(bank, META)
+    fields = dataclasses.asdict(on_device)
+    assert set(fields) == {"chunks", "chunk_mask", "valid", "distance", "rankable"}
+    assert {k: v.device for k, v in fields.items()} == {k: META for k in fields}
+    assert on_device.distance.dtype == torch.float32 and on_device.rankable.dtype == torch.bool
+
+
+def test_train_verifier_places_the_negative_bank_on_the_training_device(tmp_path, tiny_split, monkeypatch):
+    from cover.training.negatives import NegativesConfig
+
+    train, _ = tiny_split
+    devices: list[object] = []
+    real = trainer.NegativeTensors.of
+
+    def spy(cls, bank, *args, **kwargs):
+        devices.append(args[0] if args else kwargs.get("device", "not given"))
+        return real(bank, *args, **kwargs)
+
+    monkeypatch.setattr(trainer.NegativeTensors, "of", classmethod(spy))
+    with tiny_backbones():
+        cfg = _cfg(tmp_path, steps=1, negatives=NegativesConfig(time_shift=2))
+        train_verifier(cfg, train, None, None, tmp_path / "run")
+    assert devices == [torch.device("cpu")]  # a CUDA run indexes the bank with CUDA rows
+
+
+def test_privileged_tokens_without_a_validation_table_train_at_the_tokens_width(tmp_path, tiny_split):
+    train, _ = tiny_split
+    width = 5
+    cfg = _cfg(tmp_path, steps=1)
+    with tiny_backbones():
+        tokens = (_token_table(len(train), 2, width, 3), None)
+        result = train_verifier(cfg, train, None, None, tmp_path / "run", image_tokens=tokens)
+    meta, tensors = read_checkpoint(result.verifier_dir, expected_type="privileged")
+    assert meta["image_dim"] == width and result.val_top1 is None
+    assert tensors["members.0.image_proj.1.weight"].shape == (cfg.verifier.width, width)
+
+
+def _applied_grad_norms(monkeypatch) -> list[float]:
+    """The global gradient norm each optimizer step is handed, summed by hand over every parameter group."""
+    norms: list[float] = []
+    real_build = trainer.build_optimizer
+
+    def build(params, cfg):
+        optimizer = real_build(params, cfg)
+        real_step = optimizer.step
+
+        def step(*args, **kwargs):
+            grads = [p.grad for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
+            norms.append(math.sqrt(sum(float((g.double() ** 2).sum()) for g in grads)))
+            return real_step(*args, **kwargs)
+
+        optimizer.step = step
+        return optimizer
+
+    monkeypatch.setattr(trainer, "build_optimizer", build)
+    return norms
+
+
+@pytest.mark.parametrize("grad_clip", [0.0, 1e-3, 1e6])
+def test_the_optimizer_steps_on_gradients_clipped_to_grad_clip(tmp_path, tiny_split, monkeypatch, grad_clip):
+    train, _ = tiny_split
+    applied = _applied_grad_norms(monkeypatch)
+    infos: list[trainer.StepInfo] = []
+    with tiny_backbones():
+        cfg = _cfg(tmp_path, steps=2, grad_clip=grad_clip)
+        train_verifier(cfg, train, None, None, tmp_path / "run", on_step=infos.append)
+    assert len(applied) == len(infos) == 2
+    for norm, info in zip(applied, infos):
+        if grad_clip == 1e-3:
+            assert info.grad_norm > 100 * grad_clip  # the norm before clipping is reported ...
+            assert norm == pytest.approx(grad_clip, rel=1e-3)  # ... the step gets the clipped gradients
+        else:  # 0 disables clipping; a limit above the norm leaves the gradients as they are
+            assert norm == pytest.approx(info.grad_norm, rel=1e-5)

@@ -240,7 +240,7 @@ def same_scene_ranking(
         )
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
-    keep = torch.cat([torch.ones_like(rankable[:, :1]), rankable.to(torch.bool)], dim=1)  # (B, 1 + N)
+    keep = torch.cat([torch.ones_like(rankable[:, :1], dtype=torch.bool), rankable.to(torch.bool)], dim=1)  # (B, 1 + N)
     pool = torch.cat([_wide(actions)[:, None], _wide(extra)], dim=1)  # (B, 1 + N, D)
     logits = logit_scale * torch.einsum("bd,bnd->bn", _wide(context), pool)
     dist = torch.cat([torch.zeros_like(distance[:, :1]), distance], dim=1).to(logits.dtype)

@@ -7,6 +7,7 @@ lowest index, so row 0 (the user's own instruction) wins a tie and results are r
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -118,14 +119,19 @@ def select_softmax(
     return k, _first_argmax(grid[k])
 
 
+def _tensor(x: object) -> torch.Tensor:
+    """A tensor view of x; numpy arrays with negative strides (e.g. a[::-1]) are copied first, torch refuses them."""
+    return torch.as_tensor(np.ascontiguousarray(x) if isinstance(x, np.ndarray) else x)
+
+
 def reference_rmse(chunks: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     """RMSE of each candidate to a reference chunk over their common steps: (N, T, A), (T', A) -> (N,) float64.
 
     The diagnostic oracle's distance (privileged: the reference is the scripted expert's chunk from the
     simulator state); candidates are compared over the first min(T, T') steps, every action dimension alike.
     """
-    cand = torch.as_tensor(chunks).detach().to("cpu", torch.float64)
-    ref = torch.as_tensor(reference).detach().to("cpu", torch.float64)
+    cand = _tensor(chunks).detach().to("cpu", torch.float64)
+    ref = _tensor(reference).detach().to("cpu", torch.float64)
     if cand.ndim != 3 or ref.ndim != 2 or cand.shape[2] != ref.shape[1] or cand.shape[0] < 1:
         raise ValueError(f"need chunks (N, T, A) and a reference (T', A) with the same A, got {tuple(cand.shape)} and {tuple(ref.shape)}")
     if not torch.isfinite(ref).all():
