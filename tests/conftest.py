@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import torch
@@ -48,3 +50,17 @@ def tiny_split():
     from cover.data.synthetic import make_synthetic, preset
 
     return make_synthetic(preset("tiny")).split_by_episode(0.25, seed=0)
+
+
+@pytest.fixture
+def os_replace_moves(monkeypatch) -> list[tuple[Path, Path]]:
+    """Every (src, dst) that os.replace moves during the test, recorded while the real rename still happens."""
+    moves: list[tuple[Path, Path]] = []
+    real_replace = os.replace
+
+    def spy(src, dst):
+        moves.append((Path(src), Path(dst)))
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", spy)
+    return moves

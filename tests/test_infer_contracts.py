@@ -7,7 +7,6 @@ import logging
 import math
 import os
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -481,15 +480,8 @@ def test_save_json_writes_exactly_this_text_creating_missing_folders(tmp_path):
     assert sorted(os.listdir(target.parent)) == ["trace.json"]
 
 
-def test_save_json_renames_a_hidden_tmp_file_from_beside_the_target(tmp_path, monkeypatch):
-    moves: list[tuple[Path, Path]] = []
-    real_replace = os.replace
-
-    def spy(src, dst):
-        moves.append((Path(src), Path(dst)))
-        return real_replace(src, dst)
-
-    monkeypatch.setattr(os, "replace", spy)
+def test_save_json_renames_a_hidden_tmp_file_from_beside_the_target(tmp_path, os_replace_moves):
+    moves = os_replace_moves
     monitor = ScoreMonitor()
     monitor.record([[0.5]], 0, 0, "r")
     target = tmp_path / "trace.json"

@@ -513,17 +513,15 @@ def test_losses_move_a_same_target_mask_to_the_embeddings_device() -> None:
             assert loss.device.type == "meta" and loss.shape == ()
 
 
+def _hand_made_head(backbone: BackboneConfig) -> VerifierConfig:
+    """The config a preset builder must make from width=48, fusion=2, action=3, heads=4, spelled out field by field."""
+    return VerifierConfig(backbone=backbone, embed_dim=48, width=48, fusion_heads=4, fusion_layers=2, action_layers=3,
+                          action_heads=4)
+
+
 def test_embedded_preset_builder_puts_every_size_in_its_field() -> None:
     cfg = _embedded(width=48, fusion=2, action=3, heads=4, image_width=40, image_size=64)
-    assert cfg == VerifierConfig(
-        backbone=BackboneConfig(kind="minilm_convnet", image_size=64, image_width=40),
-        embed_dim=48,
-        width=48,
-        fusion_heads=4,
-        fusion_layers=2,
-        action_layers=3,
-        action_heads=4,
-    )
+    assert cfg == _hand_made_head(BackboneConfig(kind="minilm_convnet", image_size=64, image_width=40))
     assert _embedded(width=16, fusion=1, action=1, heads=1, image_width=8).backbone == BackboneConfig(
         image_size=128, image_width=8
     )
@@ -730,15 +728,7 @@ def test_same_scene_ranking_matches_a_naive_reference_for_a_rankable_mask_of_any
 def test_paper_preset_builder_puts_every_size_in_its_field() -> None:
     """Called here, not only at import: a preset table built before any test runs tests nothing about the builder."""
     cfg = _paper("org/some-tower", width=48, fusion=2, action=3, heads=4, text_tokens=20)
-    assert cfg == VerifierConfig(
-        backbone=BackboneConfig(kind="hf", model="org/some-tower", max_text_tokens=20),
-        embed_dim=48,
-        width=48,
-        fusion_heads=4,
-        fusion_layers=2,
-        action_layers=3,
-        action_heads=4,
-    )
+    assert cfg == _hand_made_head(BackboneConfig(kind="hf", model="org/some-tower", max_text_tokens=20))
 
 
 @pytest.mark.parametrize("kind", ["verifier", "ensemble"])

@@ -718,21 +718,13 @@ def test_lr_at_is_the_hand_computed_schedule_at_every_step_up_to_and_past_the_en
         assert got[steps] == pytest.approx(0.3 * 0.2)  # the floor at cfg.steps, and it stays there
 
 
-def test_write_json_stages_its_temporary_file_beside_the_target(tmp_path, monkeypatch):
-    import os
+def test_write_json_stages_its_temporary_file_beside_the_target(tmp_path, monkeypatch, os_replace_moves):
     import tempfile
 
     # an unusable system temp folder must not matter: the file is staged in the target's own folder, so the
     # final rename is atomic and never crosses file systems
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "no-such-tmp"))
-    moves: list[tuple[Path, Path]] = []
-    real_replace = os.replace
-
-    def replace(src, dst):
-        moves.append((Path(src), Path(dst)))
-        return real_replace(src, dst)
-
-    monkeypatch.setattr(os, "replace", replace)
+    moves = os_replace_moves
     target = tmp_path / "out" / "result.json"
     trainer._write_json(target, {"a": 1})
     assert json.loads(target.read_text()) == {"a": 1}
