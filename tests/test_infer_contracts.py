@@ -25,7 +25,7 @@ from cover.inference.verified import (
     infer_batch,
 )
 from cover.rephrase.boot import FixedRephrases
-from test_infer_verified import ORIGINAL, REPHRASES, FakePolicy, FakeVerifier, obs
+from test_infer_verified import LEVELS, ORIGINAL, REPHRASES, FakePolicy, FakeVerifier, obs
 
 TIMING_KEYS = {"policy_ms", "context_ms", "actions_ms", "overlap_ms", "overlap", "wait_ms", "total_ms", "verify_ms"}
 OUT_KEYS = {"actions", "rephrase", "k", "j", "scores", "score", "timing"}
@@ -1036,3 +1036,89 @@ def test_the_verifier_device_comes_from_its_attribute_else_its_first_parameter(m
     assert agent._stream is not None and cuda.events == [("new stream", "cuda")] and verifier.asked == 1
     agent.close()
     assert agent_for("cover", verifier=ParamsOnCuda(), concurrent_context=False)._stream is None  # no worker
+
+
+def test_a_rephrasing_mode_without_a_rephrase_source_boots_with_the_offline_rephraser():
+    from cover.rephrase.boot import OfflineRephrases
+
+    agent = VerifiedPolicy(FakePolicy(), FakeVerifier(), VerifyConfig(num_rephrases=3, num_samples=2,
+                                                                      concurrent_context=False))
+    agent.reset(ORIGINAL)
+    expected = OfflineRephrases().rephrase_set(ORIGINAL, 3)  # the default source, asked on its own
+    assert agent.rephrases == expected
+    assert len(agent.rephrases) == 3 and agent.rephrases[0] == ORIGINAL and len(set(agent.rephrases)) == 3
+    out = agent.infer(obs())
+    assert out["scores"].shape == (3, 2) and out["rephrase"] in agent.rephrases
+
+
+class TextLevelVerifier(FakeVerifier):
+    """Each phrasing's context is its LEVEL; encode_context_texts gives one (1, D) row per phrasing."""
+
+    def encode_context(self, images, instructions):
+        super().encode_context(images, instructions)
+        return torch.tensor([[LEVELS[instructions[0]], 0.0]])
+
+    def encode_context_texts(self, images, texts):
+        return torch.tensor([[LEVELS[t], 0.0] for t in texts])
+
+
+def test_scoring_against_two_rephrases_uses_the_mean_context_of_both_phrasings():
+    policy = FakePolicy()
+    agent = VerifiedPolicy(policy, TextLevelVerifier(), VerifyConfig(num_rephrases=2, num_samples=3,
+                                                                     score_text="rephrases",
+                                                                     concurrent_context=False),
+                           rephrase_source=FixedRephrases(REPHRASES[1:]))
+    agent.reset(ORIGINAL)
+    assert agent.rephrases == REPHRASES[:2]
+    out = agent.infer(obs())
+    chunks = policy.calls[-1]["out"]  # (K*M, T, A), rephrase-major
+    mean_context = (LEVELS[REPHRASES[0]] + LEVELS[REPHRASES[1]]) / 2  # 0.5, not the instruction's 0.0
+    expected = -(chunks.double().mean((1, 2)) - mean_context).abs().reshape(2, 3)
+    np.testing.assert_allclose(out["scores"], expected.numpy(), rtol=0, atol=1e-6)
+
+
+def test_the_monitor_keeps_the_chosen_rephrase_of_every_step(tmp_path):
+    monitor = ScoreMonitor()
+    agent = agent_for("cover", monitor=monitor, concurrent_context=False)
+    agent.reset(ORIGINAL)
+    outs = [agent.infer(full_obs(seed)) for seed in range(2)]
+    assert [s.rephrase for s in monitor.steps] == [o["rephrase"] for o in outs]
+    assert all(s.rephrase == REPHRASES[s.k] for s in monitor.steps)
+    assert isinstance(monitor.steps[-1].rephrase, str)
+
+
+class RaisingPolicy(FakePolicy):
+    """sample_chunks raises once the context job has started on the worker."""
+
+    def __init__(self, started: threading.Event):
+        super().__init__()
+        self.started = started
+
+    def sample_chunks(self, images, states, instructions, noise=None, generator=None):
+        assert self.started.wait(10)
+        raise RuntimeError("policy failed")
+
+
+class SlowContextVerifier(FakeVerifier):
+    """encode_context says it started, then takes a while before it says it finished."""
+
+    def __init__(self):
+        super().__init__(delay_s=0.3)
+        self.started, self.finished = threading.Event(), threading.Event()
+
+    def encode_context(self, images, instructions):
+        self.started.set()
+        out = super().encode_context(images, instructions)
+        self.finished.set()
+        return out
+
+
+def test_close_waits_for_an_in_flight_context_job_and_stops_the_worker():
+    verifier = SlowContextVerifier()
+    agent = agent_for("cover", policy=RaisingPolicy(verifier.started), verifier=verifier)
+    agent.reset(ORIGINAL)
+    with pytest.raises(RuntimeError, match="policy failed"):
+        agent.infer(full_obs())  # the context job is still running on the worker
+    agent.close()
+    assert verifier.finished.is_set()  # close returned only after the job ended ...
+    assert not [t for t in threading.enumerate() if t.name.startswith("cover-context") and t.is_alive()]

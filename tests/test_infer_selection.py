@@ -7,6 +7,7 @@ import torch
 
 from cover.inference.selection import (
     gated,
+    reference_rmse,
     rephrase_scores,
     select_accumulated,
     select_flat,
@@ -115,3 +116,28 @@ def test_margin_leaves_the_instruction_only_for_a_clearly_better_rephrase():
     assert select_margin(torch.tensor([[0.1], [0.9]]), 0.0) == (1, 0)
     with pytest.raises(ValueError, match="z must be >= 0"):
         select_margin(near, -1.0)
+
+
+def test_reference_rmse_of_a_grad_tracking_or_bf16_tensor():
+    # candidate 0 is off by 1 everywhere, candidate 1 by 2 on its first step only (of 2 common steps, 2 dims)
+    ref = torch.zeros(2, 2)
+    chunks = torch.zeros(2, 3, 2)
+    chunks[0] += 1.0
+    chunks[1, 0] = 2.0
+    want = torch.tensor([1.0, 2.0**0.5], dtype=torch.float64)
+    for c in (chunks.clone().requires_grad_(), chunks.bfloat16()):
+        torch.testing.assert_close(reference_rmse(c, ref), want)
+
+
+@pytest.mark.parametrize(
+    ("chunks", "reference"),
+    [((3, 2), (3, 2)), ((2, 3), (3, 2)), ((1, 3, 2), (3,)), ((1, 1, 3, 2), (3, 2)), ((1, 3, 2), (1, 3, 2))],
+)
+def test_reference_rmse_rejects_chunks_that_are_not_n_t_a(chunks, reference):
+    with pytest.raises(ValueError, match="need chunks"):
+        reference_rmse(torch.zeros(chunks), torch.zeros(reference))
+
+
+def test_softmax_on_a_single_rephrase_takes_its_best_sample():
+    g = torch.Generator().manual_seed(0)
+    assert select_softmax(torch.tensor([[0.1, 0.7, 0.3]]), 1.0, generator=g) == (0, 1)

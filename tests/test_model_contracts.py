@@ -139,29 +139,34 @@ def test_gather_with_grad_is_the_identity_in_a_one_process_group(one_process_gro
     torch.testing.assert_close(x.grad, upstream, rtol=0, atol=0)
 
 
-def test_gather_with_grad_places_rank_1_second_and_returns_its_slice_of_the_summed_gradient(
-    monkeypatch,
+@pytest.mark.parametrize(
+    ("rank", "gathered", "grad"),
+    [  # rank-major gather; backward: this rank's slice of the gradient summed over both ranks
+        (0, [[1.0, 2], [3, 4], [10, 11], [12, 13]], [[1.0, 101], [202, 302]]),
+        (1, [[10.0, 11], [12, 13], [1, 2], [3, 4]], [[403.0, 503], [604, 704]]),
+    ],
+)
+def test_gather_with_grad_on_each_rank_of_two_gathers_rank_major_and_returns_its_gradient_slice(
+    monkeypatch, rank, gathered, grad
 ) -> None:
-    """Rank 1 of 2, with the peer's collectives simulated: rank-major gather, reduce-scatter backward."""
+    """Rank `rank` of 2, with the peer's collectives simulated (hand-computed answers)."""
     peer_x = torch.tensor([[10.0, 11.0], [12.0, 13.0]])
-    peer_grad = torch.arange(8.0).reshape(4, 2) * 100  # what rank 0's loss sends to every gathered row
+    peer_grad = torch.arange(8.0).reshape(4, 2) * 100  # what the peer's loss sends to every gathered row
 
     def all_gather(parts, x):
-        parts[0].copy_(peer_x)
-        parts[1].copy_(x)
+        parts[rank].copy_(x)
+        parts[1 - rank].copy_(peer_x)
 
     monkeypatch.setattr(dist, "get_world_size", lambda *a, **k: 2)
-    monkeypatch.setattr(dist, "get_rank", lambda *a, **k: 1)
+    monkeypatch.setattr(dist, "get_rank", lambda *a, **k: rank)
     monkeypatch.setattr(dist, "all_gather", all_gather)
-    monkeypatch.setattr(dist, "all_reduce", lambda grad, *a, **k: grad.add_(peer_grad))
+    monkeypatch.setattr(dist, "all_reduce", lambda g, *a, **k: g.add_(peer_grad))
     x = torch.tensor([[1.0, 2.0], [3.0, 4.0]], requires_grad=True)
     y = _GatherWithGrad.apply(x)
-    torch.testing.assert_close(
-        y.detach(), torch.tensor([[10.0, 11], [12, 13], [1, 2], [3, 4]]), rtol=0, atol=0
-    )
-    own = torch.tensor([[1.0, 1], [2, 2], [3, 3], [4, 4]])
-    y.backward(own)
-    torch.testing.assert_close(x.grad, torch.tensor([[403.0, 503], [604, 704]]), rtol=0, atol=0)
+    torch.testing.assert_close(y.detach(), torch.tensor(gathered), rtol=0, atol=0)
+    y.backward(torch.tensor([[1.0, 1], [2, 2], [3, 3], [4, 4]]))
+    assert x.grad.shape == (2, 2)
+    torch.testing.assert_close(x.grad, torch.tensor(grad), rtol=0, atol=0)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -787,4 +792,204 @@ def test_an_ensemble_whose_weights_hold_more_members_than_its_config_raises_chec
     with pytest.raises(
         CheckpointError, match=f"weights hold member {members} but config.json says members={members}"
     ):
+        VerifierEnsemble.from_pretrained(path, backbone=backbone)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# seed-3 mutation gaps: ranks other than the last, same-target masks in the sigmoid loss, mask and distance
+# dtypes, error messages, digest fields, atomic saves, cache and config bounds, ensemble member counts
+# ----------------------------------------------------------------------------------------------------------------
+def _fake_world(monkeypatch, rank: int, world: int, globals_: list[torch.Tensor]) -> None:
+    """This process is `rank` of `world`: all_gather fills every part from whichever global tensor holds x at this
+    rank's slice (the peers' collectives simulated)."""
+
+    def all_gather(parts, x):
+        b = x.shape[0]
+        for full in globals_:
+            if full.shape[1:] == x.shape[1:] and full.dtype == x.dtype and torch.equal(full[rank * b : (rank + 1) * b], x):
+                for r in range(world):
+                    parts[r].copy_(full[r * b : (r + 1) * b])
+                return
+        raise AssertionError(f"no global tensor holds {x} at rank {rank}")
+
+    monkeypatch.setattr(dist, "is_available", lambda *a, **k: True)
+    monkeypatch.setattr(dist, "is_initialized", lambda *a, **k: True)
+    monkeypatch.setattr(dist, "get_world_size", lambda *a, **k: world)
+    monkeypatch.setattr(dist, "get_rank", lambda *a, **k: rank)
+    monkeypatch.setattr(dist, "all_gather", all_gather)
+
+
+def _naive_local_info_nce(ctx, act, scale, same, rows, extra=None, extra_keep=None) -> float:
+    """Mean over the given global rows of (f->a + a->f) / 2 against the full batch; same[i, j] (i != j) leaves the
+    f->a denominator of row i and same[j, i] its a->f one; extra[i, n] with extra_keep[i, n] joins row i's f->a."""
+    total = 0.0
+    for li, i in enumerate(rows):
+        fa = [float(scale * ctx[i] @ act[j]) for j in range(len(act)) if j == i or not bool(same[i, j])]
+        if extra is not None:
+            fa += [float(scale * ctx[i] @ extra[li, n]) for n in range(extra.shape[1]) if bool(extra_keep[li, n])]
+        af = [float(scale * act[i] @ ctx[j]) for j in range(len(ctx)) if j == i or not bool(same[j, i])]
+        pos_fa, pos_af = float(scale * ctx[i] @ act[i]), float(scale * act[i] @ ctx[i])
+        total += (math.log(sum(math.exp(v) for v in fa)) - pos_fa + math.log(sum(math.exp(v) for v in af)) - pos_af) / 2
+    return total / len(rows)
+
+
+def _naive_local_sigmoid(ctx, act, scale, bias, same, rows) -> float:
+    """Sum over the given global rows and every column of -log sigmoid(label * logit), over the row count;
+    label +1 on the diagonal and where same[i, j], -1 elsewhere."""
+    total = 0.0
+    for i in rows:
+        for j in range(len(act)):
+            label = 1.0 if j == i or bool(same[i, j]) else -1.0
+            total += math.log1p(math.exp(-label * float(scale * ctx[i] @ act[j] + bias)))
+    return total / len(rows)
+
+
+def test_losses_on_a_middle_rank_of_three_keep_their_own_diagonal_as_the_positive(monkeypatch) -> None:
+    """Rank 1 of 3 (offset B, G = 3B): the positive of local row i is global column B + i, for both losses."""
+    g = torch.Generator().manual_seed(11)
+    b, world = 2, 3
+    ctx = F.normalize(torch.randn(b * world, 5, generator=g, dtype=torch.float64), dim=-1)
+    act = F.normalize(torch.randn(b * world, 5, generator=g, dtype=torch.float64), dim=-1)
+    ids = torch.tensor([0, 1, 2, 3, 2, 5])  # global rows 2 and 4 share a window (one on this rank, one not)
+    same = ids[:, None] == ids[None, :]
+    _fake_world(monkeypatch, 1, world, [ctx, act, ids])
+    rows = [2, 3]
+    local = slice(b, 2 * b)
+    want = _naive_local_info_nce(ctx, act, 3.0, same, rows)
+    got = info_nce(ctx[local], act[local], 3.0, window_ids=ids[local])
+    assert math.isfinite(float(got)) and float(got) == pytest.approx(want, rel=1e-12)
+    for mask, extra in ((None, {}), (same, {"window_ids": ids[local]})):
+        want = _naive_local_sigmoid(ctx, act, 3.0, -1.0, same if mask is not None else torch.eye(6, dtype=torch.bool), rows)
+        got = sigmoid_loss(ctx[local], act[local], 3.0, -1.0, **extra)
+        assert float(got) == pytest.approx(want, rel=1e-12)
+
+
+def test_info_nce_takes_an_extra_mask_of_any_dtype() -> None:
+    g = torch.Generator().manual_seed(6)
+    ctx = F.normalize(torch.randn(3, 4, generator=g, dtype=torch.float64), dim=-1)
+    act = F.normalize(torch.randn(3, 4, generator=g, dtype=torch.float64), dim=-1)
+    extra = F.normalize(torch.randn(3, 2, 4, generator=g, dtype=torch.float64), dim=-1)
+    keep = torch.tensor([[True, False], [False, False], [True, True]])
+    want = _naive_local_info_nce(ctx, act, 2.0, torch.eye(3, dtype=torch.bool), [0, 1, 2], extra, keep)
+    for mask in (keep, keep.to(torch.uint8), keep.long()):
+        got = info_nce(ctx, act, 2.0, extra_actions=extra, extra_mask=mask)
+        assert float(got) == pytest.approx(want, rel=1e-12), mask.dtype
+
+
+def test_sigmoid_loss_labels_an_asymmetric_same_target_mask_by_its_context_rows() -> None:
+    g = torch.Generator().manual_seed(7)
+    ctx = F.normalize(torch.randn(4, 5, generator=g, dtype=torch.float64), dim=-1)
+    act = F.normalize(torch.randn(4, 5, generator=g, dtype=torch.float64), dim=-1)
+    symmetric = torch.eye(4, dtype=torch.bool)
+    symmetric[1, 3] = symmetric[3, 1] = True
+    asymmetric = torch.eye(4, dtype=torch.bool)
+    asymmetric[0, 2] = True  # context 0 also matches action 2, not the other way round
+    plain = _naive_local_sigmoid(ctx, act, 4.0, -2.0, torch.eye(4, dtype=torch.bool), range(4))
+    for same in (symmetric, asymmetric):
+        want = _naive_local_sigmoid(ctx, act, 4.0, -2.0, same, range(4))
+        assert want != pytest.approx(plain)
+        assert float(sigmoid_loss(ctx, act, 4.0, -2.0, same)) == pytest.approx(want, rel=1e-12)
+    with pytest.raises(ValueError, match="either same_target or window_ids"):
+        sigmoid_loss(ctx, act, 4.0, -2.0, symmetric, window_ids=torch.arange(4))
+
+
+def test_same_scene_ranking_answers_in_the_embeddings_dtype_for_a_float64_distance() -> None:
+    g = torch.Generator().manual_seed(8)
+    ctx = F.normalize(torch.randn(2, 4, generator=g), dim=-1)
+    act = F.normalize(torch.randn(2, 4, generator=g), dim=-1)
+    extra = F.normalize(torch.randn(2, 3, 4, generator=g), dim=-1)
+    distance = torch.tensor([[0.5, 1.0, 2.0], [0.1, 0.2, 0.3]], dtype=torch.float64)
+    rankable = torch.ones(2, 3, dtype=torch.bool)
+    got = same_scene_ranking(ctx, act, extra, 3.0, distance, rankable, 0.5)
+    assert got.dtype == torch.float32
+    want = _naive_ranking(ctx.double(), act.double(), extra.double(), 3.0, distance, rankable, 0.5)
+    assert float(got) == pytest.approx(want, rel=1e-5)
+
+
+def test_cosine_scores_error_quotes_the_shapes_it_was_given() -> None:
+    with pytest.raises(ValueError, match=r"got \(2, 4\) and \(3, 4\)"):
+        cosine_scores(torch.ones(2, 4), torch.ones(3, 4))
+
+
+@pytest.mark.parametrize("digests", [{"model.safetensors": 123}, ["abc"], "abc"])
+def test_a_malformed_sha256_field_raises_checkpoint_error(tmp_path: Path, backbone, digests) -> None:
+    path = _model("verifier", backbone).save_pretrained(tmp_path / "v")
+    meta = json.loads((path / "config.json").read_text())
+    meta["sha256"] = digests
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="malformed 'sha256'"):
+        Verifier.from_pretrained(path, backbone=backbone)
+
+
+@pytest.mark.parametrize("kind", ["verifier", "ensemble"])
+def test_loading_with_the_backbone_it_was_trained_with_logs_no_warning(tmp_path: Path, backbone, kind, caplog) -> None:
+    path = _model(kind, backbone, 1).save_pretrained(tmp_path / "ckpt")
+    with caplog.at_level(logging.WARNING, logger="cover.verifier"):
+        load_verifier(path, backbone=backbone)
+    assert not [r for r in caplog.records if "differs" in r.getMessage()]
+
+
+def test_save_pretrained_renames_from_a_sibling_of_the_target(tmp_path: Path, backbone, os_replace_moves) -> None:
+    target = tmp_path / "runs" / "ckpt"
+    model = _model("verifier", backbone)
+    model.save_pretrained(target)
+    model.save_pretrained(target)  # over an existing copy: the old one moves aside, the new one in
+    assert os_replace_moves and any(dst == target for _, dst in os_replace_moves)
+    for src, dst in os_replace_moves:
+        assert src.parent == target.parent and dst.parent == target.parent, (src, dst)
+
+
+def test_save_pretrained_succeeds_when_the_displaced_copy_cannot_be_removed(
+    tmp_path: Path, backbone, monkeypatch
+) -> None:
+    import shutil
+
+    first, second = (Verifier(CFG, backbone=backbone, head=h) for h in _heads(backbone, 2))
+    path = first.save_pretrained(tmp_path / "ckpt")
+    real_rmtree = shutil.rmtree
+
+    def stubborn(p, ignore_errors=False, *a, **k):
+        if Path(p).name.startswith(".ckpt.old."):
+            if not ignore_errors:
+                raise PermissionError(f"cannot remove {p}")
+            return None
+        return real_rmtree(p, ignore_errors, *a, **k)
+
+    monkeypatch.setattr(shutil, "rmtree", stubborn)
+    assert second.save_pretrained(path) == path
+    got = Verifier.from_pretrained(path, backbone=backbone).head.state_dict()
+    for k, v in second.head.state_dict().items():
+        torch.testing.assert_close(got[k], v, rtol=0, atol=0, msg=k)
+
+
+def test_a_text_cache_of_one_entry_keeps_the_most_recent_instruction(backbone) -> None:
+    cache = TextFeatureCache(max_entries=1)
+    cache.add(backbone, ["pick the cup"])
+    cache.add(backbone, ["open the drawer"])
+    assert len(cache) == 1 and "open the drawer" in cache and "pick the cup" not in cache
+
+
+@pytest.mark.parametrize("scale", [0.5, 1.0, 1e-3, 100.0])
+def test_config_accepts_any_logit_scale_init_in_zero_to_the_clamp(scale: float) -> None:
+    assert replace(CFG, logit_scale_init=scale).logit_scale_init == scale
+
+
+@pytest.mark.parametrize("members", [0, -1, "2", None, 2.0])
+def test_an_ensemble_config_with_a_bad_member_count_raises_checkpoint_error(
+    tmp_path: Path, backbone, members
+) -> None:
+    path = _model("ensemble", backbone, 2).save_pretrained(tmp_path / "ens")
+    meta = json.loads((path / "config.json").read_text())
+    meta["members"] = members
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="'members' must be a positive integer"):
+        VerifierEnsemble.from_pretrained(path, backbone=backbone)
+
+
+def test_an_ensemble_missing_a_members_weights_names_the_folder_and_key(tmp_path: Path, backbone) -> None:
+    path = _model("ensemble", backbone, 1).save_pretrained(tmp_path / "ens")
+    meta = json.loads((path / "config.json").read_text())
+    meta["members"] = 2  # the weights hold members.0 only
+    (path / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=re.escape(f"{path}: key members.1.")):
         VerifierEnsemble.from_pretrained(path, backbone=backbone)

@@ -861,3 +861,80 @@ def test_the_optimizer_steps_on_gradients_clipped_to_grad_clip(tmp_path, tiny_sp
             assert norm == pytest.approx(grad_clip, rel=1e-3)  # ... the step gets the clipped gradients
         else:  # 0 disables clipping; a limit above the norm leaves the gradients as they are
             assert norm == pytest.approx(info.grad_norm, rel=1e-5)
+
+
+# -- optimizer groups, end-to-end members, template-split validation, padded negatives ----------------------------
+def test_adamw_decays_only_matrices_and_leaves_vectors_and_scalars_alone():
+    cfg = TrainConfig.preset("debug", weight_decay=0.5, lr=0.1)
+    matrix = torch.nn.Parameter(torch.full((2, 2), 2.0))
+    vector = torch.nn.Parameter(torch.full((3,), 2.0))
+    scalar = torch.nn.Parameter(torch.tensor(2.0))
+    optimizer = trainer.build_optimizer([("w", matrix), ("b", vector), ("s", scalar)], cfg)
+    for p in (matrix, vector, scalar):
+        p.grad = torch.zeros_like(p)  # zero gradients: only decoupled weight decay can move a parameter
+    optimizer.step()
+    torch.testing.assert_close(matrix.detach(), torch.full((2, 2), 2.0 * (1 - 0.1 * 0.5)))
+    assert vector.tolist() == [2.0, 2.0, 2.0] and scalar.item() == 2.0
+
+
+def test_an_end_to_end_member_trains_its_head_and_the_backbone(tmp_path, tiny_split):
+    train, _ = tiny_split
+    cfg = trainer._resolve_actions(_cfg(tmp_path, mode="end_to_end"), train)
+    backbone = TinyBackbone(cfg.verifier.backbone)
+    member = trainer._new_member(0, cfg, backbone, train, torch.device("cpu"), backbone.image_dim)
+    head = {f"head.{n}": p for n, p in member.head.named_parameters()}
+    tower = {f"backbone.{n}": p for n, p in backbone.named_parameters() if p.requires_grad}
+    assert head and tower
+    names = [n for n, _ in member.params]
+    assert sorted(names) == sorted([*head, *tower])
+    in_optimizer = {id(p) for g in member.optimizer.param_groups for p in g["params"]}
+    assert {id(p) for p in head.values()} <= in_optimizer and {id(p) for p in tower.values()} <= in_optimizer
+
+
+@pytest.mark.parametrize("mode", ["cached", "frozen"])
+def test_a_validation_set_with_unseen_instructions_is_scored_from_the_feature_cache(tmp_path, mode):
+    from cover.data.synthetic import preset
+
+    train, val = make_synthetic(preset("tiny")).split_by_template(0.25, seed=0)
+    # held-out templates worded unlike any string the training data knows (not even among its unused tasks)
+    val = dataclasses.replace(val, tasks=[f"please {t}" for t in val.tasks])
+    known = set(train.tasks) | set(rephrase_pairs(train, None, 1).texts)
+    assert not known & {val.instruction(i) for i in range(len(val))}
+    with tiny_backbones():
+        result = train_verifier(_cfg(tmp_path, steps=1, mode=mode), train, val, None, tmp_path / "run")
+    assert result.val_top1 is not None and 0.0 <= result.val_top1 <= 1.0
+
+
+def test_time_shifted_negatives_are_encoded_with_their_own_chunk_masks(tmp_path, tiny_split, monkeypatch):
+    from cover.training.negatives import NegativesConfig
+
+    train, _ = tiny_split
+    banks: list[trainer.NegativeTensors] = []
+    real_of = trainer.NegativeTensors.of
+
+    def keep(cls, bank, *args, **kwargs):
+        banks.append(real_of(bank, *args, **kwargs))
+        return banks[-1]
+
+    monkeypatch.setattr(trainer.NegativeTensors, "of", classmethod(keep))
+    calls: list[tuple[torch.Tensor, torch.Tensor | None]] = []
+    real_encode = VerifierHead.encode_actions
+
+    def spy(self, histories, chunks, history_mask, chunk_mask=None):
+        calls.append((chunks.detach().clone(), None if chunk_mask is None else chunk_mask.clone()))
+        return real_encode(self, histories, chunks, history_mask, chunk_mask)
+
+    monkeypatch.setattr(VerifierHead, "encode_actions", spy)
+    with tiny_backbones():
+        cfg = _cfg(tmp_path, steps=1, negatives=NegativesConfig(time_shift=2))
+        train_verifier(cfg, train, None, None, tmp_path / "run")
+    (neg,) = banks
+    assert (~neg.chunk_mask).any()  # some shifted negatives run past their episode's end: padded steps
+    q = neg.chunks.shape[1]
+    extras = [(c, m) for c, m in calls if len(c) % q == 0 and any(
+        torch.equal(c[:q], neg.chunks[r]) for r in range(len(neg.chunks)))]
+    assert extras and all(m is not None for _, m in calls)
+    for chunks, mask in extras:
+        for i in range(0, len(chunks), q):  # each row's slots carry that row's mask from the bank
+            (row,) = [r for r in range(len(neg.chunks)) if torch.equal(chunks[i : i + q], neg.chunks[r])][:1]
+            assert torch.equal(mask[i : i + q], neg.chunk_mask[row])
