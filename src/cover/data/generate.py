@@ -183,12 +183,14 @@ def rollout(job: Job) -> Rollout | None:
     success = False
     step = 0
     while True:
-        if driver is not None and step % DEFAULT_CHUNK == 0:  # a chunk boundary: who executes the next chunk
+        boundary = driver is not None and step % DEFAULT_CHUNK == 0
+        if boundary:  # who executes the next chunk
             driven = driver_rng.random() < driver_share
             driven_chunk = _driver_chunk(driver, obs, env.unwrapped.task.instruction, seed * 997 + step) if driven else None
-            expert.resume(env)  # the driver may have moved the scene on since the expert's last action
-        if driven_chunk is not None:
-            expert.resume(env)  # label = the expert's action from this state
+        if boundary or driven_chunk is not None:
+            # the driver may have moved the scene on since the expert's last action: label = the expert's action
+            # from this state
+            expert.resume(env)
         action = np.asarray(expert.act(env), dtype=np.float32)
         images.append(obs["image"])
         states.append(np.asarray(obs["state"], dtype=np.float32))

@@ -511,8 +511,8 @@ class VerifiedPolicy:
                 "the closed-loop harness adds it for agents with privileged_reference_steps > 0"
             )
         t0 = time.perf_counter()
-        reference = np.ascontiguousarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32)  # torch refuses negative strides
-        rmse = reference_rmse(chunks, torch.from_numpy(reference)).reshape(len(self.rephrases), -1)  # (K, M)
+        reference = np.asarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32)
+        rmse = reference_rmse(chunks, reference).reshape(len(self.rephrases), -1)  # (K, M)
         k, j = select_flat(-rmse)  # nearest; ties to the lowest index
         timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0,
                   "actions_ms": 1e3 * (time.perf_counter() - t0), "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0,
