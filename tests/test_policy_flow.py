@@ -12,7 +12,14 @@ import torch
 
 from cover.data.windows import ActionStats, WindowDataset
 from cover.policies.base import ChunkPolicy
-from cover.policies.flow import POLICY_PRESETS, FlowPolicy, PolicyConfig, flow_interpolate
+from cover.policies.flow import (
+    POLICY_PRESETS,
+    Context,
+    FlowPolicy,
+    PolicyConfig,
+    contiguous_group,
+    flow_interpolate,
+)
 
 TASKS = ["put the red block on the left", "put the blue block on the right"]
 
@@ -165,6 +172,58 @@ def test_one_batched_call_gives_k_times_m_candidates_matching_single_calls() -> 
     assert (per_rephrase[0] - per_rephrase[1]).abs().mean() > 1e-4
     # each distinct string went through the frozen tower once, however many calls used it
     assert sorted(text.seen) == sorted(set(rephrases))
+
+
+@pytest.mark.parametrize("layout", ["lockstep", "shuffled"])
+def test_several_observations_in_one_call_match_single_calls(layout: str) -> None:
+    """N episodes × K rephrases × M noises in one call (the lockstep layout, whose rows share contexts in
+    contiguous runs), and the same rows shuffled (shared contexts, no runs): each row equals its own call."""
+    policy = make_policy()
+    _train_a_little(policy)
+    n, k, m = 3, 2, 3
+    images, states = _obs(n, seed=4)
+    rows = [(e, r) for e in range(n) for r in range(k) for _ in range(m)]
+    if layout == "shuffled":
+        rows = [rows[i] for i in torch.randperm(len(rows), generator=torch.Generator().manual_seed(0))]
+    noise = _noise(len(rows), 9)
+    out = policy.sample_chunks(
+        images[[e for e, _ in rows]], states[[e for e, _ in rows]], [TASKS[r] for _, r in rows], noise=noise
+    )
+    for i, (e, r) in enumerate(rows):
+        single = policy.sample_chunks(images[e : e + 1], states[e : e + 1], [TASKS[r]], noise=noise[i : i + 1])
+        torch.testing.assert_close(out[i], single[0], atol=1e-5, rtol=1e-5)
+
+
+def test_shared_context_velocity_equals_the_expanded_context() -> None:
+    """velocity(x, τ, context, index) against a naive reference that first copies the context to every row:
+    grouped rows with one τ (sampling), with a τ per row (training), and an ungrouped index."""
+    policy = make_policy()
+    _train_a_little(policy)
+    net = policy.net.eval()
+    images, states = _obs(4, seed=2)
+    tokens, mask = policy.text.batch([TASKS[0], TASKS[1], TASKS[0], TASKS[1]], "cpu")
+    with torch.no_grad():
+        ctx = net.encode_context(images.permute(0, 3, 1, 2).float() / 127.5 - 1, states, tokens, mask)
+        x = torch.randn(12, 4, 7, generator=torch.Generator().manual_seed(1))
+        grouped = torch.arange(4).repeat_interleave(3)
+        for index, tau in (
+            (grouped, torch.full((12,), 0.3)),
+            (grouped, torch.rand(12, generator=torch.Generator().manual_seed(2))),
+            (torch.tensor([3, 0, 0, 1, 2, 2, 1, 3, 0, 1, 2, 3]), torch.full((12,), 0.7)),
+        ):
+            expanded = Context(cond=ctx.cond[index], kv=[(kk[index], vv[index]) for kk, vv in ctx.kv])
+            reference = net.velocity(x, tau, expanded)
+            torch.testing.assert_close(net.velocity(x, tau, ctx, index), reference, atol=1e-5, rtol=1e-5)
+            assert reference.abs().mean() > 1e-2  # the velocity depends on the context at all
+
+
+def test_contiguous_group_recognises_only_equal_contiguous_runs() -> None:
+    assert contiguous_group(torch.tensor([0, 0, 1, 1, 2, 2]), 3) == 2
+    assert contiguous_group(torch.tensor([0, 1, 2]), 3) == 1
+    assert contiguous_group(torch.tensor([0, 1, 0, 1]), 2) == 0  # shared, but not in runs
+    assert contiguous_group(torch.tensor([0, 0, 0, 1]), 2) == 0  # unequal runs
+    assert contiguous_group(torch.tensor([1, 1, 0, 0]), 2) == 0  # runs out of order
+    assert contiguous_group(torch.tensor([0, 0, 1]), 2) == 0
 
 
 def test_bad_inputs_name_the_problem() -> None:

@@ -306,17 +306,55 @@ class ExpertBlock(nn.Module):
         k, v = self.cross_kv(context).chunk(2, dim=-1)
         return self._split(k), self._split(v)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """x (N, T, D), cond (N, D), k/v (N, H, P, dh) -> (N, T, D)."""
-        mods = self.modulation(F.silu(cond))[:, None, :].chunk(9, dim=-1)
+    def forward(
+        self,
+        x: torch.Tensor,
+        cond: torch.Tensor,
+        k: torch.Tensor,
+        v: torch.Tensor,
+        cond_index: torch.Tensor | None = None,
+        kv_index: torch.Tensor | None = None,
+        group: int = 0,
+    ) -> torch.Tensor:
+        """x (N, T, D), cond (N, D), k/v (N, H, P, dh) -> (N, T, D).
+
+        Shared rows (paper §3.3: K·M candidates over K contexts): `cond_index` (N,) says row n's conditioning
+        is cond[cond_index[n]], so the modulation runs once per distinct cond; `kv_index` likewise for k/v.
+        `group` > 0 says kv_index is arange(Bc).repeat_interleave(group) — rows come in contiguous runs of
+        `group` per context — and cross-attention then runs per context over all its rows' queries, without
+        copying keys and values per row. All three leave the result unchanged."""
+        mods = self.modulation(F.silu(cond))
+        if cond_index is not None:
+            mods = mods[cond_index]
+        mods = mods[:, None, :].chunk(9, dim=-1)
         h = self.norm1(x) * (1 + mods[0]) + mods[1]
         q, kk, vv = (self._split(t) for t in self.qkv(h).chunk(3, dim=-1))
         x = x + mods[2] * self.proj(self._merge(F.scaled_dot_product_attention(q, kk, vv)))
         h = self.norm2(x) * (1 + mods[3]) + mods[4]
-        attn = F.scaled_dot_product_attention(self._split(self.cross_q(h)), k, v)
+        q = self._split(self.cross_q(h))  # (N, H, T, dh)
+        if group:
+            n, heads, t, dh = q.shape
+            grouped = q.view(n // group, group, heads, t, dh).transpose(1, 2).reshape(n // group, heads, -1, dh)
+            attn = F.scaled_dot_product_attention(grouped, k, v)
+            attn = attn.view(n // group, heads, group, t, dh).transpose(1, 2).reshape(n, heads, t, dh)
+        else:
+            if kv_index is not None:
+                k, v = k[kv_index], v[kv_index]
+            attn = F.scaled_dot_product_attention(q, k, v)
         x = x + mods[5] * self.cross_proj(self._merge(attn))
         h = self.norm3(x) * (1 + mods[6]) + mods[7]
         return x + mods[8] * self.mlp(h)
+
+
+def contiguous_group(index: torch.Tensor, rows: int) -> int:
+    """G when index == arange(rows).repeat_interleave(G) (each context row's users are one contiguous run of
+    G rows, the K×M and lockstep layouts), else 0."""
+    n = index.numel()
+    if rows < 1 or n % rows:
+        return 0
+    g = n // rows
+    expected = torch.arange(rows, device=index.device).repeat_interleave(g)
+    return g if torch.equal(index, expected) else 0
 
 
 def coord_channels(x: torch.Tensor) -> torch.Tensor:
@@ -449,15 +487,30 @@ class FlowNet(nn.Module):
     def velocity(
         self, x: torch.Tensor, tau: torch.Tensor, context: Context, index: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Noisy chunks x (N, T, A) at times tau (N,) -> velocity (N, T, A); row n uses context row index[n]."""
+        """Noisy chunks x (N, T, A) at times tau (N,) -> velocity (N, T, A); row n uses context row index[n].
+
+        With an index and one shared τ (sampling), the conditioning and every block's modulation are computed
+        once per context row, and cross-attention runs per context when the rows are grouped (`contiguous_group`);
+        the result is the same as expanding the context to every row first."""
         cond, kv = context.cond, context.kv
+        cond_index = kv_index = None
+        group = 0
         if index is not None:
-            cond, kv = cond[index], [(k[index], v[index]) for k, v in kv]
-        cond = cond + self.time_mlp(timestep_embedding(tau, self.config.width))
+            kv_index, group = index, contiguous_group(index, cond.shape[0])
+            if tau.numel() and bool((tau == tau[0]).all()):
+                cond = cond + self.time_mlp(timestep_embedding(tau[:1], self.config.width))
+                cond_index = index
+            else:
+                cond = cond[index] + self.time_mlp(timestep_embedding(tau, self.config.width))
+        else:
+            cond = cond + self.time_mlp(timestep_embedding(tau, self.config.width))
         h = self.action_in(x) + self.chunk_pos
         for block, (k, v) in zip(self.blocks, kv):
-            h = block(h, cond, k, v)
-        scale, shift = self.final_mod(F.silu(cond))[:, None, :].chunk(2, dim=-1)
+            h = block(h, cond, k, v, cond_index=cond_index, kv_index=kv_index, group=group)
+        final = self.final_mod(F.silu(cond))
+        if cond_index is not None:
+            final = final[cond_index]
+        scale, shift = final[:, None, :].chunk(2, dim=-1)
         return self.action_out(self.final_norm(h) * (1 + scale) + shift)
 
 
@@ -566,12 +619,15 @@ class FlowPolicy:
         """Encode each distinct observation once; returns (Context over Bc rows, row index (B,) or None)."""
         dev = self.device
         images, states = images.to(dev), states.to(dev)
-        index = None
+        index, pixel_rows = None, None
         if images.shape[0] > 1:
             # K rephrases × M noises of one observation (or of each of N lockstep episodes, laid out one
             # episode after another): encode each (observation, instruction) once, K·N contexts, not K·M·N
             # (paper §3.3 batching). A row opens a new observation where it differs from the row before.
-            new_obs = ~((images[1:] == images[:-1]).flatten(1).all(1) & (states[1:] == states[:-1]).all(1))
+            flat = images.reshape(images.shape[0], -1)
+            if flat.dtype == torch.uint8 and flat.shape[1] % 8 == 0:
+                flat = flat.contiguous().view(torch.int64)  # the same bytes compared 8 at a time
+            new_obs = ~((flat[1:] == flat[:-1]).all(1) & (states[1:] == states[:-1]).all(1))
             block = [0, *new_obs.long().cumsum(0).tolist()]
             first: dict[tuple[int, str], int] = {}  # (observation block, instruction) -> its first row
             for row, key in enumerate(zip(block, instructions)):
@@ -580,10 +636,17 @@ class FlowPolicy:
                 slot = {key: i for i, key in enumerate(first)}
                 index = torch.tensor([slot[key] for key in zip(block, instructions)], device=dev)
                 rows = list(first.values())
-                images, states, instructions = images[rows], states[rows], [instructions[r] for r in rows]
+                states, instructions = states[rows], [instructions[r] for r in rows]
+                # one resize per observation (blocks are numbered 0, 1, ...), shared by its K instructions
+                starts = [0, *(new_obs.nonzero().flatten() + 1).tolist()]
+                pixel_rows = torch.tensor([block[r] for r in rows], device=dev)
+                images = images[starts]
+        pixels = to_pixels(images, self.config.image_size)
+        if pixel_rows is not None:
+            pixels = pixels[pixel_rows]
         tokens, mask = self.text.batch(instructions, dev)
         ctx = self.net.encode_context(
-            to_pixels(images, self.config.image_size),
+            pixels,
             self.normalize_states(states),
             tokens,
             mask,
@@ -614,12 +677,10 @@ class FlowPolicy:
                 )
             x = noise.to(self.device, torch.float32)
             ctx, index = self.context(images, states, instructions)
-            if index is not None:
-                ctx = Context(cond=ctx.cond[index], kv=[(k[index], v[index]) for k, v in ctx.kv])
             dt = 1.0 / self.config.num_steps
             for step in range(self.config.num_steps):  # Euler from τ=0 (noise) to τ=1 (data)
                 tau = torch.full((b,), step * dt, device=self.device)
-                x = x + dt * self.net.velocity(x, tau, ctx)
+                x = x + dt * self.net.velocity(x, tau, ctx, index)
             return self.denormalize_actions(x).float().cpu()
         finally:
             self.net.train(was_training)
