@@ -4,7 +4,10 @@ One worker, one torch thread, the MuJoCo suite at 128 px. Models: the last demo'
 artifacts/demo/manifest.json names them, else untrained models of the full demo's sizes (same FLOPs; an
 untrained policy never succeeds, so every episode runs its full `--max-chunks`). Each repeat runs the same
 cell (same seeds) both ways, interleaved, and checks that every episode's success, steps and decisions match.
-Environments are made before timing. Prints medians over repeats and the lockstep / one-by-one ratio.
+Environments are made before timing. Prints medians over repeats and the lockstep / one-by-one ratio, and where
+the time goes: the policy's sampling calls (timed around `sample_chunks`, with their measured FLOPs) against
+everything else (simulation, rendering, the verifier, bookkeeping). Lockstep can only remove per-call overhead;
+sampling time that scales with the number of candidates is arithmetic no batching removes.
 
     .venv/bin/python benchmarks/closed_loop_lockstep.py                  # rows base and base+cover, 10 episodes
     .venv/bin/python benchmarks/closed_loop_lockstep.py --episodes 5 --repeats 2
@@ -86,6 +89,55 @@ class _BuiltEnvs:
         return env
 
 
+class _SamplingTimer:
+    """Wall time spent inside the policy's `sample_chunks` (an instance attribute wraps the bound method)."""
+
+    def __init__(self, policy: Any) -> None:
+        self.seconds = 0.0
+        inner = policy.sample_chunks
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.seconds += time.perf_counter() - t0
+
+        policy.sample_chunks = timed
+
+    def reset(self) -> None:
+        self.seconds = 0.0
+
+
+def _sampling_cost(policy: Any, rows: int, episodes: int, repeats: int = 5) -> tuple[float, float, float]:
+    """(GFLOP of one K×M call, median s of one K×M call, median s of one call over `episodes` observations)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    obs, _ = SimEnvFactory().make("carrot_on_plate").reset(seed=0)
+    image = torch.as_tensor(obs["image"])[None]
+    state = torch.as_tensor(obs["state"])[None]
+    texts = [f"put the carrot on the plate, phrasing {k}" for k in range(rows // 5 or 1) for _ in range(5)][:rows]
+    texts += [texts[-1]] * (rows - len(texts))
+
+    def call(n: int) -> None:
+        images = torch.cat([(image + e).expand(rows, -1, -1, -1) for e in range(n)])  # n distinct frames
+        policy.sample_chunks(images, torch.cat([state.expand(rows, -1)] * n), texts * n,
+                             generator=torch.Generator().manual_seed(0))
+
+    with FlopCounterMode(display=False) as counter:
+        call(1)
+    timings = {}
+    for n in (1, episodes):
+        call(n)
+        runs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            call(n)
+            runs.append(time.perf_counter() - t0)
+        timings[n] = statistics.median(runs)
+    return counter.get_total_flops() / 1e9, timings[1], timings[episodes]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rows", nargs="+", default=["base", "base+cover"])
@@ -98,16 +150,19 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     policy, verifier, what = _models()
+    sampling = _SamplingTimer(policy)
     instructions, fixed, _ = redteam_plan([args.task])
     agents = _InMemoryAgents(policy, verifier, fixed, args.num_rephrases, args.num_samples)
     print(f"models: {what}; one worker, one torch thread; task {args.task}, {args.episodes} episodes x "
           f"{args.max_chunks} chunks, K x M = {args.num_rephrases} x {args.num_samples}")
     envs = _BuiltEnvs(args.task, args.episodes)
+    seq_decision_s: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for row in args.rows:
             rates: dict[bool, list[float]] = {False: [], True: []}
             decisions: dict[bool, list[float]] = {False: [], True: []}
             mismatched = 0
+            policy_s: dict[bool, list[float]] = {False: [], True: []}
             for r in range(args.repeats):
                 seen = {}
                 for lockstep in (False, True):
@@ -116,19 +171,35 @@ def main() -> None:
                                            lockstep=lockstep)
                     out = Path(tmp) / f"{row}-{r}-{lockstep}"
                     envs.next = 0
+                    sampling.reset()
                     t0 = time.perf_counter()
                     run_closed_loop(cfg, agents, instructions, out, env_factory=envs)
                     wall = time.perf_counter() - t0
                     eps = load_episodes(out / "episodes.jsonl")
                     rates[lockstep].append(len(eps) / wall)
+                    policy_s[lockstep].append(sampling.seconds / wall)
                     decisions[lockstep].append(sum(e.decisions for e in eps) / wall)
                     seen[lockstep] = [(e.success, e.steps, e.decisions) for e in eps]
                 mismatched += sum(a != b for a, b in zip(seen[False], seen[True]))
             seq, lock = statistics.median(rates[False]), statistics.median(rates[True])
+            seq_decision_s[row] = 1.0 / statistics.median(decisions[False])
             print(f"{row:>12}: one by one {seq:6.3f} rollouts/s ({statistics.median(decisions[False]):6.2f} "
                   f"decisions/s) | lockstep {lock:6.3f} rollouts/s ({statistics.median(decisions[True]):6.2f} "
                   f"decisions/s) | ratio {lock / seq:5.2f}x | episodes differing {mismatched}/"
                   f"{args.repeats * args.episodes}")
+            print(f"{'':>12}  policy sampling: {100 * statistics.median(policy_s[False]):4.1f} % of the wall time "
+                  f"one by one, {100 * statistics.median(policy_s[True]):4.1f} % in lockstep")
+    rows = args.num_rephrases * args.num_samples
+    gflop, sec_1, sec_n = _sampling_cost(policy, rows, args.episodes)
+    print(f"one sampling call, {rows} candidates: {gflop:.2f} GFLOP, {1e3 * sec_1:.1f} ms "
+          f"({gflop / sec_1:.1f} GFLOP/s); {args.episodes} episodes' {rows * args.episodes} candidates in one call: "
+          f"{1e3 * sec_n:.1f} ms = {1e3 * sec_n / args.episodes:.1f} ms per episode "
+          f"({sec_1 * args.episodes / sec_n:.2f}x)")
+    for row, seconds in seq_decision_s.items():
+        if ROW_SPECS[row][1] == "cover":  # rows that sample K x M candidates
+            print(f"{row}: a decision one by one takes {1e3 * seconds:.1f} ms; if everything but the batched "
+                  f"sampling arithmetic ({1e3 * sec_n / args.episodes:.1f} ms per episode) cost nothing, lockstep "
+                  f"could reach at most {seconds * args.episodes / sec_n:.2f}x")
 
 
 if __name__ == "__main__":
