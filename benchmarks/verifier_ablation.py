@@ -74,6 +74,7 @@ def train_config(settings: dict[str, Any], steps: int, tower_dir: str, cache: Pa
         negatives=negatives,
         policy_negative_samples=max(negatives.policy, DemoConfig.policy_negative_samples),
         verifier_image_size=settings["image_size"],
+        verifier_history_dropout=settings.get("history_dropout", 0.0),
         seed=seed,
     )
     return verifier_train_config(
@@ -97,6 +98,8 @@ def main() -> None:
     ap.add_argument("--extra-data", nargs="*", default=[], metavar="LEROBOT_ROOT",
                     help="more training-mix datasets (e.g. policy-driven, expert-labelled: cover data generate "
                          "--driver) added to the demo's training windows before the split")
+    ap.add_argument("--history-dropout", type=float, default=0.0,
+                    help="every row: share of training pairs whose action history is masked (TrainConfig.history_dropout)")
     ap.add_argument("--closed-loop-episodes", type=int, default=0, help="> 0: rollouts per (row, task, seed)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threads", type=int, default=1)
@@ -137,6 +140,7 @@ def main() -> None:
             raise SystemExit(f"row {name} needs the demo's pretrained tower; {args.demo} has none (tower_preset '')")
         if args.rephrased is not None:
             settings["rephrased"] = args.rephrased
+        settings["history_dropout"] = args.history_dropout
         if args.set_negatives and settings["negatives"].total:
             settings["negatives"] = override(settings["negatives"], args.set_negatives)
         samples = None

@@ -220,6 +220,17 @@ def test_history_holds_the_last_c_executed_actions_with_a_real_mask():
     assert not verifier.action_calls[3]["hmask"].any()  # a new episode starts with an empty history
 
 
+def test_masked_action_history_stays_masked_however_long_the_episode():
+    agent, _, verifier = make(k=2, m=2, action_history="none")
+    agent.reset()
+    for t in range(4):  # 4 chunks of 3 steps: an "executed" history would be full from the third call on
+        agent.infer(obs(seed=t))
+        call = verifier.action_calls[t]
+        assert call["hist"].shape == (4, 4, 2) and not call["hmask"].any() and not call["hist"].any()
+    with pytest.raises(ValueError, match="action_history must be one of"):
+        VerifyConfig(action_history="policy")
+
+
 def test_policy_chunk_is_fit_to_the_verifier_window():
     agent, _, verifier = make(k=1, m=2, verifier=FakeVerifier(chunk=5))
     agent.reset()

@@ -24,6 +24,8 @@ def test_cli_arguments_parse_into_the_launch_config():
     assert tyro.cli(LaunchConfig, args=["--policy", "p", "--rephrase-margin", "1.645"]).rephrase_margin == 1.645
     assert cfg.score_text == "instruction"
     assert tyro.cli(LaunchConfig, args=["--policy", "p", "--score-text", "rephrases"]).score_text == "rephrases"
+    assert cfg.action_history == "executed"
+    assert tyro.cli(LaunchConfig, args=["--policy", "p", "--action-history", "none"]).action_history == "none"
     assert (cfg.policy, cfg.verifier, cfg.mode, cfg.port, cfg.host) == (
         "ckpt/p",
         "ckpt/v",
@@ -74,9 +76,11 @@ def test_served_verified_checkpoints_answer_the_stock_openpi_client(tmp_path):
         rephrase_cache=str(tmp_path / "cache"),
         rephrase_margin=1.5,
         score_text="rephrases",
+        action_history="none",
     )
     agent = build_agent(cfg)
     assert (agent.config.rephrase_margin, agent.config.score_text, agent.config.num_samples) == (1.5, "rephrases", 3)
+    assert agent.config.action_history == "none"
     with start_server(agent, ServeConfig(port=0)) as handle:
         client = WebsocketClientPolicy(host="127.0.0.1", port=handle.port)
         meta = client.get_server_metadata()

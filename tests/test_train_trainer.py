@@ -224,6 +224,41 @@ def test_same_scene_negatives_reach_the_loss_with_their_mask(tmp_path, tiny_spli
     assert all(extra.shape[:2] == (b, 4) for b, extra, _ in seen)
 
 
+@pytest.mark.parametrize("dropout", [0.0, 0.5, 1.0])
+def test_history_dropout_masks_that_share_of_pairs_in_both_gradcache_passes(tmp_path, tiny_split, monkeypatch, dropout):
+    """Spy on the head's action inputs: the share of rows with a fully masked history (those the windows had
+    unmasked) follows history_dropout; a masked row's history is zeroed; GradCache's two passes over one
+    micro-batch mask the same rows, and its extra negatives share their row's history."""
+    from cover.verifier import VerifierHead
+
+    train, val = tiny_split
+    calls = []
+    real = VerifierHead.encode_actions
+
+    def spy(self, histories, chunks, history_mask=None, chunk_mask=None):
+        calls.append((torch.is_grad_enabled(), histories.detach().clone(), history_mask.clone()))
+        return real(self, histories, chunks, history_mask, chunk_mask)
+
+    monkeypatch.setattr(VerifierHead, "encode_actions", spy)
+    assert train.history_mask.any(1).mean() > 0.5  # most windows have a history to drop
+    cfg = _cfg(tmp_path, steps=20, history_dropout=dropout, micro_batch_size=4, checkpoint_every=0)
+    train_verifier(cfg, train, None, None, tmp_path / "out")
+    first = [c for c in calls if not c[0]]  # GradCache's no-grad pass, one call per micro-batch
+    replay = [c for c in calls if c[0]]
+    assert len(first) == len(replay) > 0
+    for (_, h1, m1), (_, h2, m2) in zip(first, replay):
+        assert torch.equal(m1, m2) and torch.equal(h1, h2)
+    masks = torch.cat([m for _, _, m in first])
+    hists = torch.cat([h for _, h, _ in first])
+    assert not hists[~masks.any(1)].any()  # a masked row carries no actions
+    natural = 1.0 - float(train.history_mask.any(1).mean())  # windows at an episode's first step
+    dropped = float((~masks.any(1)).float().mean())
+    expected = natural + (1 - natural) * dropout
+    assert abs(dropped - expected) < 0.12, (dropped, expected)
+    with pytest.raises(ValueError, match="history_dropout must be in"):
+        TrainConfig(history_dropout=1.5)
+
+
 def test_negative_bank_masks_duplicates_and_orders_policy_samples():
     from cover.training.negatives import NegativesConfig, build_negative_bank
 

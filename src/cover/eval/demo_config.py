@@ -50,6 +50,7 @@ class DemoConfig:
     negatives: NegativesConfig = RANKED_NEGATIVES  # same-scene negatives (and the ranking term) per training row
     policy_negative_samples: int = 8  # base-policy samples drawn per training window for the policy negatives
     policy_negative_rephrased: int = 0  # of those, drawn under a bank rephrase of the window's template
+    verifier_history_dropout: float = 0.0  # TrainConfig.history_dropout: share of pairs trained without h_t
     verifier_split: str = "template"  # verifier validation: "template" (held-out templates) or "episode"
     offline: off.OfflineConfig = off.QUICK  # offline metric sizes
     scaling: sc.ScalingConfig = sc.QUICK  # scaling-analysis sizes

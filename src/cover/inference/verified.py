@@ -49,6 +49,8 @@ logger = logging.getLogger(__name__)
 Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian", "base", "oracle"]
 MODES: tuple[str, ...] = get_args(Mode)
 ScoreText = Literal["instruction", "rephrases"]
+ActionHistory = Literal["executed", "none"]
+ACTION_HISTORIES: tuple[str, ...] = get_args(ActionHistory)
 VERIFIED_MODES = frozenset({"cover", "flat", "gated", "softmax", "gaussian"})  # modes that need a verifier
 NOISE_KEY = "noise"  # optional (T, A) flow noise in an observation, honoured by mode "base"
 # Optional int in an observation: how many leading steps of the previously returned chunk the robot executed
@@ -83,6 +85,11 @@ class VerifyConfig:
     # what the candidates are scored against: "instruction" = the user's l' (paper §3.3); "rephrases" = the mean
     # context of all K phrasings (l' and its rephrases), a prompt ensemble over the same image
     score_text: ScoreText = "instruction"
+    # the verifier's action window h_t: "executed" = the last C executed actions (paper §3.2, eq. 2); "none" =
+    # masked, as at an episode's first step. Trained on expert windows, the head learns that the true chunk
+    # continues the history; in closed loop the history is the policy's own, and continuing it is what the
+    # policy's mistakes do (docs/results.md, "The action history")
+    action_history: ActionHistory = "executed"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -99,6 +106,8 @@ class VerifyConfig:
             raise ValueError(f"context_threads must be >= 0, got {self.context_threads}")
         if self.score_text not in get_args(ScoreText):
             raise ValueError(f"score_text must be one of {get_args(ScoreText)}, got {self.score_text!r}")
+        if self.action_history not in ACTION_HISTORIES:
+            raise ValueError(f"action_history must be one of {ACTION_HISTORIES}, got {self.action_history!r}")
         if not self.rephrase_margin >= 0:
             raise ValueError(f"rephrase_margin must be >= 0 (a z-score; 0 = Alg. 2), got {self.rephrase_margin!r}")
         if self.rephrase_margin > 0 and self.rephrase_memory:
@@ -129,14 +138,16 @@ VERIFY_PRESETS: dict[str, VerifyConfig] = {
 class _History:
     """The last C executed actions h_t, right-aligned like the training windows (mask False before the start)."""
 
-    def __init__(self, length: int, dim: int) -> None:
-        self.length, self.dim = length, dim
+    def __init__(self, length: int, dim: int, record: bool = True) -> None:
+        self.length, self.dim, self.record = length, dim, record  # record=False: always masked
         self._steps: deque[np.ndarray] = deque(maxlen=max(length, 1))
 
     def clear(self) -> None:
         self._steps.clear()
 
     def push(self, chunk: np.ndarray) -> None:
+        if not self.record:
+            return
         for step in np.asarray(chunk, dtype=np.float32).reshape(-1, self.dim):
             self._steps.append(step)
 
@@ -149,6 +160,16 @@ class _History:
             hist[self.length - len(real) :] = torch.from_numpy(np.stack(real))
             mask[self.length - len(real) :] = True
         return hist.expand(n, -1, -1).contiguous(), mask.expand(n, -1).contiguous()
+
+
+def fit_chunks(chunks: torch.Tensor, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Policy chunks (N, Tp, A) -> the verifier's (N, T, A) future window + (N, T) mask (cut or zero-pad)."""
+    n, tp, a = chunks.shape
+    out = torch.zeros(n, t, a)
+    out[:, : min(t, tp)] = chunks[:, :t]
+    mask = torch.zeros(n, t, dtype=torch.bool)
+    mask[:, : min(t, tp)] = True
+    return out, mask
 
 
 def _device_of(module: Any) -> torch.device:
@@ -191,7 +212,7 @@ class VerifiedPolicy:
             )
         self._v_history = spec.history if spec is not None else 0
         self._v_chunk = spec.chunk if spec is not None else policy.chunk_size
-        self._history = _History(self._v_history, policy.action_dim)
+        self._history = _History(self._v_history, policy.action_dim, record=config.action_history == "executed")
         self._pending: np.ndarray | None = None  # last returned chunk; enters h_t once we know what ran
         self._instruction: str | None = None
         self.rephrases: list[str] = []
@@ -397,20 +418,10 @@ class VerifiedPolicy:
         }
         return torch.as_tensor(chunks).float(), ctx, timing
 
-    def _fit_chunks(self, chunks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Policy chunks (N, Tp, A) -> the verifier's (N, T, A) window + (N, T) mask (cut or zero-pad)."""
-        n, tp, a = chunks.shape
-        t = self._v_chunk
-        out = torch.zeros(n, t, a)
-        out[:, : min(t, tp)] = chunks[:, :t]
-        mask = torch.zeros(n, t, dtype=torch.bool)
-        mask[:, : min(t, tp)] = True
-        return out, mask
-
     def _action_inputs(self, chunks: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """encode_actions' inputs for chunks (N, Tp, A): h_t (N, C, A), chunks (N, T, A), their masks."""
         hist, hmask = self._history.batch(len(chunks))
-        vchunks, cmask = self._fit_chunks(chunks)
+        vchunks, cmask = fit_chunks(chunks, self._v_chunk)
         return hist, vchunks, hmask, cmask
 
     def _score(self, ctx: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,7 @@ import logging
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from cover.inference.verified import VERIFIED_MODES, Mode, ScoreText, VerifyConfig
+from cover.inference.verified import VERIFIED_MODES, ActionHistory, Mode, ScoreText, VerifyConfig
 from cover.rephrase.vlm import VLMConfig, VLMRephraser
 from cover.serving.server import ServeConfig, serve
 from cover.serving.sessions import VerifiedSessions
@@ -33,6 +33,7 @@ class LaunchConfig:
     rephrase_memory: bool = False  # mode cover: k* by the rephrase scores summed over the episode so far
     rephrase_margin: float = 0.0  # mode cover: leave the instruction only for a rephrase z std. errors better
     score_text: ScoreText = "instruction"  # score against the instruction, or the mean of all K phrasings
+    action_history: ActionHistory = "executed"  # the verifier's h_t: the executed actions, or "none" (masked)
     seed: int = 0  # candidate-noise seed
     device: str = "cpu"  # torch device of the policy and verifier ("cuda" on a GPU host)
     vlm_base_url: str | None = (
@@ -116,7 +117,7 @@ def build_agent(cfg: LaunchConfig) -> VerifiedSessions:
     verify = VerifyConfig(
         mode=cfg.mode, num_rephrases=cfg.num_rephrases, num_samples=cfg.num_samples, seed=cfg.seed,
         rephrase_memory=cfg.rephrase_memory, rephrase_margin=cfg.rephrase_margin,
-        score_text=cfg.score_text,
+        score_text=cfg.score_text, action_history=cfg.action_history,
     )
     return VerifiedSessions(policy, verifier, verify, VLMRephraser(vlm), boot_timeout_s=cfg.boot_timeout_s)
 

@@ -57,6 +57,10 @@ class TrainConfig:
     cache: FeatureCacheConfig = field(default_factory=FeatureCacheConfig)  # frozen-feature cache location
     # same-scene negatives beside the in-batch ones (cover.training.negatives); all 0 = the paper's recipe
     negatives: NegativesConfig = field(default_factory=NegativesConfig)
+    # probability that a training pair's action history h_t is masked out (as at an episode's first step), so
+    # the head cannot score a chunk by how smoothly it continues the expert's past actions alone: in closed
+    # loop the history is the policy's own (docs/results.md, "The action history"); 0 = the paper's recipe
+    history_dropout: float = 0.0
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: cuda:<local rank> when available
 
     def __post_init__(self) -> None:
@@ -80,6 +84,8 @@ class TrainConfig:
                 f"need lr > 0, weight_decay >= 0, grad_clip >= 0, 0 <= min_lr_ratio <= 1; got lr={self.lr}, "
                 f"weight_decay={self.weight_decay}, grad_clip={self.grad_clip}, min_lr_ratio={self.min_lr_ratio}"
             )
+        if not 0.0 <= self.history_dropout <= 1.0:
+            raise ValueError(f"TrainConfig.history_dropout must be in [0, 1], got {self.history_dropout}")
         if self.interrupt_at >= self.steps:
             raise ValueError(f"interrupt_at={self.interrupt_at} must be below steps={self.steps}")
         if self.mode == "end_to_end" and not self.verifier.backbone.train_image_encoder:

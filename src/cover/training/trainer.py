@@ -332,6 +332,11 @@ class _Run:
         with self.autocast():
             context = head.fuse(*self.train_source.context(windows, texts))
             histories, chunks, history_mask, chunk_mask = self.train_actions.rows(rows)
+            if self.cfg.history_dropout > 0:
+                # the ambient RNG, whose state GradCache replays, so both passes mask the same rows
+                keep = torch.rand(len(rows), device=self.device) >= self.cfg.history_dropout
+                history_mask = history_mask & keep[:, None]
+                histories = histories * keep[:, None, None]
             actions = head.encode_actions(histories, chunks, history_mask, chunk_mask)
             if self.negatives is None:
                 return context.float(), actions.float()

@@ -1,0 +1,283 @@
+"""The verifier at the states a policy visits: gap closure in closed loop, not on the expert's own trajectories.
+
+The offline metrics (`cover.eval.offline`) score candidates at held-out *expert* windows, where the action
+history h_t is the expert's own past. At test time (paper §3.3, Alg. 2) h_t is what the policy executed. A head
+that learned "the true chunk continues the history" ranks well on expert windows and rewards the policy's own
+mistakes in closed loop; only an evaluation at visited states shows it (docs/results.md, "The action history").
+
+`collect_visited` rolls the base policy alone (no verifier: the state distribution is the same for every
+verifier evaluated on it) and, at every chunk boundary, records what CoVer would see: the frame, the executed
+history, the K rephrases × M samples of one batched policy call, and each candidate's RMSE to the scripted
+expert's chunk from that state (privileged, as the `oracle` row). `evaluate_visited` then replays any verifier
+on exactly those candidates: the gap closure G = (RMSE_1 − RMSE_selected) / (RMSE_1 − RMSE_oracle) of
+Alg. 2's pick and of the flat argmax, G of the rephrase choice alone, and the rank correlation between scores
+and closeness to the expert, each with a 95 % bootstrap interval over episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cover.inference.selection import reference_rmse, select_flat, select_hierarchical
+from cover.inference.verified import ACTION_HISTORIES, fit_chunks
+
+VISITED_FORMAT = "cover.visited_states"
+
+
+@dataclass(frozen=True)
+class VisitedConfig:
+    """Which rollouts the visited states come from."""
+
+    episodes: int = 10  # base-policy rollouts per task
+    seed: int = 0  # layouts: `cover.eval.closed_loop.layout_seed(seed, e)`; candidate noise
+    num_rephrases: int = 8  # K (the instruction first)
+    num_samples: int = 5  # M
+    max_chunks: int = 13  # decisions per rollout at most
+    history: int = 16  # executed actions kept per decision (a verifier reads its own last C of them)
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "num_rephrases", "num_samples", "max_chunks", "history"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"VisitedConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class VisitedStates:
+    """D decisions of base-policy rollouts, each with K·M candidates (rephrase-major: row k·M + j)."""
+
+    tasks: list[str]  # (D,) task of each decision
+    instructions: list[str]  # (D,) the user's instruction the candidates are scored against
+    episode: np.ndarray  # (D,) int, a rollout id (unique across tasks)
+    images: np.ndarray  # (D, H, W, 3) uint8
+    histories: np.ndarray  # (D, C, A) float32, right-aligned executed actions
+    history_mask: np.ndarray  # (D, C) bool
+    candidates: np.ndarray  # (D, K·M, T, A) float32
+    rmse: np.ndarray  # (D, K·M) float64 distance of each candidate to the expert's chunk
+    num_rephrases: int
+    num_samples: int
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def save(self, path: str | Path) -> Path:
+        """One .npz, written to a temp file and renamed."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"format": VISITED_FORMAT, "tasks": self.tasks, "instructions": self.instructions,
+                "num_rephrases": self.num_rephrases, "num_samples": self.num_samples}
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+        os.close(fd)
+        try:
+            np.savez(tmp, meta=np.asarray(json.dumps(meta)), episode=self.episode, images=self.images,
+                     histories=self.histories, history_mask=self.history_mask, candidates=self.candidates,
+                     rmse=self.rmse)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> VisitedStates:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no visited-state file at {path}; collect one with collect_visited(...).save()")
+        with np.load(path) as z:
+            meta = json.loads(str(z["meta"]))
+            if meta.get("format") != VISITED_FORMAT:
+                raise ValueError(f"{path} is not a visited-state file (format {meta.get('format')!r})")
+            return cls(meta["tasks"], meta["instructions"], z["episode"], z["images"], z["histories"],
+                       z["history_mask"], z["candidates"], z["rmse"], int(meta["num_rephrases"]),
+                       int(meta["num_samples"]))
+
+
+def collect_visited(
+    policy: Any,
+    instructions: Mapping[str, str],
+    rephrases: Mapping[str, Sequence[str]],
+    cfg: VisitedConfig = VisitedConfig(),
+    env_factory: Any = None,
+    on_episode: Callable[[str, int, bool], None] | None = None,
+) -> VisitedStates:
+    """Roll the base policy on each task under `instructions[task]`; record every decision (see module doc).
+
+    The executed chunk is the instruction's own first sample (the `base` row's choice); rephrases[instruction]
+    gives the K − 1 rephrases that join it in the batched call."""
+    from cover.eval.closed_loop import SimEnvFactory, layout_seed
+    from cover.sim.expert import expert_chunk
+
+    factory = env_factory or SimEnvFactory()
+    k, m = cfg.num_rephrases, cfg.num_samples
+    rows: dict[str, list[Any]] = {key: [] for key in
+                                  ("tasks", "instructions", "episode", "images", "histories", "mask", "cand", "rmse")}
+    generator = torch.Generator().manual_seed(cfg.seed)
+    rollout = 0
+    for task, instruction in instructions.items():
+        phrasings = [instruction, *list(rephrases.get(instruction, []))][:k]
+        if len(phrasings) < k:
+            raise ValueError(f"{task}: {len(phrasings)} phrasings of {instruction!r}, need K = {k} (instruction + K - 1)")
+        texts = [p for p in phrasings for _ in range(m)]
+        env = factory.make(task)
+        try:
+            for e in range(cfg.episodes):
+                obs, info = env.reset(seed=layout_seed(cfg.seed, e))
+                executed: list[np.ndarray] = []
+                success, done, decisions = bool(info.get("success", False)), False, 0
+                while not (success or done) and decisions < cfg.max_chunks:
+                    reference = expert_chunk(env.unwrapped, policy.chunk_size)
+                    image = torch.as_tensor(obs["image"])[None]
+                    state = torch.as_tensor(obs["state"])[None]
+                    chunks = torch.as_tensor(policy.sample_chunks(
+                        image.expand(k * m, -1, -1, -1), state.expand(k * m, -1), texts, generator=generator
+                    )).float()
+                    past = np.zeros((cfg.history, chunks.shape[-1]), np.float32)
+                    mask = np.zeros(cfg.history, bool)
+                    recent = executed[-cfg.history:]
+                    if recent:
+                        past[cfg.history - len(recent):] = np.stack(recent)
+                        mask[cfg.history - len(recent):] = True
+                    rows["tasks"].append(task)
+                    rows["instructions"].append(instruction)
+                    rows["episode"].append(rollout)
+                    rows["images"].append(np.asarray(obs["image"], np.uint8))
+                    rows["histories"].append(past)
+                    rows["mask"].append(mask)
+                    rows["cand"].append(chunks.numpy())
+                    rows["rmse"].append(reference_rmse(chunks, reference).numpy())
+                    decisions += 1
+                    for action in chunks[0].numpy():  # the instruction's own first sample, as the base row
+                        obs, _, terminated, truncated, info = env.step(action)
+                        executed.append(np.asarray(action, np.float32))
+                        success = success or bool(info.get("success", False))
+                        if terminated or truncated or success:
+                            done = True
+                            break
+                if on_episode is not None:
+                    on_episode(task, e, success)
+                rollout += 1
+        finally:
+            env.close()
+    if not rows["tasks"]:
+        raise ValueError("no decisions were recorded: every rollout started in a success state")
+    return VisitedStates(rows["tasks"], rows["instructions"], np.asarray(rows["episode"]), np.stack(rows["images"]),
+                         np.stack(rows["histories"]), np.stack(rows["mask"]), np.stack(rows["cand"]),
+                         np.stack(rows["rmse"]), k, m)
+
+
+def _spec(verifier: Any, fallback_chunk: int) -> tuple[int, int]:
+    spec = getattr(getattr(verifier, "config", None), "actions", None)
+    if spec is None:
+        raise ValueError("evaluate_visited needs a verifier with config.actions (its history C and chunk T)")
+    return int(spec.history), int(spec.chunk or fallback_chunk)
+
+
+@torch.no_grad()
+def visited_scores(verifier: Any, visited: VisitedStates, action_history: str = "executed") -> np.ndarray:
+    """(D, K·M) verifier scores of every recorded candidate against its decision's instruction; h_t = the
+    verifier's last C executed actions ("executed", as deployed) or masked ("none")."""
+    if action_history not in ACTION_HISTORIES:
+        raise ValueError(f"action_history must be one of {ACTION_HISTORIES}, got {action_history!r}")
+    c, t = _spec(verifier, visited.candidates.shape[2])
+    if c > visited.histories.shape[1]:
+        raise ValueError(f"the verifier reads {c} past actions but only {visited.histories.shape[1]} were recorded")
+    out = np.zeros(visited.rmse.shape, np.float64)
+    n = visited.candidates.shape[1]
+    for d in range(len(visited)):
+        ctx = verifier.encode_context(torch.as_tensor(visited.images[d])[None], [visited.instructions[d]])
+        hist = torch.as_tensor(visited.histories[d, visited.histories.shape[1] - c:])
+        hmask = torch.as_tensor(visited.history_mask[d, visited.history_mask.shape[1] - c:])
+        if action_history == "none":
+            hist, hmask = torch.zeros_like(hist), torch.zeros_like(hmask)
+        chunks, cmask = fit_chunks(torch.as_tensor(visited.candidates[d]), t)
+        actions = verifier.encode_actions(hist.expand(n, -1, -1), chunks, hmask.expand(n, -1), cmask)
+        out[d] = torch.as_tensor(verifier.score(ctx.to(actions.device), actions[None])).reshape(-1).double().cpu()
+    return out
+
+
+def _closure(r1: np.ndarray, sel: np.ndarray, best: np.ndarray) -> float:
+    gap = float(r1.sum() - best.sum())
+    return float(r1.sum() - sel.sum()) / gap if gap > 0 else float("nan")
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    return np.argsort(np.argsort(x, axis=-1), axis=-1).astype(np.float64)
+
+
+def _spearman(scores: np.ndarray, closeness: np.ndarray) -> np.ndarray:
+    """Per-row Spearman correlation (no ties expected in float scores); NaN where a row is constant."""
+    a, b = _ranks(scores), _ranks(closeness)
+    a -= a.mean(-1, keepdims=True)
+    b -= b.mean(-1, keepdims=True)
+    den = np.sqrt((a * a).sum(-1) * (b * b).sum(-1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, (a * b).sum(-1) / den, np.nan)
+
+
+def visited_metrics(
+    scores: np.ndarray, visited: VisitedStates, boot: int = 1000, seed: int = 0
+) -> dict[str, Any]:
+    """G of Alg. 2's pick, of the flat argmax and of the rephrase choice alone (mean RMSE of the chosen
+    rephrase's M samples against the mean over rephrases and the best rephrase), and the mean Spearman
+    correlation of scores with −RMSE; overall (with 95 % bootstrap intervals over episodes) and per task."""
+    k, m = visited.num_rephrases, visited.num_samples
+    if scores.shape != visited.rmse.shape:
+        raise ValueError(f"scores must be {visited.rmse.shape} (decisions, K·M), got {scores.shape}")
+    d = len(visited)
+    rmse = visited.rmse
+    sel, flat, k_sel = np.zeros(d), np.zeros(d), np.zeros(d)
+    for i in range(d):
+        grid = torch.as_tensor(scores[i]).reshape(k, m)
+        kk, jj = select_hierarchical(grid)
+        sel[i] = rmse[i, kk * m + jj]
+        fk, fj = select_flat(grid)
+        flat[i] = rmse[i, fk * m + fj]
+        k_sel[i] = rmse[i].reshape(k, m)[kk].mean()
+    per_k = rmse.reshape(d, k, m).mean(2)
+    parts = {"r1": rmse.mean(1), "best": rmse.min(1), "sel": sel, "flat": flat,
+             "k_r1": per_k.mean(1), "k_best": per_k.min(1), "k_sel": k_sel, "rho": _spearman(scores, -rmse)}
+
+    def summary(idx: np.ndarray) -> dict[str, float]:
+        p = {key: v[idx] for key, v in parts.items()}
+        return {
+            "gap_closure": _closure(p["r1"], p["sel"], p["best"]),
+            "gap_closure_flat": _closure(p["r1"], p["flat"], p["best"]),
+            "rephrase_gap_closure": _closure(p["k_r1"], p["k_sel"], p["k_best"]),
+            "spearman": float(np.nanmean(p["rho"])),
+            "rmse_selected": float(p["sel"].mean()),
+            "rmse_one": float(p["r1"].mean()),
+            "rmse_oracle": float(p["best"].mean()),
+            "decisions": int(len(idx)),
+        }
+
+    everything = summary(np.arange(d))
+    episodes = np.unique(visited.episode)
+    by_episode = [np.flatnonzero(visited.episode == e) for e in episodes]
+    rng = np.random.default_rng(seed)
+    draws: dict[str, list[float]] = {key: [] for key in ("gap_closure", "gap_closure_flat", "rephrase_gap_closure",
+                                                         "spearman")}
+    for _ in range(boot):
+        idx = np.concatenate([by_episode[j] for j in rng.integers(0, len(by_episode), len(by_episode))])
+        s = summary(idx)
+        for key in draws:
+            draws[key].append(s[key])
+    for key, values in draws.items():
+        everything[f"{key}_ci95"] = [float(np.nanpercentile(values, 2.5)), float(np.nanpercentile(values, 97.5))]
+    tasks = np.asarray(visited.tasks)
+    everything["tasks"] = {t: summary(np.flatnonzero(tasks == t)) for t in dict.fromkeys(visited.tasks)}
+    return everything
+
+
+def evaluate_visited(
+    verifier: Any, visited: VisitedStates, action_history: str = "executed", boot: int = 1000, seed: int = 0
+) -> dict[str, Any]:
+    """`visited_metrics` of `verifier`'s scores on the recorded candidates."""
+    return visited_metrics(visited_scores(verifier, visited, action_history), visited, boot, seed)
