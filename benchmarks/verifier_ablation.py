@@ -11,7 +11,9 @@ Rows, each adding one step to the one before (fixed step budgets, the same data,
   privileged  (diagnostic ceiling) the +negatives recipe with true object labels in place of the image tower
 For every row: held-out top-1 @ 64 on unseen layouts (templates, and held-out phrasings), top-1 in a same-scene
 pool (true chunk vs counterfactual, time-shifted, policy-sample chunks), the gap closure G at 16 policy
-candidates, and with --closed-loop-episodes the paired closed-loop success of base and base + CoVer.
+candidates (all three at expert windows), G of Alg. 2 at the base policy's own closed-loop states with the
+executed history and with it masked (`cover.eval.visited`, collected once per --out folder), and with
+--closed-loop-episodes the paired closed-loop success of base and base + CoVer.
 
     .venv/bin/python benchmarks/verifier_ablation.py --demo artifacts/demo --out artifacts/ablation \
         [--rows paper +tower +negatives] [--steps 600] [--closed-loop-episodes 10]
@@ -100,6 +102,8 @@ def main() -> None:
                          "--driver) added to the demo's training windows before the split")
     ap.add_argument("--history-dropout", type=float, default=0.0,
                     help="every row: share of training pairs whose action history is masked (TrainConfig.history_dropout)")
+    ap.add_argument("--visited-episodes", type=int, default=10,
+                    help="base-policy rollouts per red-team task for the visited-state G (0 = skip)")
     ap.add_argument("--closed-loop-episodes", type=int, default=0, help="> 0: rollouts per (row, task, seed)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threads", type=int, default=1)
@@ -134,6 +138,7 @@ def main() -> None:
         windows = concat_windows([state.train, *extra])
     train, val = split_for_verifier(split_cfg, windows)  # the demo's own split rule
     policy = load_policy(manifest, "base")
+    visited = visited_states(policy, out, args) if args.visited_episodes else None
     results = []
     for name, settings in row_configs(args.rows):
         if settings["tower"] and not tower_dir:
@@ -175,12 +180,36 @@ def main() -> None:
             "train_seconds": t_train,
             "steps": args.steps,
         }
+        if visited is not None and name != PRIVILEGED:
+            from cover.eval.visited import evaluate_visited
+
+            row["visited"] = {h: evaluate_visited(verifier, visited, h, boot=300, seed=args.seed)
+                              for h in ("executed", "none")}
         if args.closed_loop_episodes and name != PRIVILEGED:
             row["closed_loop"] = closed_loop_row(manifest, res.verifier_dir, out / name / "closed_loop", args)
         results.append(row)
         (out / "ablation.json").write_text(json.dumps(results, indent=2))
         print_row(row)
     print_table(results)
+
+
+def visited_states(policy: Any, out: Path, args: argparse.Namespace) -> Any:
+    """The base policy's own states under the packaged red-team set (K = 8, M = 5), collected once per folder."""
+    from cover.eval.agents import load_redteam_instructions, redteam_plan
+    from cover.eval.visited import VisitedConfig, VisitedStates, collect_visited
+
+    path = out / f"visited_{args.visited_episodes}.npz"
+    if path.is_file():
+        return VisitedStates.load(path)
+    tasks = sorted(load_redteam_instructions())
+    instructions, rephrases, _ = redteam_plan(tasks)
+    t0 = time.perf_counter()
+    states = collect_visited(policy, {t: instructions[t][0] for t in tasks}, rephrases,
+                             VisitedConfig(episodes=args.visited_episodes, seed=args.seed))
+    print(f"visited states: {len(states)} decisions of {args.visited_episodes} base rollouts per task "
+          f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    states.save(path)
+    return states
 
 
 def override(negatives: Any, pairs: list[str]) -> Any:
@@ -218,6 +247,12 @@ def closed_loop_row(manifest: dict[str, Any], verifier_dir: str, folder: Path, a
     return {r: {"id": v["id_avg"], "ood": v["ood_avg"]} for r, v in res["rows"].items()}
 
 
+def _visited_text(r: dict[str, Any]) -> str:
+    if "visited" not in r:
+        return "n/a"
+    return " / ".join(f"{r['visited'][h]['gap_closure']:+.2f}" for h in ("executed", "none"))
+
+
 def print_row(r: dict[str, Any]) -> None:
     cl_text = ""
     if "closed_loop" in r:
@@ -226,19 +261,21 @@ def print_row(r: dict[str, Any]) -> None:
     print(
         f"{r['row']:<11} top-1@64 {100 * r['top1_64_templates']:5.1f}% (phrasings {100 * r['top1_64_phrasings']:5.1f}%) "
         f"same-scene {100 * r['same_scene_top1']:5.1f}% (pool {r['same_scene_pool']:.1f}) "
-        f"G@16 {r['gap_closure_16']:+.2f}  [{r['train_seconds']:.0f} s]{cl_text}",
+        f"G@16 {r['gap_closure_16']:+.2f} visited G (executed / masked h) {_visited_text(r)}  "
+        f"[{r['train_seconds']:.0f} s]{cl_text}",
         flush=True,
     )
 
 
 def print_table(results: list[dict[str, Any]]) -> None:
-    print("\n| row | top-1 @ 64 (templates / held-out phrasings) | same-scene top-1 | G @ 16 | train s |")
-    print("|---|---|---|---|---|")
+    print("\n| row | top-1 @ 64 (templates / held-out phrasings) | same-scene top-1 | G @ 16 | visited G, executed / "
+          "masked h | train s |")
+    print("|---|---|---|---|---|---|")
     for r in results:
         print(
             f"| {r['row']} | {100 * r['top1_64_templates']:.1f} / {100 * r['top1_64_phrasings']:.1f} % | "
             f"{100 * r['same_scene_top1']:.1f} % (pool {r['same_scene_pool']:.1f}) | {r['gap_closure_16']:+.2f} | "
-            f"{r['train_seconds']:.0f} |"
+            f"{_visited_text(r)} | {r['train_seconds']:.0f} |"
         )
 
 

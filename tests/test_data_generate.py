@@ -152,7 +152,7 @@ def test_driven_rollouts_execute_the_driver_and_record_the_expert_from_each_stat
     from cover.data.windows import ActionStats
     from cover.policies.flow import POLICY_PRESETS, FlowPolicy
     from cover.sim.env import STATE_DIM, TabletopEnv
-    from cover.sim.expert import ScriptedExpert
+    from cover.sim.expert import ScriptedExpert, imagine_chunk
 
     torch.manual_seed(0)
     cfg = POLICY_PRESETS["tiny"].replace(state_dim=STATE_DIM)
@@ -170,13 +170,56 @@ def test_driven_rollouts_execute_the_driver_and_record_the_expert_from_each_stat
         expert = ScriptedExpert()
         expert.resume(env)
         np.testing.assert_allclose(episode.actions[t], expert.act(env), atol=1e-6)
+        # the expert's own chunk from this state, imagined independently on the replayed env
+        np.testing.assert_allclose(episode.expert_chunks[t], imagine_chunk(env, env.task, 4), atol=1e-6)
         if t % 4 == 0:
             chunk = _driver_chunk(driver, obs, env.task.instruction, 11 * 997 + t)
         label_replay_differs |= not np.allclose(chunk[t % 4], episode.actions[t], atol=1e-4)
+        np.testing.assert_allclose(episode.executed[t], chunk[t % 4], atol=1e-6)  # what ran is recorded
         obs, *_ = env.step(chunk[t % 4])
     env.close()
     assert label_replay_differs  # the recorded labels are not what was executed
+    assert episode.executed.shape == episode.actions.shape and episode.expert_chunks.shape == (len(episode.actions), 4, 7)
+    # undriven episodes record neither
+    plain = rollout((11, 32, None, 0.0, 0.0, False, "", 0.0))
+    assert plain is not None and plain.executed is None and plain.expert_chunks is None
     with pytest.raises(ValueError, match="driver_share"):
         generate_dataset(tmp_path / "d", 1, driver=tmp_path / "driver", driver_share=0.0)
+
+
+def test_driven_windows_take_the_history_from_what_ran_and_the_chunk_from_the_expert(tmp_path):
+    """A driven LeRobot dataset round trip: windows' histories are the executed actions (right-aligned, masked
+    before the start), their chunks the recorded expert chunk of the frame; a hand-made case for the cutting."""
+    import torch
+
+    from cover.data.lerobot import EXECUTED_KEY, EXPERT_CHUNK_KEY, read_episodes
+    from cover.data.windows import ActionStats, driven_windows
+    from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+    from cover.sim.env import STATE_DIM
+
+    executed = np.arange(5 * 2, dtype=np.float32).reshape(5, 2)
+    expert = 100 + np.arange(5 * 3 * 2, dtype=np.float32).reshape(5, 3, 2)
+    h, hm, c, cm = driven_windows(executed, expert, history=2, chunk=4)
+    np.testing.assert_array_equal(h[3], executed[1:3])
+    assert hm[0].tolist() == [False, False] and hm[3].all()
+    assert hm[1].tolist() == [False, True] and np.array_equal(h[1, 1], executed[0])
+    np.testing.assert_array_equal(c[2, :3], expert[2])
+    assert cm[2].tolist() == [True, True, True, False] and not c[2, 3].any()
+    with pytest.raises(ValueError, match="expert_chunks must be"):
+        driven_windows(executed, expert[:4], 2, 4)
+
+    torch.manual_seed(0)
+    cfg = POLICY_PRESETS["tiny"].replace(state_dim=STATE_DIM)
+    FlowPolicy(cfg, ActionStats(np.zeros(7, np.float32), np.full(7, 0.02, np.float32)),
+               ActionStats(np.zeros(STATE_DIM, np.float32), np.ones(STATE_DIM, np.float32))).save_pretrained(tmp_path / "p")
+    summary = generate_dataset(tmp_path / "driven", 1, image_size=32, seed=3, driver=tmp_path / "p", driver_share=1.0)
+    meta, (ep,) = read_episodes(summary.root)
+    assert EXECUTED_KEY in meta.features and EXPERT_CHUNK_KEY in meta.features
+    windows = load_windows(summary.root, history=6, chunk=4)
+    np.testing.assert_allclose(windows.histories[7], ep.executed[1:7])
+    np.testing.assert_allclose(windows.chunks[7], ep.expert_chunks[7])
+    assert not np.allclose(windows.histories[7], ep.actions[1:7])  # not the per-step labels
+    plain = generate_dataset(tmp_path / "plain", 1, image_size=32, seed=3)
+    assert EXECUTED_KEY not in read_meta(plain.root).features
     with pytest.raises(FileNotFoundError, match="driver policy"):
         generate_dataset(tmp_path / "d", 1, driver=tmp_path / "missing")

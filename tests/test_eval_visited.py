@@ -30,7 +30,8 @@ def _states(rmse: np.ndarray, k: int, m: int, episodes: np.ndarray | None = None
         episode=np.arange(d) if episodes is None else episodes,
         images=rng.integers(0, 255, (d, 8, 8, 3), dtype=np.uint8),
         histories=rng.normal(size=(d, c, 2)).astype(np.float32), history_mask=np.ones((d, c), bool),
-        candidates=rng.normal(size=(d, k * m, 3, 2)).astype(np.float32), rmse=rmse, num_rephrases=k, num_samples=m,
+        candidates=rng.normal(size=(d, k * m, 3, 2)).astype(np.float32),
+        references=np.zeros((d, 3, 2), np.float32), rmse=rmse, num_rephrases=k, num_samples=m,
     )  # fmt: skip
 
 
@@ -136,6 +137,7 @@ def test_collect_records_what_cover_sees_against_an_independent_replay(tmp_path)
     # replay: reset a fresh env with the same layout, the expert chunk from there gives decision 0's RMSE
     env = SimEnvFactory().make("carrot_on_plate")
     env.reset(seed=layout_seed(0, 0))
+    np.testing.assert_allclose(v.references[0], expert_chunk(env.unwrapped, 4), rtol=1e-6)
     np.testing.assert_allclose(v.rmse[0], reference_rmse(torch.as_tensor(v.candidates[0]),
                                                          expert_chunk(env.unwrapped, 4)).numpy(), rtol=1e-6)
     for action in v.candidates[0, 0]:

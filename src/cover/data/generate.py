@@ -28,6 +28,8 @@ from cover.data.lerobot import (
     COUNTERFACTUAL_KEY,
     COUNTERFACTUAL_MASK_KEY,
     COUNTERFACTUAL_NAMES,
+    EXECUTED_KEY,
+    EXPERT_CHUNK_KEY,
     IMAGE_KEY,
     KEYPOINTS_KEY,
     OBJECTS_KEY,
@@ -57,6 +59,8 @@ class Rollout:
     objects: np.ndarray | None = None  # (L, O + 1, 6) float32 `TabletopEnv.scene_objects` (with scene labels)
     counterfactuals: np.ndarray | None = None  # (L, NC, T, 7) float32 imagined chunks of `counterfactual_tasks`
     counterfactual_mask: np.ndarray | None = None  # (L, NC) bool, False where the scene offers no alternative
+    executed: np.ndarray | None = None  # (L, 7) float32 driven episodes: the action that ran
+    expert_chunks: np.ndarray | None = None  # (L, T, 7) float32 driven episodes: the expert's chunk from each frame
 
 
 @dataclass(frozen=True)
@@ -162,7 +166,8 @@ def rollout(job: Job) -> Rollout | None:
     the chunks instead of the expert, so the data visits the states that policy reaches — its own near misses;
     every frame is still labelled with the expert's action from that frame's state (`ScriptedExpert.resume`
     takes over where the driver left the scene). Driven episodes are kept whether or not they succeed: their
-    labels are the expert's, not the driver's.
+    labels are the expert's, not the driver's. They also record what ran at each frame and the expert's own
+    T-step chunk from the frame's state (`imagine_chunk`), the verifier's window there (`driven_windows`).
     """
     from cover.sim.expert import ScriptedExpert, imagine_chunk
 
@@ -180,6 +185,7 @@ def rollout(job: Job) -> Rollout | None:
     alternatives = counterfactual_tasks(env.unwrapped.task, np.random.default_rng([seed, 2])) if scene_labels else []
     images, states, actions, keypoints, positions = [], [], [], [], []
     objects, counterfactuals = [], []
+    ran, expert_chunks = [], []
     success = False
     step = 0
     while True:
@@ -202,12 +208,16 @@ def rollout(job: Job) -> Rollout | None:
             counterfactuals.append(
                 [np.zeros((DEFAULT_CHUNK, 7), np.float32) if t is None else imagine_chunk(env, t, DEFAULT_CHUNK) for t in alternatives]
             )
+        if driver is not None:  # from the frame's state, before its action
+            expert_chunks.append(imagine_chunk(env, env.unwrapped.task, DEFAULT_CHUNK))
         executed = action if driven_chunk is None else driven_chunk[step % DEFAULT_CHUNK]
         # gripper-only steps (close, open) stay exact; unperturbed steps let the expert reach its 4 mm tolerance
         if driven_chunk is None and perturbation > 0 and np.any(action[:3] != 0) and perturb_rng.random() < PERTURBED_SHARE:
             executed = action.copy()
             executed[:3] += perturb_rng.normal(0.0, perturbation, 3).astype(np.float32)
         obs, _, terminated, truncated, info = env.step(executed)
+        if driver is not None:
+            ran.append(np.asarray(executed, np.float32))
         step += 1
         success = bool(info.get("success", False))
         if terminated or truncated:
@@ -223,6 +233,8 @@ def rollout(job: Job) -> Rollout | None:
             "counterfactuals": np.asarray(counterfactuals, np.float32),
             "counterfactual_mask": np.broadcast_to(mask, (len(actions), len(mask))).copy(),
         }
+    if driver is not None:
+        labels.update(executed=np.stack(ran), expert_chunks=np.stack(expert_chunks))
     return Rollout(
         np.stack(images),
         np.stack(states),
@@ -308,6 +320,7 @@ def generate_dataset(
         keypoints=True,
         object_names=[*OBJECTS, "gripper"] if scene_labels else None,
         counterfactual_chunk=DEFAULT_CHUNK if scene_labels else 0,
+        driven_chunk=DEFAULT_CHUNK if driver is not None else 0,
     )
     max_attempts = max_attempts_factor * episodes
     attempts = 0
@@ -341,6 +354,9 @@ def generate_dataset(
                     frame[OBJECTS_KEY] = result.objects[t].reshape(-1)
                     frame[COUNTERFACTUAL_KEY] = result.counterfactuals[t].reshape(-1)
                     frame[COUNTERFACTUAL_MASK_KEY] = result.counterfactual_mask[t]
+                if result.executed is not None and result.expert_chunks is not None:
+                    frame[EXECUTED_KEY] = result.executed[t]
+                    frame[EXPERT_CHUNK_KEY] = result.expert_chunks[t].reshape(-1)
                 writer.add_frame(frame, result.instruction)
             writer.save_episode()
             if progress is not None:

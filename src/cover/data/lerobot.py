@@ -34,7 +34,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from cover.data.windows import OPTIONAL_ARRAYS, WindowDataset, build_windows, fit_counterfactuals
+from cover.data.windows import (
+    OPTIONAL_ARRAYS,
+    WindowDataset,
+    build_windows,
+    driven_windows,
+    fit_counterfactuals,
+)
 from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
 
 logger = logging.getLogger(__name__)
@@ -85,6 +91,12 @@ OBJECT_FIELDS = ("present", "image_x", "image_y", "x", "y", "z")
 COUNTERFACTUAL_KEY = "action.counterfactual"
 COUNTERFACTUAL_MASK_KEY = "action.counterfactual_mask"
 COUNTERFACTUAL_NAMES = ("other_target", "other_receiver")  # c = 0, 1
+# driven (DAgger-style) episodes: the action that actually ran at each frame (the driver's or the expert's), and
+# the expert's own T-step chunk from the frame's state (`imagine_chunk`). Verifier windows of such episodes take
+# their history h_t from what ran and their future from that coherent expert chunk, so the head sees the history
+# a deployed policy would have produced and learns what should come next, not what continues it
+EXECUTED_KEY = "action.executed"
+EXPERT_CHUNK_KEY = "action.expert_chunk"
 
 
 class DatasetFormatError(ValueError):
@@ -134,12 +146,15 @@ def default_features(
     keypoints: bool = False,
     object_names: Sequence[str] | None = None,
     counterfactual_chunk: int = 0,
+    driven_chunk: int = 0,
 ) -> dict[str, dict[str, Any]]:
     """Features of our generated datasets: one square camera, the proprio state and the Bridge action, plus
     (`keypoints`) the target's and receiver's image positions under `KEYPOINTS_KEY` and their world positions
     under `POSITIONS_KEY`; (`object_names`, the rows of the scene label: catalogue objects then "gripper") the
     scene label under `OBJECTS_KEY`; (`counterfactual_chunk` = T > 0) len(COUNTERFACTUAL_NAMES) counterfactual
-    chunks of T actions under `COUNTERFACTUAL_KEY` and their mask under `COUNTERFACTUAL_MASK_KEY`."""
+    chunks of T actions under `COUNTERFACTUAL_KEY` and their mask under `COUNTERFACTUAL_MASK_KEY`; (`driven_chunk` =
+    T > 0, driven data) the executed action under `EXECUTED_KEY` and the expert's T-step chunk under
+    `EXPERT_CHUNK_KEY`."""
     action_names = BRIDGE_ACTION_NAMES if action_dim == len(BRIDGE_ACTION_NAMES) else None
     features = {
         IMAGE_KEY: camera_feature(image_size, image_size, video=video, fps=fps),
@@ -157,6 +172,12 @@ def default_features(
         names = [f"{c}_t{t}_{d}" for c in COUNTERFACTUAL_NAMES for t in range(counterfactual_chunk) for d in dim_names]
         features[COUNTERFACTUAL_KEY] = vector_feature(len(names), names)
         features[COUNTERFACTUAL_MASK_KEY] = vector_feature(len(COUNTERFACTUAL_NAMES), COUNTERFACTUAL_NAMES, dtype="bool")
+    if driven_chunk > 0:
+        dim_names = action_names or [f"a{i}" for i in range(action_dim)]
+        features[EXECUTED_KEY] = vector_feature(action_dim, action_names)
+        features[EXPERT_CHUNK_KEY] = vector_feature(
+            driven_chunk * action_dim, [f"t{t}_{d}" for t in range(driven_chunk) for d in dim_names]
+        )
     return features
 
 
@@ -641,6 +662,8 @@ class FeatureKeys:
     objects: str | None = OBJECTS_KEY  # privileged scene label ((O + 1)·6,), likewise
     counterfactual: str | None = COUNTERFACTUAL_KEY  # imagined counterfactual chunks (NC·T·A,), likewise
     counterfactual_mask: str | None = COUNTERFACTUAL_MASK_KEY  # their (NC,) bool mask, read with them
+    executed: str | None = EXECUTED_KEY  # driven data: the action that ran, read when the dataset has it
+    expert_chunk: str | None = EXPERT_CHUNK_KEY  # driven data: the expert's (T·A,) chunk, read with it
 
 
 @dataclass
@@ -817,6 +840,8 @@ class EpisodeFrames:
     objects: np.ndarray | None = None  # (L, O + 1, 6) float32 when the dataset has `FeatureKeys.objects`
     counterfactuals: np.ndarray | None = None  # (L, NC, T, A) float32, T as stored, with the mask feature
     counterfactual_mask: np.ndarray | None = None  # (L, NC) bool
+    executed: np.ndarray | None = None  # (L, A) float32 driven data: the action that ran
+    expert_chunks: np.ndarray | None = None  # (L, T, A) float32 driven data: the expert's chunk from each frame
 
 
 def read_episodes(
@@ -842,10 +867,11 @@ def read_episodes(
     # optional privileged labels, absent in most datasets: {EpisodeFrames field: column}
     labels = {f: k for f, k in (("keypoints", keys.keypoints), ("positions", keys.positions)) if k in feats}
     scene = _scene_label_keys(feats, keys, meta.root / INFO_PATH)
+    driven = _driven_keys(feats, keys, meta.root / INFO_PATH)
     is_video = images and feats[image_key]["dtype"] == "video"
     columns = ["episode_index", "frame_index", "task_index", keys.action]
     columns += [keys.state] if keys.state else []
-    columns += list(labels.values()) + list(scene.values())
+    columns += list(labels.values()) + list(scene.values()) + list(driven.values())
     columns += [image_key] if images and not is_video else []
     out: dict[int, EpisodeFrames] = {}
     for (chunk_index, file_index), file_rows in by_file.items():
@@ -892,6 +918,7 @@ def read_episodes(
                 task_index=part.column("task_index").to_numpy().astype(np.int64),
                 **{f: _column_to_numpy(part, k, int(feats[k]["shape"][0]), path) for f, k in labels.items()},
                 **_scene_labels(part, scene, feats, action_dim, path),
+                **_driven_columns(part, driven, feats, action_dim, path),
             )
     return meta, [out[e] for e in wanted]
 
@@ -913,6 +940,35 @@ def _scene_label_keys(feats: Mapping[str, Any], keys: FeatureKeys, info_path: Pa
         assert keys.counterfactual is not None and keys.counterfactual_mask is not None
         out["counterfactual"], out["counterfactual_mask"] = keys.counterfactual, keys.counterfactual_mask
     return out
+
+
+def _driven_keys(feats: Mapping[str, Any], keys: FeatureKeys, info_path: Path) -> dict[str, str]:
+    """{"executed": column, "expert_chunk": column} when the dataset is driven (both or neither)."""
+    has = [k is not None and k in feats for k in (keys.executed, keys.expert_chunk)]
+    if any(has) and not all(has):
+        raise _fail(
+            f"{info_path} has only one of `{keys.executed}` and `{keys.expert_chunk}`; driven data carries both: "
+            "regenerate the dataset"
+        )
+    if not all(has):
+        return {}
+    assert keys.executed is not None and keys.expert_chunk is not None
+    return {"executed": keys.executed, "expert_chunk": keys.expert_chunk}
+
+
+def _driven_columns(
+    part: pa.Table, driven: Mapping[str, str], feats: Mapping[str, Any], action_dim: int, path: Path
+) -> dict[str, np.ndarray]:
+    if not driven:
+        return {}
+    key = driven["expert_chunk"]
+    dim = int(feats[key]["shape"][0])
+    if dim % action_dim:
+        raise _fail(f"{path}: `{key}` holds {dim} values, not T·A with A = {action_dim}")
+    return {
+        "executed": _column_to_numpy(part, driven["executed"], action_dim, path),
+        "expert_chunks": _column_to_numpy(part, key, dim, path).reshape(len(part), -1, action_dim),
+    }
 
 
 def _scene_labels(
@@ -946,13 +1002,19 @@ def load_windows(
     outside the episode are zero with mask False. Instructions come from meta/tasks.parquet. Privileged labels
     are read when the dataset has them; stored counterfactual chunks are fitted to `chunk`
     (`fit_counterfactuals`: cut, or zero-padded with the mask False where they would miss a real step).
+
+    Driven episodes (`EXECUTED_KEY`, `EXPERT_CHUNK_KEY`) give windows whose history is what ran and whose
+    chunk is the expert's own chunk from the frame's state (`driven_windows`).
     """
     meta, eps = read_episodes(root, episodes, keys)
     if not eps:
         raise ValueError("no episodes selected")
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("hist", "hmask", "chunk", "cmask")}
     for ep in eps:
-        h, hm, c, cm = build_windows(ep.actions, history, chunk)
+        if ep.executed is not None and ep.expert_chunks is not None:
+            h, hm, c, cm = driven_windows(ep.executed, ep.expert_chunks, history, chunk)
+        else:
+            h, hm, c, cm = build_windows(ep.actions, history, chunk)
         parts["hist"].append(h)
         parts["hmask"].append(hm)
         parts["chunk"].append(c)

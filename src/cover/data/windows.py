@@ -252,6 +252,25 @@ def build_windows(
     return padded[hist_idx], valid[hist_idx], padded[chunk_idx], valid[chunk_idx]
 
 
+def driven_windows(
+    executed: np.ndarray, expert_chunks: np.ndarray, history: int, chunk: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Windows of a driven episode: histories from the (L, A) actions that ran (as `build_windows`), chunks from
+    the (L, Ts, A) expert chunk imagined at each frame, cut to `chunk` steps or zero-padded with mask False."""
+    length = executed.shape[0]
+    if expert_chunks.ndim != 3 or expert_chunks.shape[0] != length or expert_chunks.shape[2] != executed.shape[1]:
+        raise ValueError(
+            f"expert_chunks must be (L, T, A) = ({length}, T, {executed.shape[1]}), got {expert_chunks.shape}"
+        )
+    hist, hmask, _, _ = build_windows(executed, history, chunk)
+    keep = min(chunk, expert_chunks.shape[1])
+    chunks = np.zeros((length, chunk, executed.shape[1]), np.float32)
+    chunks[:, :keep] = expert_chunks[:, :keep]
+    cmask = np.zeros((length, chunk), bool)
+    cmask[:, :keep] = True
+    return hist, hmask, chunks, cmask
+
+
 def fit_counterfactuals(
     counterfactuals: np.ndarray, mask: np.ndarray, chunk_mask: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -61,7 +61,8 @@ class VisitedStates:
     histories: np.ndarray  # (D, C, A) float32, right-aligned executed actions
     history_mask: np.ndarray  # (D, C) bool
     candidates: np.ndarray  # (D, K·M, T, A) float32
-    rmse: np.ndarray  # (D, K·M) float64 distance of each candidate to the expert's chunk
+    references: np.ndarray  # (D, T, A) float32 the scripted expert's chunk from the decision's state
+    rmse: np.ndarray  # (D, K·M) float64 distance of each candidate to it (`reference_rmse`, as the oracle row)
     num_rephrases: int
     num_samples: int
 
@@ -79,7 +80,7 @@ class VisitedStates:
         try:
             np.savez(tmp, meta=np.asarray(json.dumps(meta)), episode=self.episode, images=self.images,
                      histories=self.histories, history_mask=self.history_mask, candidates=self.candidates,
-                     rmse=self.rmse)
+                     references=self.references, rmse=self.rmse)
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -96,7 +97,7 @@ class VisitedStates:
             if meta.get("format") != VISITED_FORMAT:
                 raise ValueError(f"{path} is not a visited-state file (format {meta.get('format')!r})")
             return cls(meta["tasks"], meta["instructions"], z["episode"], z["images"], z["histories"],
-                       z["history_mask"], z["candidates"], z["rmse"], int(meta["num_rephrases"]),
+                       z["history_mask"], z["candidates"], z["references"], z["rmse"], int(meta["num_rephrases"]),
                        int(meta["num_samples"]))
 
 
@@ -118,7 +119,7 @@ def collect_visited(
     factory = env_factory or SimEnvFactory()
     k, m = cfg.num_rephrases, cfg.num_samples
     rows: dict[str, list[Any]] = {key: [] for key in
-                                  ("tasks", "instructions", "episode", "images", "histories", "mask", "cand", "rmse")}
+                                  ("tasks", "instructions", "episode", "images", "histories", "mask", "cand", "ref", "rmse")}
     generator = torch.Generator().manual_seed(cfg.seed)
     rollout = 0
     for task, instruction in instructions.items():
@@ -152,6 +153,7 @@ def collect_visited(
                     rows["histories"].append(past)
                     rows["mask"].append(mask)
                     rows["cand"].append(chunks.numpy())
+                    rows["ref"].append(np.asarray(reference, np.float32))
                     rows["rmse"].append(reference_rmse(chunks, reference).numpy())
                     decisions += 1
                     for action in chunks[0].numpy():  # the instruction's own first sample, as the base row
@@ -170,7 +172,7 @@ def collect_visited(
         raise ValueError("no decisions were recorded: every rollout started in a success state")
     return VisitedStates(rows["tasks"], rows["instructions"], np.asarray(rows["episode"]), np.stack(rows["images"]),
                          np.stack(rows["histories"]), np.stack(rows["mask"]), np.stack(rows["cand"]),
-                         np.stack(rows["rmse"]), k, m)
+                         np.stack(rows["ref"]), np.stack(rows["rmse"]), k, m)
 
 
 def _spec(verifier: Any, fallback_chunk: int) -> tuple[int, int]:
