@@ -39,6 +39,9 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
         assert (out / name).is_file(), name
     offline = json.loads((out / "offline" / "offline.json").read_text())
     assert 0.0 <= offline["top1_retrieval"] <= 1.0 and offline["pool_size"] == 16
+    visited = offline["visited"]  # one base rollout per red-team task, at most 2 decisions each
+    assert 7 <= visited["decisions"] <= 14 and (out / "offline" / "visited.npz").is_file()
+    assert set(visited) >= {"executed", "none"} and "G, Alg. 2" in report.split("## Offline verifier metrics")[1]
     compute = json.loads((out / "compute" / "compute.json").read_text())
     assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())

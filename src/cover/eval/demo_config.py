@@ -10,6 +10,7 @@ from cover.eval import offline as off
 from cover.eval import scaling as sc
 from cover.eval import sweeps as sw
 from cover.eval.manifest import DEFAULT_OUT
+from cover.eval.visited import VisitedConfig
 from cover.training.negatives import NegativesConfig
 
 # The verifier recipe the demo deploys (issue-tracked ablation in docs/results.md): same-scene negatives beside
@@ -53,6 +54,8 @@ class DemoConfig:
     verifier_history_dropout: float = 0.0  # TrainConfig.history_dropout: share of pairs trained without h_t
     verifier_split: str = "template"  # verifier validation: "template" (held-out templates) or "episode"
     offline: off.OfflineConfig = off.QUICK  # offline metric sizes
+    # the verifier at the base policy's own closed-loop states (`cover.eval.visited`, stage offline); None = skip
+    visited: VisitedConfig | None = VisitedConfig(episodes=1, max_chunks=6)
     scaling: sc.ScalingConfig = sc.QUICK  # scaling-analysis sizes
     closed_loop: cl.ClosedLoopConfig = cl.QUICK  # closed-loop table sizes
     sweeps: sw.SweepConfig | None = None  # verifier scaling sweeps (None: skipped)
@@ -97,6 +100,7 @@ FULL = DemoConfig(
     ensemble=2,  # averaged scores; two members trained with same-scene negatives fit the demo's time budget
     verifier_threads=2,
     offline=off.FULL,
+    visited=VisitedConfig(episodes=10),
     scaling=sc.FULL,
     closed_loop=cl.FULL,
 )
@@ -114,6 +118,7 @@ SMOKE = dataclasses.replace(
     verifier_steps=6,
     verifier_batch_size=16,
     offline=dataclasses.replace(off.QUICK, max_queries=96, max_policy_queries=8, pool_size=16),
+    visited=VisitedConfig(episodes=1, num_rephrases=2, num_samples=2, max_chunks=2),
     scaling=dataclasses.replace(sc.QUICK, num_tuples=8, ks=(1, 2, 4)),
     closed_loop=dataclasses.replace(cl.QUICK, episodes=1, seeds=(0, 1), max_chunks=2, videos_per_cell=1),
 )

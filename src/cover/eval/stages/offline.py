@@ -52,10 +52,35 @@ def offline_from_manifest(manifest: dict[str, Any], cfg: off.OfflineConfig, out:
     return offline_run(state_from_manifest(manifest), cfg, Path(out), with_policy)
 
 
+def visited_run(state: DemoState, cfg: Any, tasks: tuple[str, ...], folder: Path, hooks: Hooks | None = None) -> dict[str, Any]:
+    """G of the state's verifier at the base policy's own states under the packaged red-team set, with the
+    executed history (as deployed) and with it masked; the states are saved as folder/visited.npz."""
+    from cover.eval.agents import redteam_plan
+    from cover.eval.visited import collect_visited, evaluate_visited
+
+    hooks = hooks or Hooks()
+    instructions, rephrases, _ = redteam_plan(list(tasks))
+    advance = hooks.stage("visited states", len(tasks) * cfg.episodes + 2)
+    states = collect_visited(load_policy(state, "base"), {t: instructions[t][0] for t in tasks}, rephrases, cfg,
+                             on_episode=lambda *_: advance(1))
+    states.save(folder / "visited.npz")
+    verifier = load_verifier(state.manifest)
+    out: dict[str, Any] = {"decisions": len(states), "episodes_per_task": cfg.episodes,
+                           "num_rephrases": cfg.num_rephrases, "num_samples": cfg.num_samples}
+    for history in ("executed", "none"):
+        out[history] = evaluate_visited(verifier, states, history, seed=cfg.seed)
+        advance(1)
+    return out
+
+
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
-    """Retrieval@64, P/R/F1 and selected RMSE vs candidates on unseen layouts under held-out phrasings."""
+    """Retrieval@64, P/R/F1 and selected RMSE vs candidates on unseen layouts under held-out phrasings, and the
+    gap closure at the base policy's own closed-loop states."""
     folder = state.out / "offline"
     result = offline_run(state, cfg.offline, folder, True, hooks, cfg.seed)
+    if cfg.visited is not None:
+        result["visited"] = visited_run(state, cfg.visited, cfg.closed_loop.tasks, folder, hooks)
+        write_json_atomic(folder / "offline.json", result)
     state.manifest["offline"] = {"json": str(folder / "offline.json"), "summary": offline_summary(result)}
     save_manifest(state)
     hooks.done("offline", state.manifest["offline"]["summary"])
@@ -68,4 +93,6 @@ def offline_summary(r: dict[str, Any]) -> str:
         f"P/R/F1 {b['precision']:.3f}/{b['recall']:.3f}/{b['f1']:.3f}"
         + (f", same-scene top-1 {100 * r['same_scene']['top1']:.1f}% (pool {r['same_scene']['mean_pool']:.1f})" if "same_scene" in r else "")
         + (f", G@16 {r['candidates']['gap_closure'].get(16, float('nan')):.2f}" if "candidates" in r else "")
+        + (f", G at visited states {r['visited']['executed']['gap_closure']:+.2f} (executed h_t) / "
+           f"{r['visited']['none']['gap_closure']:+.2f} (masked)" if "visited" in r else "")
     )

@@ -135,6 +135,28 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
                     ],
                 ),
             ]
+        visited = offline.get("visited")
+        if visited:
+            def _ci(r: dict[str, Any], key: str) -> str:
+                lo, hi = r[f"{key}_ci95"]
+                return f"{r[key]:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+
+            body += [
+                "",
+                f"At the base policy's own states ({visited['decisions']} decisions of {visited['episodes_per_task']} "
+                f"base rollouts per red-team task; at each, the K × M = {visited['num_rephrases']} × "
+                f"{visited['num_samples']} candidates CoVer would score): gap closure G toward the scripted expert's "
+                "chunk from that state (1 = the oracle's pick, 0 = a random candidate, < 0 = worse than random), "
+                "with 95 % bootstrap intervals over rollouts. The expert-window metrics above see the expert's own "
+                "history; here h_t is what the base policy executed.",
+                "",
+                rp.markdown_table(
+                    ["verifier history h_t", "G, Alg. 2", "G, flat argmax", "G, rephrase choice", "Spearman"],
+                    [[name, _ci(visited[key], "gap_closure"), _ci(visited[key], "gap_closure_flat"),
+                      _ci(visited[key], "rephrase_gap_closure"), _ci(visited[key], "spearman")]
+                     for name, key in (("executed (deployed)", "executed"), ("masked", "none"))],
+                ),
+            ]
         sections.append(("Offline verifier metrics", "\n".join(body)))
     scaling = read_json(m.get("scaling", {}).get("json"))
     if scaling:
