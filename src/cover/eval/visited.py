@@ -111,8 +111,8 @@ def collect_visited(
 ) -> VisitedStates:
     """Roll the base policy on each task under `instructions[task]`; record every decision (see module doc).
 
-    The executed chunk is the instruction's own first sample (the `base` row's choice); rephrases[instruction]
-    gives the K − 1 rephrases that join it in the batched call."""
+    The executed chunk is the instruction's own first sample (one sample under the instruction, as the `base` row
+    executes); rephrases[instruction] gives the K − 1 rephrases that join it in the batched call."""
     from cover.eval.closed_loop import SimEnvFactory, layout_seed
     from cover.sim.expert import expert_chunk
 
