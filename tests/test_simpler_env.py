@@ -16,15 +16,21 @@ SOURCE = Path(os.environ.get("COVER_SIMPLER_SOURCE", Path(__file__).resolve().pa
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory, one_torch_thread_per_module):
+def asset_root(tmp_path_factory, one_torch_thread_per_module):
     if not (SOURCE / "data" / "custom").is_dir():
         pytest.fail(f"the SIMPLER asset copy {SOURCE.resolve()} is missing (set COVER_SIMPLER_SOURCE to a SIMPLER checkout)")
     from cover.sim.simpler.assets import layout_assets
-    from cover.sim.simpler.env import SimplerEnv
 
     root = tmp_path_factory.mktemp("simpler_assets")
     layout_assets(SOURCE, root)
-    e = SimplerEnv("simpler/carrot_on_plate", assets=str(root), image_size=64, camera_width=160, camera_height=120)
+    return root
+
+
+@pytest.fixture(scope="module")
+def env(asset_root):
+    from cover.sim.simpler.env import SimplerEnv
+
+    e = SimplerEnv("simpler/carrot_on_plate", assets=str(asset_root), image_size=64, camera_width=160, camera_height=120)
     yield e
     e.close()
 
@@ -70,3 +76,31 @@ def test_scripted_expert_succeeds_on_a_fixed_episode(env):
     success, steps = run_simpler_episode(env, SimplerExpert(), episode_id=5)
     assert success and steps < env.max_episode_steps
     assert env.success
+
+
+def test_expert_closes_the_gripper_before_lifting_a_spoon_on_the_table(asset_root):
+    """Spoon config 13: the descent stops with the fingertips on the table while the controller's target runs on
+    below it; pressing there jammed the fingers open through the close, and the lift then pinched only the spoon's
+    top, which slipped. The expert must bring the target back to the hand and lift only once the fingers have shut."""
+    from cover.sim.expert import Phase
+    from cover.sim.simpler.env import SimplerEnv
+    from cover.sim.simpler.expert import SimplerExpert
+
+    e = SimplerEnv("simpler/spoon_on_towel", assets=str(asset_root), render_observations=False)
+    try:
+        e.reset(seed=13, options={"episode_id": 13})
+        expert, openings_at_lift, success = SimplerExpert(), [], False
+        for _ in range(e.max_episode_steps):
+            before = expert.phase
+            action = expert.act(e)
+            if before == Phase.CLOSE and expert.phase == Phase.LIFT:
+                openings_at_lift.append(e.gripper_opening())
+            _, _, terminated, truncated, info = e.step(action)
+            success = success or bool(info["success"])
+            if terminated or truncated:
+                break
+    finally:
+        e.close()
+    assert openings_at_lift, "the expert never got to lifting the spoon"
+    assert openings_at_lift[0] < 0.8, f"the first lift began with the gripper {openings_at_lift[0]:.2f} open (jammed)"
+    assert len(openings_at_lift) == 1 and success  # one grasp held all the way to the towel

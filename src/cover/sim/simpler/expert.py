@@ -4,8 +4,11 @@ Phases as in `cover.sim.expert`: approach (hover above the source, turning the f
 descend, close, lift above every object in the scene, carry over the receiver, lower until the object's base is just
 above the receiver's top, open, retreat. Each Δxyz is the clipped difference between the phase goal and the arm
 controller's *target* (SIMPLER's controller accumulates Δ actions on its target, so steering the target, not the lagging
-hand, neither overshoots nor winds up); a phase ends when the hand itself is there. A grasp that does not hold (SIMPLER's
-contact-based `is_grasping` false after lifting) sends it back to the approach.
+hand, neither overshoots nor winds up); a phase ends when the hand itself is there. A descent onto a flat object (the
+spoon) can stop with the fingertips on the table while the target runs on below: the close then brings the target back
+to the hand and, while the fingers stay jammed open, raises the hand a few millimetres per step, so the lift starts
+only once they have shut. A grasp that does not hold (SIMPLER's contact-based `is_grasping` false after lifting) sends
+it back to the approach.
 """
 
 from __future__ import annotations
@@ -31,6 +34,9 @@ REACHED = 0.01  # hand position error under which a goal counts as reached (m)
 YAW_REACHED = 0.08  # finger heading error under which the heading counts as reached (rad)
 NEAR = 0.03  # within this distance of a goal (m) the hand, not the controller's target, is steered
 CLOSE_STEPS = 3  # steps the gripper is given to close (or open) before moving on
+JAMMED = 0.95  # a gripper still this open one step after the close command is jammed (fingertips on the table)
+FREE_RISE = 0.004  # a jammed gripper's hand rises by this much per step (m) ...
+FREE_STEPS = 6  # ... for at most this many steps past CLOSE_STEPS before the lift goes ahead anyway
 LONG = {"bridge_carrot_generated_modified", "bridge_spoon_generated_modified", "eggplant"}  # grasp across x
 SQUARE = {"baked_green_cube_3cm", "baked_yellow_cube_3cm"}  # any of four headings
 
@@ -74,7 +80,7 @@ class SimplerExpert:
             turn = heading_error(goal_yaw, fingers + e.target_yaw_lead(), period)  # the target's is commanded
         else:
             yaw_err = turn = 0.0
-        gripper = 1.0
+        gripper, hold = 1.0, False
         grasp_z = max(src_top - GRASP_DEPTH * (src_top - src_bottom), MIN_GRASP_Z)
 
         if self.phase == Phase.APPROACH:
@@ -86,9 +92,14 @@ class SimplerExpert:
             if _near(hand, goal, REACHED) and abs(yaw_err) < YAW_REACHED:
                 self.phase, self._count = Phase.CLOSE, 0
         if self.phase == Phase.CLOSE:
-            goal, gripper = target.copy(), 0.0
+            # hold the hand still: bring the controller's target back to the hand, which a descent blocked by the
+            # table leaves centimetres above it (the arm would press the fingertips down and jam them)
+            goal, gripper, hold = hand.copy(), 0.0, True
             self._count += 1
-            if self._count > CLOSE_STEPS:
+            jammed = self._count > 1 and e.gripper_opening() > JAMMED
+            if jammed and self._count <= CLOSE_STEPS + FREE_STEPS:
+                goal[2] += FREE_RISE  # fingertips pressed on the table do not slide shut: rise until they close
+            elif self._count > CLOSE_STEPS:
                 self.phase = Phase.LIFT
                 self._carry_z = max(e.obstacle_top(), tgt_top) + CLEARANCE + (hand[2] - src_bottom)
         if self.phase == Phase.LIFT:
@@ -116,7 +127,7 @@ class SimplerExpert:
         if self.phase == Phase.RETREAT:
             goal = np.array([hand[0], hand[1], max(hand[2], tgt_top + HOVER)])
 
-        return self._action(e, goal, target, turn, gripper)
+        return self._action(e, goal, target, turn, gripper, steer_target=hold)
 
     @staticmethod
     def _finger_goal(e: SimplerEnv, task: SimplerTask) -> tuple[float, float]:
@@ -127,13 +138,15 @@ class SimplerExpert:
             return e.yaw_in_base(task.source), math.pi / 2
         return e.finger_axis_yaw() + e.target_yaw_lead(), math.pi  # round: keep the heading
 
-    def _action(self, e: SimplerEnv, goal: np.ndarray, target: np.ndarray, turn: float, gripper: float) -> np.ndarray:
+    def _action(self, e: SimplerEnv, goal: np.ndarray, target: np.ndarray, turn: float, gripper: float,
+                steer_target: bool = False) -> np.ndarray:
         cfg = e.config
         a = np.zeros(7)
         hand = e.ee_pose()[0]
         # far from the goal steer the target (the hand lags it); near it steer the hand, whose PD tracking leaves a
         # steady offset of up to a few cm from the target (gravity, joint limits)
-        error = goal - hand if np.linalg.norm(goal - hand) < NEAR else goal - target
+        near = np.linalg.norm(goal - hand) < NEAR and not steer_target
+        error = goal - hand if near else goal - target
         a[0:3] = np.clip(error, -cfg.max_delta_pos, cfg.max_delta_pos)
         a[5] = np.clip(turn, -cfg.max_delta_rot, cfg.max_delta_rot)
         if self.noise > 0 and self.phase in (Phase.APPROACH, Phase.CARRY):
