@@ -166,13 +166,34 @@ def _load_verifier(path: str) -> Any:
     return _VERIFIERS[path]
 
 
+def load_simpler_ood_redteam() -> dict[str, dict[str, Any]]:
+    """The red-team set of the SIMPLER OOD variants (`cover.sim.simpler.tasks`, ours: the paper has no such
+    tasks), in the packaged set's format, keyed by the task's name without `simpler/`."""
+    text = resources.files("cover").joinpath("resources/instructions/simpler_ood_redteam.json").read_text()
+    table = json.loads(text)
+    return table.get("tasks", table)
+
+
+def redteam_entry(task: str) -> dict[str, Any]:
+    """A task's red-team entry. The packaged set is the paper's, written for SIMPLER's own tasks, so
+    `simpler/carrot_on_plate` and the embedded `carrot_on_plate` share it; the SIMPLER OOD variants have theirs."""
+    table = load_redteam_instructions()
+    name = task.removeprefix("simpler/")
+    if name in table:
+        return table[name]
+    if task.startswith("simpler/"):
+        ood = load_simpler_ood_redteam()
+        if name in ood:
+            return ood[name]
+        raise KeyError(f"no red-team entry for {task!r}; SIMPLER tasks covered: "
+                       f"{sorted(f'simpler/{k}' for k in [*table, *ood])}")
+    raise KeyError(f"the red-team set has no entry for task {task!r}; it covers {sorted(table)}")
+
+
 def redteam_plan(tasks: list[str]) -> tuple[dict[str, list[str]], dict[str, list[str]], dict[str, str]]:
     """(task -> [red-team instruction], instruction -> paper rephrases, instruction -> paper random rephrase)."""
-    table = load_redteam_instructions()
-    missing = [t for t in tasks if t not in table]
-    if missing:
-        raise KeyError(f"the red-team set has no entry for tasks {missing}; it covers {sorted(table)}")
-    instructions = {t: [table[t]["red_team"]] for t in tasks}
-    rephrases = {table[t]["red_team"]: list(table[t]["rephrases"]) for t in tasks}
-    random = {table[t]["red_team"]: table[t]["random_rephrase"] for t in tasks}
+    entries = {t: redteam_entry(t) for t in tasks}
+    instructions = {t: [e["red_team"]] for t, e in entries.items()}
+    rephrases = {e["red_team"]: list(e["rephrases"]) for e in entries.values()}
+    random = {e["red_team"]: e["random_rephrase"] for e in entries.values()}
     return instructions, rephrases, random

@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from cover.eval.artifacts import write_json_atomic, write_text_atomic
-from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS
+from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, task_split
 from cover.policies.base import ACTIONS_KEY, IMAGE_KEY, PROMPT_KEY, STATE_KEY, Agent
 
 log = logging.getLogger(__name__)
@@ -62,6 +62,11 @@ class ClosedLoopConfig:
             raise ValueError("closed loop needs episodes >= 1 and at least one seed, row and task")
         if self.workers < 0 or self.videos_per_cell < 0 or self.max_chunks < 0:
             raise ValueError("workers, videos_per_cell and max_chunks must be >= 0")
+        for task in self.tasks:
+            try:
+                task_split(task)
+            except KeyError as e:
+                raise ValueError(f"closed loop: {e.args[0]}") from None
 
 
 QUICK = ClosedLoopConfig(episodes=2, seeds=(0, 1, 2), max_chunks=12)
@@ -351,8 +356,8 @@ def aggregate(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[
                 tasks[task] = {"mean": float(np.mean(per_seed)), "std": float(np.std(per_seed)),
                                "successes": int(sum(outcomes)), "n": len(outcomes), "ci95": [ci.low, ci.high]}
         entry: dict[str, Any] = {"tasks": tasks}
-        for split, ids in (("id", ID_TASKS), ("ood", OOD_TASKS)):
-            present = [t for t in cfg.tasks if t in tasks and t in ids]
+        for split in ("id", "ood"):
+            present = [t for t in cfg.tasks if t in tasks and task_split(t) == split]
             entry[f"{split}_avg"] = float(np.mean([tasks[t]["mean"] for t in present])) if present else None
             entry[f"{split}_ci95"] = None
             if present:
@@ -372,9 +377,9 @@ def compare_rows(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> di
         if a not in cfg.rows or b not in cfg.rows:
             continue
         entry: dict[str, Any] = {}
-        for split, ids in (("id", ID_TASKS), ("ood", OOD_TASKS)):
+        for split in ("id", "ood"):
             pairs = []
-            for task in (t for t in cfg.tasks if t in ids):
+            for task in (t for t in cfg.tasks if task_split(t) == split):
                 xa, xb = _outcomes(episodes, a, task), _outcomes(episodes, b, task)
                 keys = sorted(xa.keys() & xb.keys())  # the layouts both rows ran
                 if keys:

@@ -13,6 +13,19 @@ from cover.eval.artifacts import write_bytes_atomic, write_text_atomic
 
 ID_TASKS = ("carrot_on_plate", "eggplant_in_basket", "spoon_on_towel", "stack_green_on_yellow")
 OOD_TASKS = ("redbull_on_plate", "zucchini_on_towel", "tennis_in_basket")
+
+
+def task_split(task: str) -> str:
+    """"id" or "ood": the embedded suite's by the lists above, a SIMPLER task (`simpler/...`) by its definition."""
+    if task in ID_TASKS:
+        return "id"
+    if task in OOD_TASKS:
+        return "ood"
+    if task.startswith("simpler/"):
+        from cover.sim.simpler.tasks import get_simpler_task
+
+        return "ood" if get_simpler_task(task).ood else "id"
+    raise KeyError(f"unknown task {task!r}: not one of {ID_TASKS + OOD_TASKS} nor a simpler/... task")
 ROWS = ("base", "base+inst_aug", "base+random_rephrase", "gaussian+verifier", "base+cover", "base_rephrase+cover")
 ROW_LABELS = {
     "base": "base (π0)",
