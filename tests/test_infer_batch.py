@@ -45,6 +45,7 @@ CASES = [(m, {}) for m in ("base", "random_rephrase", "gaussian", "cover", "flat
     ("cover", {"score_text": "rephrases"}),
     ("cover", {"rephrase_margin": 0.5}),
     ("cover", {"rephrase_memory": True}),
+    ("cover", {"rephrase_commit": True}),
 ]
 
 

@@ -10,6 +10,7 @@ from cover.inference.selection import (
     reference_rmse,
     rephrase_scores,
     select_accumulated,
+    select_committed,
     select_flat,
     select_hierarchical,
     select_margin,
@@ -95,6 +96,15 @@ def test_accumulated_selection_keeps_the_rephrase_with_the_best_running_sum():
     assert (k, j) == (1, 0)
     with pytest.raises(ValueError, match="totals must be"):
         select_accumulated(second, torch.zeros(3))
+
+
+def test_committed_selection_keeps_the_first_decisions_rephrase():
+    first = torch.tensor([[0.2, 0.3], [0.6, 0.5], [0.1, 0.9]])  # means 0.25, 0.55, 0.5: row 1
+    assert select_committed(first, None) == (1, 0) == select_hierarchical(first)
+    later = torch.tensor([[0.9, 0.8], [0.1, 0.4], [0.3, 0.2]])  # Alg. 2 would take row 0 now ...
+    assert select_committed(later, 1) == (1, 1)  # ... the committed row 1 keeps, with its own best sample
+    with pytest.raises(ValueError, match="outside"):
+        select_committed(later, 3)
 
 
 def test_margin_leaves_the_instruction_only_for_a_clearly_better_rephrase():

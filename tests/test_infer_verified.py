@@ -529,6 +529,24 @@ def test_rephrase_memory_sums_rephrase_scores_over_the_episode_and_resets_at_boo
     assert out["k"] == int(np.argmax(grid.mean(axis=1)))
 
 
+def test_rephrase_commit_keeps_the_first_decisions_rephrase_for_the_episode():
+    agent, policy, _ = make(k=4, m=3, policy=FakePolicy(scale=4.0), rephrase_commit=True)  # noisy S_k
+    agent.reset()
+    committed, differs = None, 0
+    for step in range(8):
+        out = agent.infer(obs(seed=step))
+        grid = _expected_grid(policy, step, 4, 3)
+        if committed is None:
+            committed = int(np.argmax(grid.mean(axis=1)))  # Alg. 2 at the first decision
+        assert (out["k"], out["j"]) == (committed, int(np.argmax(grid[committed])))
+        differs += committed != int(np.argmax(grid.mean(axis=1)))
+    assert differs > 0  # the case tells the rule from Alg. 2's per-decision one
+    agent.reset()  # a new episode chooses again
+    out = agent.infer(obs(seed=9))
+    grid = _expected_grid(policy, 8, 4, 3)
+    assert out["k"] == int(np.argmax(grid.mean(axis=1)))
+
+
 def test_rephrase_margin_keeps_the_instruction_unless_a_rephrase_is_clearly_better():
     agent, policy, _ = make(k=4, m=3, policy=FakePolicy(scale=4.0), rephrase_margin=1.0)
     agent.reset()
@@ -551,3 +569,5 @@ def test_rephrase_rules_are_validated():
         VerifyConfig(rephrase_margin=-0.5)
     with pytest.raises(ValueError, match="set only one of them"):
         VerifyConfig(rephrase_margin=1.0, rephrase_memory=True)
+    with pytest.raises(ValueError, match="set only one of them"):
+        VerifyConfig(rephrase_commit=True, rephrase_memory=True)

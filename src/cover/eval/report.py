@@ -37,6 +37,7 @@ ROW_LABELS = {
     "base+cover_margin": "base + CoVer, a rephrase only when clearly better (z = 1.645)",
     "base+cover_samples": "base + verifier over the instruction's M samples (K = 1)",
     "base+cover_consensus": "base + CoVer, scored against the mean of the K phrasings",
+    "base+cover_commit": "base + CoVer, rephrase chosen at the first decision and kept",
     "base_rephrase+cover": "base (rephrase) + CoVer",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
 }

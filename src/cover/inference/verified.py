@@ -36,6 +36,7 @@ from cover.inference.selection import (
     gated,
     reference_rmse,
     select_accumulated,
+    select_committed,
     select_flat,
     select_hierarchical,
     select_margin,
@@ -79,6 +80,9 @@ class VerifyConfig:
     context_threads: int = 1  # torch intra-op threads of that worker on CPU (0 = torch's default)
     # mode "cover": k* by S_k summed over the episode's decisions so far (`select_accumulated`); False = Alg. 2
     rephrase_memory: bool = False
+    # mode "cover": k* chosen by Alg. 2 at the episode's first decision (empty h_t) and kept; later decisions
+    # choose only among that rephrase's M samples (`select_committed`)
+    rephrase_commit: bool = False
     # mode "cover": leave the user's instruction (row 0) only for a rephrase whose mean score is z standard
     # errors above it (`select_margin`); 0 = Alg. 2
     rephrase_margin: float = 0.0
@@ -110,8 +114,10 @@ class VerifyConfig:
             raise ValueError(f"action_history must be one of {ACTION_HISTORIES}, got {self.action_history!r}")
         if not self.rephrase_margin >= 0:
             raise ValueError(f"rephrase_margin must be >= 0 (a z-score; 0 = Alg. 2), got {self.rephrase_margin!r}")
-        if self.rephrase_margin > 0 and self.rephrase_memory:
-            raise ValueError("rephrase_margin and rephrase_memory are two rephrase rules; set only one of them")
+        if sum((self.rephrase_margin > 0, self.rephrase_memory, self.rephrase_commit)) > 1:
+            raise ValueError(
+                "rephrase_margin, rephrase_memory and rephrase_commit are three rephrase rules; set only one of them"
+            )
         if not -1 <= self.rephrase_index < self.num_rephrases:
             raise ValueError(f"rephrase_index must be -1 (random) or in [0, {self.num_rephrases}), got {self.rephrase_index}")
 
@@ -218,6 +224,7 @@ class VerifiedPolicy:
         self.rephrases: list[str] = []
         self._random_k = 0
         self._rephrase_totals: torch.Tensor | None = None  # Σ S_k over this episode's decisions (rephrase_memory)
+        self._committed: int | None = None  # the episode's rephrase k* (rephrase_commit), None before decision 1
         self.boot_latency_s = 0.0
         needs_worker = verifier is not None and config.mode in VERIFIED_MODES and config.concurrent_context
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="cover-context") if needs_worker else None
@@ -338,6 +345,7 @@ class VerifiedPolicy:
                 self.verifier.cache_texts([instruction])
         self._instruction = instruction
         self._rephrase_totals = None
+        self._committed = None
         # π0 + Rand. Reph.: one generated rephrase (never l'_1 itself when others exist), fixed for the episode.
         k = len(self.rephrases)
         self._random_k = int(torch.randint(1, k, (1,), generator=self._generator)) if k > 1 else 0
@@ -505,6 +513,10 @@ class VerifiedPolicy:
             return select_softmax(grid, self.config.temperature, self._generator)
         if self.config.rephrase_memory:
             k, j, self._rephrase_totals = select_accumulated(grid, self._rephrase_totals)
+            return k, j
+        if self.config.rephrase_commit:
+            k, j = select_committed(grid, self._committed)
+            self._committed = k
             return k, j
         if self.config.rephrase_margin > 0:
             return select_margin(grid, self.config.rephrase_margin)
