@@ -300,7 +300,7 @@ def _run_unit(unit: _Unit, max_chunks: int, lockstep: bool = True) -> list[Episo
         if record[e] and r.frames:
             from cover.sim.video import record_video
 
-            name = f"{unit.row}__{unit.task}__i{unit.instruction_index}_s{unit.seed}_e{e}.mp4".replace("+", "-")
+            name = f"{unit.row}__{unit.task}__i{unit.instruction_index}_s{unit.seed}_e{e}.mp4".replace("+", "-").replace("/", "-")
             video = str(Path(_WORKER["video_dir"]) / name)
             record_video(r.frames, video, fps=_WORKER["fps"])
         results.append(EpisodeResult(unit.row, unit.task, unit.instruction, unit.seed, e, r.success, r.steps,

@@ -22,11 +22,15 @@ from cover.eval.progress import Hooks
 class DemoArgs:
     """Options of `cover demo`."""
 
-    preset: Literal["quick", "full", "smoke"] = "quick"  # quick: a few minutes; full: <= 45 min on 2 CPU cores; smoke: CI
+    # quick: a few minutes; full: <= 45 min on 2 CPU cores; smoke: CI; simpler: the full budgets on SIMPLER's
+    # tasks (ManiSkill 3, hours on 2 cores; needs --simpler-assets or $MS_ASSET_DIR); simpler_smoke: its CI run
+    preset: Literal["quick", "full", "smoke", "simpler", "simpler_smoke"] = "quick"
     out: str = ""  # artifacts folder; "" = the preset's (artifacts/demo)
-    data_source: Literal["", "sim", "synthetic"] = ""  # "" = the preset's
+    data_source: Literal["", "sim", "synthetic"] = ""  # "" = the preset's ("simpler" comes with its presets)
+    simpler_assets: str = ""  # ManiSkill asset root for the simpler presets (`cover sim simpler-assets`); "" = $MS_ASSET_DIR
     seed: int = -1  # -1 = the preset's
     torch_threads: int = -1  # torch threads per process (-1 = the preset's, 1; 0 = by the machine's load)
+    closed_loop_episodes: int = 0  # rollouts per (row, task, seed) in the closed loop; 0 = the preset's
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
 
@@ -111,6 +115,12 @@ def main(argv: list[str]) -> None:
         changes["out"] = args.out
     if args.data_source:
         changes["data_source"] = args.data_source
+    if args.simpler_assets:
+        changes["simpler_assets"] = args.simpler_assets
+    if args.closed_loop_episodes < 0:
+        raise SystemExit(f"--closed-loop-episodes must be >= 0 (0 = the preset's), got {args.closed_loop_episodes}")
+    if args.closed_loop_episodes:
+        changes["closed_loop"] = dataclasses.replace(cfg.closed_loop, episodes=args.closed_loop_episodes)
     if args.seed >= 0:
         changes["seed"] = args.seed
     if args.torch_threads >= 0:

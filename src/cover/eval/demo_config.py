@@ -27,7 +27,11 @@ class DemoConfig:
 
     preset: str = "quick"  # name recorded in the manifest
     out: str = str(DEFAULT_OUT)  # artifacts folder (fixed, so `cover eval` finds the last demo's checkpoints)
-    data_source: str = "sim"  # "sim" (MuJoCo expert demos, LeRobot v3) or "synthetic" (cover.data.synthetic)
+    # "sim" (the embedded MuJoCo suite's expert demos, LeRobot v3), "simpler" (SIMPLER's WidowX scenes through
+    # ManiSkill 3, `cover.sim.simpler`) or "synthetic" (cover.data.synthetic)
+    data_source: str = "sim"
+    simpler_assets: str = ""  # data_source "simpler": ManiSkill asset root (`cover sim simpler-assets`); "" = $MS_ASSET_DIR
+    expert_noise: float = 0.0  # std (m) of the scripted expert's Δxyz noise in the training demos (SIMPLER's diversity)
     episodes: int = 48  # expert demonstrations of the training mix (sim)
     perturbation: float = 0.02  # DART noise (m) on the training demos' executed Δxyz (cover.data.generate)
     heldout_episodes: int = 14  # expert demonstrations of the 7 evaluation tasks, unseen layouts (sim)
@@ -68,8 +72,23 @@ class DemoConfig:
     torch_threads: int = 1
 
     def __post_init__(self) -> None:
-        if self.data_source not in ("sim", "synthetic"):
-            raise ValueError(f"data_source must be 'sim' or 'synthetic', got {self.data_source!r}")
+        if self.data_source not in ("sim", "simpler", "synthetic"):
+            raise ValueError(f"data_source must be 'sim', 'simpler' or 'synthetic', got {self.data_source!r}")
+        if self.data_source == "simpler":
+            # SIMPLER frames carry no scene labels: no object targets for the tower, no counterfactual chunks, and
+            # the visited-state measurement needs the embedded expert's resume from a simulator state
+            problems = [
+                name for name, bad in (
+                    ("tower_preset must be '' (the tower's object labels)", bool(self.tower_preset)),
+                    ("negatives.counterfactual must be 0", self.negatives.counterfactual > 0),
+                    ("visited must be None", self.visited is not None),
+                    ("perturbation must be 0 (use expert_noise)", self.perturbation > 0),
+                    ("closed_loop.tasks must be simpler/... tasks",
+                     any(not t.startswith("simpler/") for t in self.closed_loop.tasks)),
+                ) if bad
+            ]
+            if problems:
+                raise ValueError("data_source 'simpler' has no scene labels: " + "; ".join(problems))
         if not 0.0 < self.heldout_fraction < 1.0:
             raise ValueError(f"heldout_fraction must be in (0, 1), got {self.heldout_fraction}")
         if self.ensemble < 1:
@@ -122,4 +141,38 @@ SMOKE = dataclasses.replace(
     scaling=dataclasses.replace(sc.QUICK, num_tuples=8, ks=(1, 2, 4)),
     closed_loop=dataclasses.replace(cl.QUICK, episodes=1, seeds=(0, 1), max_chunks=2, videos_per_cell=1),
 )
-PRESETS = {"quick": QUICK, "full": FULL, "smoke": SMOKE}
+# The paper's benchmark itself: SIMPLER's four WidowX tasks and cover's three OOD variants (ManiSkill 3 on the
+# CPU), the full preset's budgets. SIMPLER's data has no scene labels, so the verifier reads the random conv net
+# and its same-scene negatives are time-shifted chunks and policy samples only.
+SIMPLER_TASK_IDS = (
+    "simpler/carrot_on_plate", "simpler/eggplant_in_basket", "simpler/spoon_on_towel", "simpler/stack_green_on_yellow",
+    "simpler/yellow_block_on_plate", "simpler/eggplant_on_plate", "simpler/spoon_on_plate_towel_distractor",
+)
+SIMPLER = dataclasses.replace(
+    FULL,
+    preset="simpler",
+    data_source="simpler",
+    perturbation=0.0,
+    expert_noise=0.005,
+    tower_preset="",
+    verifier_image_size=0,
+    negatives=NegativesConfig(time_shift=2, policy=8, rank_weight=1.0),
+    visited=None,
+    closed_loop=dataclasses.replace(cl.FULL, tasks=SIMPLER_TASK_IDS),
+)
+# CI: the SIMPLER path end to end at the smoke preset's sizes (two tasks, one rollout per cell)
+SIMPLER_SMOKE = dataclasses.replace(
+    SMOKE,
+    preset="simpler_smoke",
+    data_source="simpler",
+    perturbation=0.0,
+    episodes=24,  # 3 training scenes of 8 episodes: 3 templates, so whole templates can be held out
+    heldout_episodes=2,
+    expert_noise=0.005,
+    tower_preset="",
+    negatives=NegativesConfig(time_shift=2, policy=4, rank_weight=1.0),
+    visited=None,
+    closed_loop=dataclasses.replace(SMOKE.closed_loop, tasks=("simpler/carrot_on_plate", "simpler/eggplant_on_plate"),
+                                    seeds=(0,)),
+)
+PRESETS = {"quick": QUICK, "full": FULL, "smoke": SMOKE, "simpler": SIMPLER, "simpler_smoke": SIMPLER_SMOKE}

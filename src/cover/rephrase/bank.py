@@ -55,9 +55,11 @@ def normalize(text: str) -> str:
 
 
 def eval_instruction_set() -> frozenset[str]:
-    """Normalised red-team instructions and paper rephrases: text the offline bank must never contain."""
+    """Normalised red-team instructions and their rephrases (the paper's set and the SIMPLER OOD variants'):
+    text the offline bank must never contain."""
     out = set()
-    for task in load_eval_instructions().values():
+    ood = _resource_json("simpler_ood_redteam.json")["tasks"]
+    for task in [*load_eval_instructions().values(), *ood.values()]:
         out.update(normalize(s) for s in (task["red_team"], task["random_rephrase"], *task["rephrases"]))
     return frozenset(out)
 

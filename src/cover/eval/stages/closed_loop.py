@@ -62,12 +62,16 @@ def closed_loop_from_manifest(
 
 
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
-    if cfg.data_source != "sim":
+    if cfg.data_source == "synthetic":
         state.manifest["closed_loop"] = {
             "skipped": "Skipped: the synthetic data source has no simulator to roll out in (use data_source=sim)."
         }
         save_manifest(state)
         return
+    if cfg.data_source == "simpler":
+        from cover.sim.simpler.env import use_asset_root
+
+        use_asset_root(cfg.simpler_assets or None)  # before the workers (spawned) import ManiSkill
     c = cfg.closed_loop
     total = len(c.rows) * len(c.tasks) * len(c.seeds) * c.episodes
     advance = hooks.stage("closed loop", total)

@@ -65,6 +65,46 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
     return train, heldout, bank, held, testtime, source
 
 
+def _simpler_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, dict, dict, dict, dict]:
+    """Expert demos on SIMPLER: training scenes (never an evaluation configuration) and, held out, the seven
+    SIMPLER tasks' own episode configurations (`cover.sim.simpler.data`)."""
+    from cover.data.generate import generate_dataset
+    from cover.data.lerobot import load_windows
+    from cover.eval.agents import redteam_entry
+    from cover.rephrase.bank import build_bank
+    from cover.sim.simpler.env import use_asset_root
+    from cover.sim.simpler.tasks import TASKS as SIMPLER_TASKS
+
+    root = use_asset_root(cfg.simpler_assets or None)  # spawned workers inherit $MS_ASSET_DIR
+    roots = {"train": folder / "lerobot_train", "heldout": folder / "lerobot_heldout"}
+    for name, episodes, split, seed, noise in (
+        ("train", cfg.episodes, "train", cfg.seed, cfg.expert_noise),
+        ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0),  # clean expert paths, as for "sim"
+    ):
+        advance = hooks.stage(f"SIMPLER expert demos ({name})", episodes)
+        last = [0]
+
+        def tick(n: int, last=last, advance=advance) -> None:
+            advance(n - last[0])
+            last[0] = n
+
+        generate_dataset(roots[name], episodes, seed=seed, split=split, workers=2, expert_noise=noise,
+                         overwrite=True, progress=tick, suite="simpler")
+    train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
+    heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
+    bank = build_bank(train.tasks, n=cfg.bank_size, seed=cfg.seed)
+    testtime = build_bank(heldout.tasks, n=cfg.testtime_rephrases, seed=cfg.seed + 1)
+    trained = {r for reps in bank.values() for r in reps} | set(train.tasks)
+    by_template = {t.instruction: redteam_entry(task)["red_team"] for task, t in SIMPLER_TASKS.items()}
+    held = {}
+    for template in heldout.tasks:
+        unseen = [r for r in testtime.get(template, []) if r not in trained][: cfg.heldout_phrasings]
+        held[template] = ([by_template[template]] if template in by_template else []) + unseen
+    source = {"kind": "simpler", "assets": str(root), "train_root": str(roots["train"]),
+              "heldout_root": str(roots["heldout"])}
+    return train, heldout, bank, held, testtime, source
+
+
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """Training and held-out windows plus the training rephrase bank and held-out phrasings."""
     folder = state.out / "data"
@@ -78,6 +118,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         train, heldout = data.split_by_episode(cfg.heldout_fraction, seed=cfg.seed)
         testtime = full_bank
         source = {"kind": "synthetic", "preset": cfg.synthetic_preset}
+    elif cfg.data_source == "simpler":
+        train, heldout, bank, held, testtime, source = _simpler_data(cfg, folder, hooks)
     else:
         train, heldout, bank, held, testtime, source = _sim_data(cfg, folder, hooks)
     state.train, state.heldout, state.bank, state.heldout_phrasings = train, heldout, bank, held
