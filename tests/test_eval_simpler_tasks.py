@@ -15,8 +15,19 @@ def test_task_split_follows_each_suite_and_names_an_unknown_task():
     assert task_split("simpler/eggplant_on_plate") == "ood"  # a carrot beside it: the OOD variant
     with pytest.raises(KeyError, match="simpler/nope"):
         task_split("simpler/nope")
-    with pytest.raises(ValueError, match="'pick_the_moon'"):
-        ClosedLoopConfig(tasks=("pick_the_moon",))
+    with pytest.raises(ValueError, match="simpler/nope"):
+        ClosedLoopConfig(tasks=("carrot_on_plate", "simpler/nope"))
+    assert task_split("my_own_task") is None  # a custom env factory's task: in neither average
+
+
+def test_a_task_of_neither_split_is_reported_but_not_averaged():
+    cfg = ClosedLoopConfig(rows=("base",), tasks=("carrot_on_plate", "my_own_task"), episodes=2, seeds=(0,),
+                           comparisons=(), bootstrap_resamples=50)
+    out = aggregate(_episodes("base", "carrot_on_plate", [True, False]) + _episodes("base", "my_own_task", [True, True]),
+                    cfg)
+    row = out["rows"]["base"]
+    assert row["tasks"]["my_own_task"]["mean"] == 100.0
+    assert row["id_avg"] == pytest.approx(50.0) and row["ood_avg"] is None
 
 
 def _episodes(row: str, task: str, outcomes: list[bool]) -> list[EpisodeResult]:

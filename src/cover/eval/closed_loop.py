@@ -63,10 +63,11 @@ class ClosedLoopConfig:
         if self.workers < 0 or self.videos_per_cell < 0 or self.max_chunks < 0:
             raise ValueError("workers, videos_per_cell and max_chunks must be >= 0")
         for task in self.tasks:
-            try:
-                task_split(task)
-            except KeyError as e:
-                raise ValueError(f"closed loop: {e.args[0]}") from None
+            if task.startswith("simpler/"):
+                try:
+                    task_split(task)
+                except KeyError as e:
+                    raise ValueError(f"closed loop: {e.args[0]}") from None
 
 
 QUICK = ClosedLoopConfig(episodes=2, seeds=(0, 1, 2), max_chunks=12)

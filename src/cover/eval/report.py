@@ -15,8 +15,10 @@ ID_TASKS = ("carrot_on_plate", "eggplant_in_basket", "spoon_on_towel", "stack_gr
 OOD_TASKS = ("redbull_on_plate", "zucchini_on_towel", "tennis_in_basket")
 
 
-def task_split(task: str) -> str:
-    """"id" or "ood": the embedded suite's by the lists above, a SIMPLER task (`simpler/...`) by its definition."""
+def task_split(task: str) -> str | None:
+    """"id" or "ood": the embedded suite's by the lists above, a SIMPLER task (`simpler/...`) by its definition
+    (an unknown simpler/... id is a KeyError naming it); None for any other task (a user's own env factory's),
+    which is reported per task and enters neither average."""
     if task in ID_TASKS:
         return "id"
     if task in OOD_TASKS:
@@ -25,7 +27,7 @@ def task_split(task: str) -> str:
         from cover.sim.simpler.tasks import get_simpler_task
 
         return "ood" if get_simpler_task(task).ood else "id"
-    raise KeyError(f"unknown task {task!r}: not one of {ID_TASKS + OOD_TASKS} nor a simpler/... task")
+    return None
 ROWS = ("base", "base+inst_aug", "base+random_rephrase", "gaussian+verifier", "base+cover", "base_rephrase+cover")
 ROW_LABELS = {
     "base": "base (π0)",
