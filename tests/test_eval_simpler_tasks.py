@@ -69,3 +69,14 @@ def test_redteam_plan_covers_every_simpler_task_with_its_own_instruction():
     }
     with pytest.raises(KeyError, match="simpler/nope"):
         redteam_plan(["simpler/nope"])
+
+
+def test_report_columns_put_simpler_id_tasks_before_ood_ones():
+    from cover.eval.report import closed_loop_markdown
+
+    tasks = ("simpler/yellow_block_on_plate", "simpler/spoon_on_towel", "simpler/carrot_on_plate")  # OOD first
+    cfg = ClosedLoopConfig(rows=("base",), tasks=tasks, episodes=1, seeds=(0,), comparisons=(), bootstrap_resamples=20)
+    out = aggregate([e for t in tasks for e in _episodes("base", t, [True])], cfg)
+    header = closed_loop_markdown(out).splitlines()[0]
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    assert cols[1:4] == ["simpler/spoon_on_towel", "simpler/carrot_on_plate", "simpler/yellow_block_on_plate"]

@@ -90,8 +90,9 @@ def closed_loop_markdown(results: dict[str, Any]) -> str:
     bootstrap 95 % half-widths, and the paper's averages."""
     rows_in = results["rows"]
     tasks = [t for t in ID_TASKS + OOD_TASKS if any(t in r["tasks"] for r in rows_in.values())]
-    extra = sorted({t for r in rows_in.values() for t in r["tasks"]} - set(tasks))
-    tasks += extra
+    # other tasks (SIMPLER's, a user's) in the order they ran, ID ones first, then OOD, then the rest
+    extra = [t for t in dict.fromkeys(t for r in rows_in.values() for t in r["tasks"]) if t not in tasks]
+    tasks += sorted(extra, key=lambda t: {"id": 0, "ood": 1}.get(task_split(t) or "", 2))
     headers = ["row", *tasks, "ID avg", "OOD avg", "paper ID", "paper OOD"]
     table_rows = []
     for name in [r for r in ROWS if r in rows_in] + [r for r in rows_in if r not in ROWS]:
