@@ -168,14 +168,6 @@ def _load_verifier(path: str) -> Any:
     return _VERIFIERS[path]
 
 
-def load_simpler_ood_redteam() -> dict[str, dict[str, Any]]:
-    """The red-team set of the SIMPLER OOD variants (`cover.sim.simpler.tasks`, ours: the paper has no such
-    tasks), in the packaged set's format, keyed by the task's name without `simpler/`."""
-    text = resources.files("cover").joinpath("resources/instructions/simpler_ood_redteam.json").read_text()
-    table = json.loads(text)
-    return table.get("tasks", table)
-
-
 def redteam_entry(task: str) -> dict[str, Any]:
     """A task's red-team entry. The packaged set is the paper's, written for SIMPLER's own tasks, so
     `simpler/carrot_on_plate` and the embedded `carrot_on_plate` share it; the SIMPLER OOD variants have theirs."""
@@ -184,7 +176,9 @@ def redteam_entry(task: str) -> dict[str, Any]:
     if name in table:
         return table[name]
     if task.startswith("simpler/"):
-        ood = load_simpler_ood_redteam()
+        from cover.rephrase.bank import load_simpler_ood_instructions
+
+        ood = load_simpler_ood_instructions()
         if name in ood:
             return ood[name]
         raise KeyError(f"no red-team entry for {task!r}; SIMPLER tasks covered: "

@@ -11,6 +11,7 @@ from cover.eval import scaling as sc
 from cover.eval import sweeps as sw
 from cover.eval.manifest import DEFAULT_OUT
 from cover.eval.visited import VisitedConfig
+from cover.sim.simpler import tasks as simpler_tasks
 from cover.training.negatives import NegativesConfig
 
 # The verifier recipe the demo deploys (issue-tracked ablation in docs/results.md): same-scene negatives beside
@@ -144,10 +145,7 @@ SMOKE = dataclasses.replace(
 # The paper's benchmark itself: SIMPLER's four WidowX tasks and cover's three OOD variants (ManiSkill 3 on the
 # CPU), the full preset's budgets. SIMPLER's data has no scene labels, so the verifier reads the random conv net
 # and its same-scene negatives are time-shifted chunks and policy samples only.
-SIMPLER_TASK_IDS = (
-    "simpler/carrot_on_plate", "simpler/eggplant_in_basket", "simpler/spoon_on_towel", "simpler/stack_green_on_yellow",
-    "simpler/yellow_block_on_plate", "simpler/eggplant_on_plate", "simpler/spoon_on_plate_towel_distractor",
-)
+SIMPLER_TASK_IDS = simpler_tasks.ID_TASK_IDS + simpler_tasks.OOD_TASK_IDS
 SIMPLER = dataclasses.replace(
     FULL,
     preset="simpler",

@@ -54,12 +54,17 @@ def normalize(text: str) -> str:
     return " ".join(w for w in words if w not in _ARTICLES)
 
 
+def load_simpler_ood_instructions() -> dict[str, dict[str, Any]]:
+    """The red-team set of the SIMPLER OOD variants (ours: the paper has no such tasks), in the format of
+    `load_eval_instructions`, keyed by the task's name without `simpler/`."""
+    return {k: dict(v) for k, v in _resource_json("simpler_ood_redteam.json")["tasks"].items()}
+
+
 def eval_instruction_set() -> frozenset[str]:
     """Normalised red-team instructions and their rephrases (the paper's set and the SIMPLER OOD variants'):
     text the offline bank must never contain."""
     out = set()
-    ood = _resource_json("simpler_ood_redteam.json")["tasks"]
-    for task in [*load_eval_instructions().values(), *ood.values()]:
+    for task in [*load_eval_instructions().values(), *load_simpler_ood_instructions().values()]:
         out.update(normalize(s) for s in (task["red_team"], task["random_rephrase"], *task["rephrases"]))
     return frozenset(out)
 
