@@ -16,9 +16,8 @@ and closeness to the expert, each with a 95 % bootstrap interval over episodes.
 
 from __future__ import annotations
 
+import io
 import json
-import os
-import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cover.eval.artifacts import write_bytes_atomic
 from cover.inference.selection import reference_rmse, select_flat, select_hierarchical
 from cover.inference.verified import ACTION_HISTORIES, fit_chunks
 
@@ -70,22 +70,14 @@ class VisitedStates:
         return len(self.tasks)
 
     def save(self, path: str | Path) -> Path:
-        """One .npz, written to a temp file and renamed."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """One .npz, written to a temp file and renamed (`write_bytes_atomic`)."""
         meta = {"format": VISITED_FORMAT, "tasks": self.tasks, "instructions": self.instructions,
                 "num_rephrases": self.num_rephrases, "num_samples": self.num_samples}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-        os.close(fd)
-        try:
-            np.savez(tmp, meta=np.asarray(json.dumps(meta)), episode=self.episode, images=self.images,
-                     histories=self.histories, history_mask=self.history_mask, candidates=self.candidates,
-                     references=self.references, rmse=self.rmse)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        buf = io.BytesIO()
+        np.savez(buf, meta=np.asarray(json.dumps(meta)), episode=self.episode, images=self.images,
+                 histories=self.histories, history_mask=self.history_mask, candidates=self.candidates,
+                 references=self.references, rmse=self.rmse)
+        return write_bytes_atomic(path, buf.getvalue())
 
     @classmethod
     def load(cls, path: str | Path) -> VisitedStates:
