@@ -105,6 +105,8 @@ def main() -> None:
     ap.add_argument("--visited-episodes", type=int, default=10,
                     help="base-policy rollouts per red-team task for the visited-state G (0 = skip)")
     ap.add_argument("--closed-loop-episodes", type=int, default=0, help="> 0: rollouts per (row, task, seed)")
+    ap.add_argument("--closed-loop-rows", nargs="+", default=["base", "base+cover"],
+                    help="closed-loop rows run with each ablation row's verifier (cover.eval.agents.ROW_SPECS)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
@@ -241,7 +243,7 @@ def closed_loop_row(manifest: dict[str, Any], verifier_dir: str, folder: Path, a
     from cover.eval.stages.closed_loop import closed_loop_from_manifest
 
     m = {**manifest, "verifier": {**manifest["verifier"], "dir": verifier_dir}}
-    cfg = dataclasses.replace(cl.FULL, rows=("base", "base+cover"), episodes=args.closed_loop_episodes,
+    cfg = dataclasses.replace(cl.FULL, rows=tuple(args.closed_loop_rows), episodes=args.closed_loop_episodes,
                               seeds=tuple(args.seeds), videos_per_cell=0)
     res = closed_loop_from_manifest(m, cfg, folder)
     return {r: {"id": v["id_avg"], "ood": v["ood_avg"]} for r, v in res["rows"].items()}

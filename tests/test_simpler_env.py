@@ -104,3 +104,74 @@ def test_expert_closes_the_gripper_before_lifting_a_spoon_on_the_table(asset_roo
     assert openings_at_lift, "the expert never got to lifting the spoon"
     assert openings_at_lift[0] < 0.8, f"the first lift began with the gripper {openings_at_lift[0]:.2f} open (jammed)"
     assert len(openings_at_lift) == 1 and success  # one grasp held all the way to the towel
+
+
+def _expert_states(env, seed: int, steps: int, imagine: int = 0) -> np.ndarray:
+    from cover.sim.simpler.expert import SimplerExpert, imagine_simpler_chunk
+
+    env.reset(seed=seed)
+    expert, states = SimplerExpert(), []
+    for _ in range(steps):
+        if imagine:
+            imagine_simpler_chunk(env, imagine)
+        obs, *_ = env.step(expert.act(env))
+        states.append(obs["state"])
+    return np.stack(states)
+
+
+def test_an_episode_depends_on_its_seed_not_on_the_episodes_before(asset_root):
+    """SIMPLER settles a new episode's objects with the robot where the last episode left it and PhysX keeps
+    contact state across resets: spoon config 4 played after config 3 departed from the same config played first
+    (by 3 cm, or by two steps to success, in separate runs). With a fresh scene per episode the two are identical."""
+    from cover.sim.simpler.env import SimplerEnv
+    from cover.sim.simpler.expert import SimplerExpert
+
+    def play(env, config: int) -> np.ndarray:
+        env.reset(seed=config, options={"episode_id": config})
+        expert, states = SimplerExpert(), []
+        for _ in range(env.max_episode_steps):
+            obs, _, terminated, truncated, _ = env.step(expert.act(env))
+            states.append(obs["state"])
+            if terminated or truncated:
+                break
+        return np.stack(states)
+
+    first, later = (SimplerEnv("simpler/spoon_on_towel", assets=str(asset_root), render_observations=False) for _ in range(2))
+    try:
+        alone = play(first, 4)
+        play(later, 3)
+        after = play(later, 4)
+    finally:
+        first.close()
+        later.close()
+    assert alone.shape == after.shape and np.array_equal(alone, after), (
+        f"config 4 alone vs after config 3: {len(alone)} / {len(after)} steps, "
+        f"max state difference {np.abs(alone[: len(after)] - after[: len(alone)]).max():.2e}"
+    )
+
+
+def test_imagined_expert_chunk_leaves_the_rollout_untouched_and_heads_for_the_receiver(env):
+    """The oracle row's reference: looked ahead in a shadow env, so the rollout is bit for bit the same; taken
+    over mid-carry, the fresh expert's chunk keeps the grip closed and moves the hand toward the plate."""
+    from cover.sim.expert import Phase
+    from cover.sim.simpler.expert import SimplerExpert, imagine_simpler_chunk
+
+    plain = _expert_states(env, seed=2, steps=25)
+    assert np.array_equal(plain, _expert_states(env, seed=2, steps=25, imagine=4))
+
+    env.reset(seed=2)
+    expert = SimplerExpert()
+    while expert.phase != Phase.CARRY:
+        assert env.elapsed_steps < env.max_episode_steps, "the expert never carried the carrot"
+        env.step(expert.act(env))
+    env.step(expert.act(env))  # one step into the carry, the hand at the carry height
+    resumed = SimplerExpert()
+    resumed.resume(env)
+    assert resumed.phase == Phase.CARRY
+    chunk = imagine_simpler_chunk(env, 4)
+    hand = env.ee_pose()[0]
+    plate = env.to_base(env.object_pose(env.task.target)[0][None])[0]
+    to_plate = (plate - hand)[:2] / np.linalg.norm((plate - hand)[:2])
+    moves = chunk[:, :2].sum(0)
+    assert np.all(chunk[:, 6] == 0.0), "the imagined carry opened the gripper"
+    assert moves @ to_plate / np.linalg.norm(moves) > 0.9, f"the chunk moves along {moves}, the plate is along {to_plate}"

@@ -10,8 +10,8 @@ Work is spread over `workers` processes (one torch thread each); agents and envi
 picklable factories so fakes can stand in for the simulator and the checkpoints in tests.
 
 An agent with a positive `privileged_reference_steps` (the *diagnostic* oracle row) gets, before each
-`infer`, the scripted expert's chunk of that many steps from the simulator state (`cover.sim.expert.expert_chunk`)
-under `cover.inference.verified.EXPERT_CHUNK_KEY`; no other agent sees privileged state.
+`infer`, the scripted expert's chunk of that many steps from the simulator state (`reference_chunk`: the embedded
+suite's `cover.sim.expert.expert_chunk` or SIMPLER's `cover.sim.simpler.expert.imagine_simpler_chunk`) under `cover.inference.verified.EXPERT_CHUNK_KEY`; no other agent sees privileged state.
 """
 
 from __future__ import annotations
@@ -175,10 +175,22 @@ def _observation(agent: Agent, env: Any, obs: dict[str, Any], instruction: str) 
     steps = int(getattr(agent, "privileged_reference_steps", 0))
     if steps > 0:
         from cover.inference.verified import EXPERT_CHUNK_KEY
-        from cover.sim.expert import expert_chunk
 
-        out[EXPERT_CHUNK_KEY] = expert_chunk(env.unwrapped, steps)
+        out[EXPERT_CHUNK_KEY] = reference_chunk(env, steps)
     return out
+
+
+def reference_chunk(env: Any, steps: int) -> np.ndarray:
+    """(steps, 7): the scripted expert's chunk from the env's current state, for the embedded suite or SIMPLER."""
+    from cover.sim.simpler.env import SimplerEnv
+
+    if isinstance(env.unwrapped, SimplerEnv):
+        from cover.sim.simpler.expert import imagine_simpler_chunk
+
+        return imagine_simpler_chunk(env.unwrapped, steps)
+    from cover.sim.expert import expert_chunk
+
+    return expert_chunk(env.unwrapped, steps)
 
 
 def run_episodes(

@@ -66,6 +66,12 @@ class SimplerConfig:
     terminate_on_success: bool = True  # end the episode on the first successful step
     overlay: bool = True  # the real background overlay (visual matching); False renders the bare scene
     render_observations: bool = True  # False skips the camera (fast scripted statistics; "image" all zeros)
+    # rebuild the ManiSkill scene at every reset (about 0.25 s here): SIMPLER settles the new episode's objects with
+    # the robot where the last episode left it, and PhysX keeps contact state across resets, so without it an
+    # episode departs by millimetres to centimetres with whatever the env ran before (a paired comparison would
+    # depend on which worker ran which rollout; even a just-built scene's first episode differs from a rebuilt
+    # one); with it an episode depends on its seed alone
+    fresh_episodes: bool = True
 
     def __post_init__(self) -> None:
         if not 16 <= self.image_size <= 1024:
@@ -116,6 +122,17 @@ def _rpy_to_axangle(rpy: np.ndarray) -> np.ndarray:
 
     axis, angle = euler2axangle(*rpy, "sxyz")
     return np.asarray(axis) * angle
+
+
+def _copy(x: Any) -> Any:
+    """A deep copy of nested dicts of tensors / arrays (ManiSkill's state dicts), sharing no storage."""
+    if isinstance(x, dict):
+        return {k: _copy(v) for k, v in x.items()}
+    if hasattr(x, "clone"):
+        return x.clone()
+    if isinstance(x, np.ndarray):
+        return x.copy()
+    return x
 
 
 def _np(x: Any) -> np.ndarray:
@@ -196,19 +213,17 @@ class SimplerEnv(gym.Env):
             self.episode_id = int(seed) % self.num_configs
         else:
             self.episode_id = int(self.np_random.integers(self.num_configs))
-        obs, info = self.ms.reset(seed=seed, options={"episode_id": self.episode_id})
+        ms_options: dict[str, Any] = {"episode_id": self.episode_id}
+        if self.config.fresh_episodes:
+            ms_options["reconfigure"] = True
+        obs, info = self.ms.reset(seed=seed, options=ms_options)
         self._steps = 0
         self._success = bool(_np(info.get("success", False)).reshape(-1)[0]) if "success" in info else False
         return self._observation(obs), self._info(info)
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        a = self._validate(action)
         cfg = self.config
-        dpos = np.clip(a[0:3], -cfg.max_delta_pos, cfg.max_delta_pos)
-        drot = np.clip(a[3:6], -cfg.max_delta_rot, cfg.max_delta_rot)
-        gripper = 1.0 if a[6] >= 0.5 else -1.0
-        ms_action = np.concatenate([dpos, _rpy_to_axangle(drot), [gripper]]).astype(np.float32)
-        obs, _, _, _, info = self.ms.step(ms_action)
+        obs, _, _, _, info = self.ms.step(self._ms_action(action))
         self._steps += 1
         self._success = bool(_np(info["success"]).reshape(-1)[0])
         terminated = self._success and cfg.terminate_on_success
@@ -220,6 +235,47 @@ class SimplerEnv(gym.Env):
 
     def close(self) -> None:
         self.ms.close()
+
+    # ---- snapshot / restore (privileged: the oracle row's imagined expert chunk) ----
+    def snapshot(self) -> dict[str, Any]:
+        """What the next step depends on, copied: ManiSkill's sim state (actor and articulation poses and
+        velocities, joint positions), the arm controller's accumulated target pose, ManiSkill's step counter,
+        SIMPLER's grasp counter and episode stats, and this wrapper's own step count, success and frame."""
+        b = self.base
+        state = b.get_state_dict()  # includes "controller": {"arm": {"target_pose": ...}}
+        return {
+            "state": _copy(state),
+            "elapsed": _copy(b._elapsed_steps),
+            "consecutive_grasp": _copy(getattr(b, "consecutive_grasp", None)),
+            "episode_stats": _copy(getattr(b, "episode_stats", None)),
+            "wrapper": (self._steps, self._success, None if self._frame is None else self._frame.copy()),
+        }
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Set the env to a `snapshot()` (of this env or another of the same task; the snapshot stays reusable).
+
+        Poses, velocities, joint positions and controller targets come back exactly; PhysX's contact warm-start
+        state does not, so a restored env in contact can drift from the original by a fraction of a millimetre per
+        step (`imagine_simpler_chunk` therefore looks ahead in a separate env)."""
+        b = self.base
+        state = _copy(snap["state"])
+        controller = state.pop("controller", None)
+        b.set_state_dict(state)
+        if controller:  # ManiSkill's set_state_dict leaves the controller alone
+            b.agent.set_controller_state(controller)
+        b._elapsed_steps = _copy(snap["elapsed"])
+        if snap["consecutive_grasp"] is not None:
+            b.consecutive_grasp = _copy(snap["consecutive_grasp"])
+        if snap["episode_stats"] is not None:
+            b.episode_stats = _copy(snap["episode_stats"])
+        steps, success, frame = snap["wrapper"]
+        self._steps, self._success = steps, success
+        self._frame = None if frame is None else frame.copy()
+
+    def step_unobserved(self, action: Any) -> None:
+        """Advance the physics by one action without rendering, evaluating success or counting the step: the
+        scripted expert's look-ahead between `snapshot()` and `restore()` (it reads poses and contacts only)."""
+        self.base._step_action(self._ms_action(action))
 
     # ---- privileged state (scripted expert, data labels, tests) ----
     @property
@@ -339,9 +395,9 @@ class SimplerEnv(gym.Env):
 
         return np.asarray(v, np.float64) @ quat2mat(_np(self.base.agent.robot.pose.q).reshape(4))
 
-    def obstacle_top(self) -> float:
-        """Highest point (base frame z, m) of every object and fixture in the scene (the sink, in its setting)."""
-        tops = [self.object_top(m) for m in self.task.objects]
+    def obstacle_top(self, exclude: str = "") -> float:
+        """Highest point (base frame z, m) of every object (but `exclude`) and fixture (the sink, in its setting)."""
+        tops = [self.object_top(m) for m in self.task.objects if m != exclude]
         if self.task.setting == "sink":
             tops.append(float(_np(self.base.sink.pose.p).reshape(3)[2]) + 0.115)  # SIMPLER's sink box is 11.5 cm high
         return max(tops) - self.base_height
@@ -354,6 +410,15 @@ class SimplerEnv(gym.Env):
         return bool(_np(self.base.agent.is_grasping(self.base.objs[model])).reshape(-1)[0])
 
     # ---- internals ----
+    def _ms_action(self, action: Any) -> np.ndarray:
+        """Our 7-D Bridge action -> the (Δxyz, axis-angle, ±1 gripper) action SIMPLER's controller takes."""
+        a = self._validate(action)
+        cfg = self.config
+        dpos = np.clip(a[0:3], -cfg.max_delta_pos, cfg.max_delta_pos)
+        drot = np.clip(a[3:6], -cfg.max_delta_rot, cfg.max_delta_rot)
+        gripper = 1.0 if a[6] >= 0.5 else -1.0
+        return np.concatenate([dpos, _rpy_to_axangle(drot), [gripper]]).astype(np.float32)
+
     def _observation(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
         s = self.config.image_size
         if self.config.render_observations:

@@ -64,6 +64,40 @@ class SimplerExpert:
         self._count = 0
         self._carry_z = 0.0
 
+    def resume(self, env: Any) -> None:
+        """Infer the phase from the env's current state, so a fresh expert takes over mid-episode.
+
+        Holding the source: LOWER when the hand is over the receiver at or below the carry height, CARRY when it
+        is up at the carry height, else LIFT (carry height computed for this scene and grip). Not holding it:
+        RETREAT once SIMPLER counts the task done; DESCEND when the open gripper is over the source, turned to its
+        grasp heading and within the hover height; else APPROACH (which opens a closed gripper). The phases the
+        expert passes in a few steps (CLOSE, RELEASE) are never inferred.
+        """
+        e: SimplerEnv = env.unwrapped if not isinstance(env, SimplerEnv) else env
+        task = e.task
+        self.reset()
+        hand = e.ee_pose()[0]
+        src = e.to_base(e.object_pose(task.source)[0][None])[0]
+        src_bottom, src_top = (z - e.base_height for z in e.object_z_range(task.source))
+        if e.is_grasped(task.source):
+            tgt = e.to_base(e.object_pose(task.target)[0][None])[0]
+            tgt_top = e.object_top(task.target) - e.base_height
+            # as computed at the grasp, when the source still stood on the table (z = 0 in the base frame)
+            resting_top = max(e.obstacle_top(exclude=task.source), src_top - src_bottom)
+            self._carry_z = max(resting_top, tgt_top) + CLEARANCE + (hand[2] - src_bottom)
+            if _near(hand[:2], tgt[:2], REACHED) and hand[2] <= self._carry_z + REACHED:
+                self.phase = Phase.LOWER
+            elif hand[2] >= self._carry_z - 2 * REACHED:
+                self.phase = Phase.CARRY
+            else:
+                self.phase = Phase.LIFT
+        elif e.success:
+            self.phase = Phase.RETREAT
+        elif e.gripper_opening() >= 0.5 and _near(hand[:2], src[:2], 2 * REACHED) and hand[2] < src_top + HOVER:
+            goal_yaw, period = self._finger_goal(e, task)
+            if abs(heading_error(goal_yaw, e.finger_axis_yaw(), period)) < YAW_REACHED:
+                self.phase = Phase.DESCEND
+
     def act(self, env: Any) -> np.ndarray:
         e: SimplerEnv = env.unwrapped if not isinstance(env, SimplerEnv) else env
         task = e.task
@@ -154,6 +188,48 @@ class SimplerExpert:
             a[0:3] = np.clip(a[0:3] + self._rng.normal(0.0, self.noise * scale, 3), -cfg.max_delta_pos, cfg.max_delta_pos)
         a[6] = gripper
         return a.astype(np.float32)
+
+
+def imagine_simpler_chunk(env: Any, steps: int) -> np.ndarray:
+    """(steps, 7) float32: what a fresh noise-free expert would do from the env's current state.
+
+    The SIMPLER counterpart of `cover.sim.expert.imagine_chunk` (the privileged reference of the diagnostic
+    oracle row). The look-ahead runs in a *shadow* env of the same task (one per process and task, built on first
+    use, never rendered) that is given the env's state (`SimplerEnv.snapshot` / `restore`): the expert takes over
+    there mid-episode (`SimplerExpert.resume`), its first `steps` - 1 actions are simulated
+    (`SimplerEnv.step_unobserved`; the last one is only decided). The env itself is only read, so the rollout is
+    bit for bit the one it would be without the call; restoring the env in place would not be, since PhysX keeps
+    contact warm-start state that a state dict does not carry.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    e: SimplerEnv = env.unwrapped if not isinstance(env, SimplerEnv) else env
+    shadow = _shadow(e)
+    shadow.restore(e.snapshot())
+    expert = SimplerExpert()
+    expert.resume(shadow)
+    actions = np.zeros((steps, 7), np.float32)
+    for t in range(steps):
+        actions[t] = expert.act(shadow)
+        if t < steps - 1:
+            shadow.step_unobserved(actions[t])
+    return actions
+
+
+_SHADOWS: dict[tuple[str, SimplerConfig], SimplerEnv] = {}
+
+
+def _shadow(env: SimplerEnv) -> SimplerEnv:
+    """The process's look-ahead env for `env`'s task and config (built and reset once)."""
+    from dataclasses import replace
+
+    cfg = replace(env.config, render_observations=False)
+    key = (env.task.id, cfg)
+    if key not in _SHADOWS:
+        shadow = SimplerEnv(env.task, cfg)
+        shadow.reset(seed=0)
+        _SHADOWS[key] = shadow
+    return _SHADOWS[key]
 
 
 def _near(a: np.ndarray, b: np.ndarray, tol: float) -> bool:
