@@ -223,3 +223,44 @@ def test_driven_windows_take_the_history_from_what_ran_and_the_chunk_from_the_ex
     assert EXECUTED_KEY not in read_meta(plain.root).features
     with pytest.raises(FileNotFoundError, match="driver policy"):
         generate_dataset(tmp_path / "d", 1, driver=tmp_path / "missing")
+
+
+def test_in_order_keeps_job_order_and_bounds_what_is_in_flight():
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from cover.data.generate import in_order
+
+    submitted, lock = [], threading.Lock()
+
+    def job(k: int) -> int:
+        time.sleep(0.02 * (k % 3 == 0))  # later jobs often finish first
+        return k * k
+
+    def jobs():
+        for k in range(100):
+            with lock:
+                submitted.append(k)
+            yield k
+
+    with ThreadPoolExecutor(4) as ex:
+        got = []
+        for r in in_order(ex, job, jobs(), window=3):
+            got.append(r)
+            if len(got) == 10:
+                break
+    assert got == [k * k for k in range(10)]
+    assert len(submitted) <= 10 + 3, f"{len(submitted)} jobs submitted for 10 results with a window of 3"
+    with pytest.raises(ValueError, match="window must be >= 1"):
+        next(in_order(ex, job, jobs(), window=0))
+
+
+def test_two_workers_write_the_single_worker_dataset_and_return(tmp_path):
+    """Worker processes that are still rolling when enough episodes are in must not hang the writer (a pool
+    terminated them midway through sending an episode), and the dataset does not depend on `workers`."""
+    one = generate_dataset(tmp_path / "one", episodes=3, seed=4, image_size=32)
+    two = generate_dataset(tmp_path / "two", episodes=3, seed=4, image_size=32, workers=2)
+    a, b = (load_windows(s.root, history=6, chunk=4) for s in (one, two))
+    assert (two.episodes, two.frames) == (one.episodes, one.frames)
+    assert np.array_equal(a.images, b.images) and np.array_equal(a.chunks, b.chunks)

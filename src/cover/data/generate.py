@@ -16,7 +16,9 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import time
-from collections.abc import Callable, Iterator
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -259,6 +261,20 @@ def _jobs(
         i += 1
 
 
+def in_order(executor: Executor, fn: Callable[[Any], Any], jobs: Iterable[Any], window: int) -> Iterator[Any]:
+    """`fn` over `jobs` on `executor`, results in job order (as `map`), with at most `window` jobs submitted and
+    unfinished at a time: a consumer that stops early leaves only those to finish."""
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    pending: deque[Future[Any]] = deque()
+    for job in jobs:
+        pending.append(executor.submit(fn, job))
+        if len(pending) >= window:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
+
+
 def generate_dataset(
     out: str | Path,
     episodes: int,
@@ -326,7 +342,9 @@ def generate_dataset(
     attempts = 0
     robot = "simpler_widowx250s" if suite == "simpler" else "cover_tabletop_widowx"
     writer = LeRobotWriter(out, CONTROL_HZ, features, robot_type=robot, split=split, overwrite=overwrite)
-    pool = mp.get_context("spawn").Pool(workers) if workers > 1 else None
+    # not multiprocessing.Pool: its terminate() kills workers that may be midway through sending an episode back,
+    # and its result thread then waits forever for the rest of that message (the demo hung there)
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
     try:
         if suite == "simpler":
             from cover.sim.simpler.data import simpler_jobs, simpler_rollout
@@ -337,7 +355,7 @@ def generate_dataset(
                          str(driver) if driver is not None else "", driver_share if driver is not None else 0.0)
             roll = rollout
         bounded = (next(jobs) for _ in range(max_attempts))
-        results = pool.imap(roll, bounded, chunksize=1) if pool else map(roll, bounded)
+        results = in_order(pool, roll, bounded, window=2 * workers) if pool else map(roll, bounded)
         for result in results:
             attempts += 1
             if result is None:
@@ -374,9 +392,8 @@ def generate_dataset(
         writer.abort()
         raise
     finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+        if pool is not None:  # jobs not yet started are dropped; the few in flight finish and are discarded
+            pool.shutdown(wait=True, cancel_futures=True)
     seconds = time.perf_counter() - t0
     logger.info("generated %d episodes (%d frames) in %.1fs", episodes, frames, seconds)
     return GenerateSummary(str(root), episodes, frames, attempts, seconds, frames / seconds, episodes / seconds)
