@@ -55,3 +55,12 @@ def test_cpu_presets_train_a_step_as_configured(tmp_path, name):
     assert len(getattr(model, "heads", [model])) == cfg.ensemble and model.config.width == cfg.verifier.width
     assert result.val_top1 is not None
 
+
+
+def test_cli_history_dropout_reaches_the_train_config_and_is_range_checked(tmp_path):
+    from cover.training.cli import TrainVerifierArgs, _config
+
+    assert _config(TrainVerifierArgs(out=tmp_path)).history_dropout == 0.0  # the paper's recipe by default
+    assert _config(TrainVerifierArgs(out=tmp_path, history_dropout=1.0)).history_dropout == 1.0
+    with pytest.raises(ValueError, match="history_dropout must be in"):
+        _config(TrainVerifierArgs(out=tmp_path, history_dropout=1.5))

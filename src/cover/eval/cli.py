@@ -43,6 +43,7 @@ class ClosedLoopArgs:
     workers: int = 2  # processes, one torch thread each
     videos_per_cell: int = 1  # videos saved per (row, task)
     max_chunks: int = 0  # cap on chunk decisions per episode; 0 = the environment's time limit
+    verifier: str = ""  # a verifier folder to deploy instead of the manifest's (same policies, layouts and seeds)
 
 
 def closed_loop(argv: list[str]) -> None:
@@ -59,9 +60,15 @@ def closed_loop(argv: list[str]) -> None:
         from cover.eval.agents import load_instruction_file
 
         total *= max(len(v) for v in load_instruction_file(args.instructions).values())
+    manifest = load_manifest(args.artifacts)
+    if args.verifier:
+        if not (Path(args.verifier) / "config.json").is_file():
+            raise SystemExit(f"--verifier {args.verifier}: not a verifier folder (no config.json); pass the "
+                             "'verifier' folder that `cover train verifier --out DIR` writes under DIR")
+        manifest = {**manifest, "verifier": {**manifest.get("verifier", {}), "dir": args.verifier}}
     with tqdm(total=total, desc="closed loop", unit="episode") as bar:
         results = closed_loop_from_manifest(
-            load_manifest(args.artifacts), cfg, args.out, args.instructions or None,
+            manifest, cfg, args.out, args.instructions or None,
             args.num_rephrases, args.num_samples, progress=bar.update,
         )
     print(closed_loop_markdown(results))

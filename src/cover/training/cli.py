@@ -50,13 +50,14 @@ class TrainVerifierArgs:
     device: Literal["auto", "cpu", "cuda"] | None = None  # training device
     tensorboard: bool | None = None  # TensorBoard scalars under --out/tensorboard
     num_threads: int | None = None  # torch CPU threads (1 avoids stalls on a shared CPU)
+    history_dropout: float | None = None  # share of pairs trained with the action history masked (1 = never a history)
 
 
 def _config(args: TrainVerifierArgs):
     from cover.training.config import TrainConfig
 
     fields = ("ensemble", "steps", "batch_size", "micro_batch_size", "lr", "mode", "loss", "max_rephrases",
-              "seed", "resume", "device", "tensorboard", "ensemble_combine")  # fmt: skip
+              "seed", "resume", "device", "tensorboard", "ensemble_combine", "history_dropout")  # fmt: skip
     overrides = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
     cfg = TrainConfig.preset(args.preset, negatives=args.negatives, **overrides)
     towers = {k: v for k, v in (("image_weights", args.image_weights), ("image_size", args.image_size)) if v is not None}
