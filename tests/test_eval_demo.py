@@ -1,4 +1,5 @@
-"""The demo end to end (smoke preset): every stage runs and the report's closed-loop table is complete."""
+"""The demo end to end (smoke preset: every stage runs and the report's closed-loop table is complete) and the quick
+preset's bit-for-bit reproducibility."""
 
 import json
 import os
@@ -47,11 +48,6 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())
     assert set(scaling["fits_k"]) == {"repeated", "gaussian", "rephrase", "hybrid"}
 
-    # the same seed (and thread count) again: bit-identical weights and the same results
-    out2 = tmp_path / "demo_again"
-    main(["--preset", "smoke", "--out", str(out2)])
-    _assert_same_run(out, out2)
-
     # `cover eval closed-loop --instructions FILE` on the demo's checkpoints, CoVer with offline rephrases
     from cover.eval.cli import closed_loop
 
@@ -66,6 +62,29 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     res = json.loads((cl_out / "results.json").read_text())
     assert set(res["rows"]) == {"base+cover"} and "carrot_on_plate" in res["rows"]["base+cover"]["tasks"]
     assert "base+cover" in capsys.readouterr().out
+
+    # --verifier deploys another verifier on the same checkpoints and layouts: perturbed weights, other scores
+    import torch
+
+    from cover.ensemble import load_verifier
+    from cover.eval.closed_loop import load_episodes
+
+    other = load_verifier(out / "verifier" / "verifier")
+    with torch.no_grad():
+        for param in other.parameters():
+            param.add_(0.05 * torch.randn_like(param))
+    other.save_pretrained(tmp_path / "other_verifier")
+    cl_args = [
+        "--artifacts", str(out), "--instructions", str(ins), "--rows", "base+cover", "--tasks", "carrot_on_plate",
+        "--episodes", "1", "--seeds", "0", "--max-chunks", "2", "--workers", "0", "--num-rephrases", "3",
+        "--num-samples", "2", "--videos-per-cell", "0",
+    ]
+    closed_loop([*cl_args, "--out", str(tmp_path / "cl_other"), "--verifier", str(tmp_path / "other_verifier")])
+    before = load_episodes(cl_out / "episodes.jsonl")[0].scores
+    after = load_episodes(tmp_path / "cl_other" / "episodes.jsonl")[0].scores
+    assert before and after and before != after, (before, after)
+    with pytest.raises(SystemExit, match="not a verifier folder"):
+        closed_loop([*cl_args, "--out", str(tmp_path / "cl_bad"), "--verifier", str(tmp_path)])
 
     assert "## Base policies" in report and "| base |" in report.split("## Base policies")[1]
 
@@ -106,6 +125,18 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
 
 def _weights(folder):
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("model.safetensors"))}
+
+
+def test_quick_preset_twice_with_the_same_seed_is_bit_identical(tmp_path):
+    """`make demo-quick` (about 90 s here) twice with the same seed and thread count: identical policy and
+    verifier weights, per-episode closed-loop results, offline, scaling and compute JSON."""
+    from cover.eval.demo import main
+
+    a, b = tmp_path / "quick", tmp_path / "quick_again"
+    main(["--preset", "quick", "--out", str(a)])
+    main(["--preset", "quick", "--out", str(b)])
+    assert json.loads((a / "manifest.json").read_text())["preset"] == "quick"
+    _assert_same_run(a, b)
 
 
 def _assert_same_run(a, b):
