@@ -227,7 +227,12 @@ def override(negatives: Any, pairs: list[str]) -> Any:
 
 def policy_samples(policy: Any, train: Any, bank: Any, args: argparse.Namespace, rephrased: int, out: Path) -> np.ndarray:
     """The base policy's samples at the training windows (`rephrased` of them under bank rephrases), cached."""
-    path = out / f"policy_samples_{args.policy_samples}_r{rephrased}.npy"
+    # keyed by what decides the training windows (split seed, extra data): a cached file of the right shape from
+    # another split would otherwise be taken for this one
+    import hashlib
+
+    extra = "_" + hashlib.sha256("\n".join(args.extra_data).encode()).hexdigest()[:8] if args.extra_data else ""
+    path = out / f"policy_samples_{args.policy_samples}_r{rephrased}_seed{args.seed}{extra}.npy"
     if path.is_file() and np.load(path, mmap_mode="r").shape[:2] == (len(train), args.policy_samples):
         return np.load(path)
     samples = sample_policy_chunks(
