@@ -21,8 +21,11 @@ is resized to `image_size` squared, as Bridge policies resize theirs.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -124,6 +127,23 @@ def _rpy_to_axangle(rpy: np.ndarray) -> np.ndarray:
     return np.asarray(axis) * angle
 
 
+@contextlib.contextmanager
+def _quiet_rebuild(active: bool) -> Iterator[None]:
+    """Silence ManiSkill's build-time warnings (actor builders without an initial pose, which SIMPLER's scenes
+    set right after) for a scene rebuilt at reset: they were printed once when the env was built."""
+    if not active:
+        yield
+        return
+    from mani_skill.utils.logging_utils import logger
+
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def _copy(x: Any) -> Any:
     """A deep copy of nested dicts of tensors / arrays (ManiSkill's state dicts), sharing no storage."""
     if isinstance(x, dict):
@@ -216,7 +236,8 @@ class SimplerEnv(gym.Env):
         ms_options: dict[str, Any] = {"episode_id": self.episode_id}
         if self.config.fresh_episodes:
             ms_options["reconfigure"] = True
-        obs, info = self.ms.reset(seed=seed, options=ms_options)
+        with _quiet_rebuild(self.config.fresh_episodes):
+            obs, info = self.ms.reset(seed=seed, options=ms_options)
         self._steps = 0
         self._success = bool(_np(info.get("success", False)).reshape(-1)[0]) if "success" in info else False
         return self._observation(obs), self._info(info)
