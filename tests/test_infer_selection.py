@@ -107,6 +107,16 @@ def test_committed_selection_keeps_the_first_decisions_rephrase():
         select_committed(later, 3)
 
 
+def test_committed_selection_with_a_margin_leaves_the_instruction_only_when_clearly_better():
+    # as in the margin test below: row 1 is 0.05 above row 0, 0.61 standard errors of the difference
+    near = torch.tensor([[0.4, 0.5, 0.6], [0.45, 0.55, 0.65]])
+    assert select_committed(near, None, margin=1.645) == (0, 2)  # kept the user's instruction ...
+    assert select_committed(near, 0, margin=1.645) == (0, 2)  # ... and later decisions stay on row 0
+    assert select_committed(near, None, margin=0.0) == (1, 2)  # margin 0: Alg. 2's first decision
+    far = torch.tensor([[0.4, 0.5, 0.6], [0.9, 1.0, 1.1]])
+    assert select_committed(far, None, margin=1.645) == (1, 2)
+
+
 def test_margin_leaves_the_instruction_only_for_a_clearly_better_rephrase():
     # Row 1's mean beats row 0's by 0.05. Within-row deviations are (-0.1, 0, +0.1) in both rows, so the pooled
     # sigma = sqrt(4 * 0.01 / (2 * 2)) = 0.1 and the standard error of the difference is 0.1 * sqrt(2 / 3) = 0.0816.

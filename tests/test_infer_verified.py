@@ -567,7 +567,8 @@ def test_rephrase_margin_keeps_the_instruction_unless_a_rephrase_is_clearly_bett
 def test_rephrase_rules_are_validated():
     with pytest.raises(ValueError, match="rephrase_margin must be >= 0"):
         VerifyConfig(rephrase_margin=-0.5)
-    with pytest.raises(ValueError, match="set only one of them"):
+    with pytest.raises(ValueError, match="rephrase_memory is its own rephrase rule"):
         VerifyConfig(rephrase_margin=1.0, rephrase_memory=True)
-    with pytest.raises(ValueError, match="set only one of them"):
+    with pytest.raises(ValueError, match="rephrase_memory is its own rephrase rule"):
         VerifyConfig(rephrase_commit=True, rephrase_memory=True)
+    assert VerifyConfig(rephrase_commit=True, rephrase_margin=1.645).rephrase_margin == 1.645  # these two combine

@@ -84,7 +84,7 @@ class VerifyConfig:
     # choose only among that rephrase's M samples (`select_committed`)
     rephrase_commit: bool = False
     # mode "cover": leave the user's instruction (row 0) only for a rephrase whose mean score is z standard
-    # errors above it (`select_margin`); 0 = Alg. 2
+    # errors above it (`select_margin`); 0 = Alg. 2. With rephrase_commit, the rule of the first decision
     rephrase_margin: float = 0.0
     # what the candidates are scored against: "instruction" = the user's l' (paper §3.3); "rephrases" = the mean
     # context of all K phrasings (l' and its rephrases), a prompt ensemble over the same image
@@ -114,9 +114,10 @@ class VerifyConfig:
             raise ValueError(f"action_history must be one of {ACTION_HISTORIES}, got {self.action_history!r}")
         if not self.rephrase_margin >= 0:
             raise ValueError(f"rephrase_margin must be >= 0 (a z-score; 0 = Alg. 2), got {self.rephrase_margin!r}")
-        if sum((self.rephrase_margin > 0, self.rephrase_memory, self.rephrase_commit)) > 1:
+        if self.rephrase_memory and (self.rephrase_margin > 0 or self.rephrase_commit):
             raise ValueError(
-                "rephrase_margin, rephrase_memory and rephrase_commit are three rephrase rules; set only one of them"
+                "rephrase_memory is its own rephrase rule: it does not combine with rephrase_margin or "
+                "rephrase_commit (those two combine: the margin rule picks the rephrase that is then kept)"
             )
         if not -1 <= self.rephrase_index < self.num_rephrases:
             raise ValueError(f"rephrase_index must be -1 (random) or in [0, {self.num_rephrases}), got {self.rephrase_index}")
@@ -515,7 +516,7 @@ class VerifiedPolicy:
             k, j, self._rephrase_totals = select_accumulated(grid, self._rephrase_totals)
             return k, j
         if self.config.rephrase_commit:
-            k, j = select_committed(grid, self._committed)
+            k, j = select_committed(grid, self._committed, self.config.rephrase_margin)
             self._committed = k
             return k, j
         if self.config.rephrase_margin > 0:
