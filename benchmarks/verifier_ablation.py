@@ -13,7 +13,8 @@ For every row: held-out top-1 @ 64 on unseen layouts (templates, and held-out ph
 pool (true chunk vs counterfactual, time-shifted, policy-sample chunks), the gap closure G at 16 policy
 candidates (all three at expert windows), G of Alg. 2 at the base policy's own closed-loop states with the
 executed history and with it masked (`cover.eval.visited`, collected once per --out folder), and with
---closed-loop-episodes the paired closed-loop success of base and base + CoVer.
+--closed-loop-episodes the paired closed-loop success of base and base + CoVer (or of --closed-loop-rows, e.g.
+base base+cover_nohist base+cover_commit).
 
     .venv/bin/python benchmarks/verifier_ablation.py --demo artifacts/demo --out artifacts/ablation \
         [--rows paper +tower +negatives] [--steps 600] [--closed-loop-episodes 10]
