@@ -11,7 +11,8 @@ picklable factories so fakes can stand in for the simulator and the checkpoints 
 
 An agent with a positive `privileged_reference_steps` (the *diagnostic* oracle row) gets, before each
 `infer`, the scripted expert's chunk of that many steps from the simulator state (`reference_chunk`: the embedded
-suite's `cover.sim.expert.expert_chunk` or SIMPLER's `cover.sim.simpler.expert.imagine_simpler_chunk`) under `cover.inference.verified.EXPERT_CHUNK_KEY`; no other agent sees privileged state.
+suite's `cover.sim.expert.expert_chunk` or SIMPLER's `cover.sim.simpler.expert.imagine_simpler_chunk`) under
+`cover.inference.verified.EXPERT_CHUNK_KEY`; no other agent sees privileged state.
 """
 
 from __future__ import annotations

@@ -60,7 +60,8 @@ def select_accumulated(scores: torch.Tensor, totals: torch.Tensor | None) -> tup
 def select_committed(scores: torch.Tensor, committed: int | None, margin: float = 0.0) -> tuple[int, int]:
     """Hierarchical selection whose rephrase is chosen once per episode: at the first decision (`committed` None)
     exactly `select_hierarchical` (with `margin` > 0, `select_margin`: the user's instruction unless a rephrase is
-    clearly better); afterwards k* = `committed` and j* = argmax_j s_{k*,j}. scores (K, M) -> (k*, j*). The first decision is the only one whose action history is empty, as in most of the verifier's
+    clearly better); afterwards k* = `committed` and j* = argmax_j s_{k*,j}. scores (K, M) -> (k*, j*). The first
+    decision is the only one whose action history is empty, as in most of the verifier's
     training windows at an episode's start; later ones carry the policy's own history, on which the verifier
     ranks by how smoothly a chunk continues it (docs/results.md, "The action history")."""
     grid = _as_grid(scores)

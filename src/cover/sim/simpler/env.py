@@ -276,8 +276,9 @@ class SimplerEnv(gym.Env):
         """Set the env to a `snapshot()` (of this env or another of the same task; the snapshot stays reusable).
 
         Poses, velocities, joint positions and controller targets come back exactly; PhysX's contact warm-start
-        state does not, so a restored env in contact can drift from the original by a fraction of a millimetre per
-        step (`imagine_simpler_chunk` therefore looks ahead in a separate env)."""
+        state does not, so a restored env in contact departs from the original within a step (an object's angular
+        velocity 0.26 vs 1.37 rad/s after one step of a grasp); `imagine_simpler_chunk` looks ahead in a separate
+        env instead."""
         b = self.base
         state = _copy(snap["state"])
         controller = state.pop("controller", None)
@@ -295,7 +296,7 @@ class SimplerEnv(gym.Env):
 
     def step_unobserved(self, action: Any) -> None:
         """Advance the physics by one action without rendering, evaluating success or counting the step: the
-        scripted expert's look-ahead between `snapshot()` and `restore()` (it reads poses and contacts only)."""
+        scripted expert's look-ahead in a shadow env (it reads poses and contacts only)."""
         self.base._step_action(self._ms_action(action))
 
     # ---- privileged state (scripted expert, data labels, tests) ----

@@ -216,16 +216,20 @@ def imagine_simpler_chunk(env: Any, steps: int) -> np.ndarray:
     return actions
 
 
-_SHADOWS: dict[tuple[str, SimplerConfig], SimplerEnv] = {}
+_SHADOWS: dict[tuple[str, SimplerConfig], SimplerEnv] = {}  # at most one: the last task's
 
 
 def _shadow(env: SimplerEnv) -> SimplerEnv:
-    """The process's look-ahead env for `env`'s task and config (built and reset once)."""
+    """The process's look-ahead env for `env`'s task and config, built and reset on first use; the previous task's
+    is closed (the closed loop runs a worker's jobs task by task, so memory stays flat)."""
     from dataclasses import replace
 
     cfg = replace(env.config, render_observations=False)
     key = (env.task.id, cfg)
     if key not in _SHADOWS:
+        for old in _SHADOWS.values():
+            old.close()
+        _SHADOWS.clear()
         shadow = SimplerEnv(env.task, cfg)
         shadow.reset(seed=0)
         _SHADOWS[key] = shadow
