@@ -122,7 +122,8 @@ def _expert_states(env, seed: int, steps: int, imagine: int = 0) -> np.ndarray:
 def test_an_episode_depends_on_its_seed_not_on_the_episodes_before(asset_root):
     """SIMPLER settles a new episode's objects with the robot where the last episode left it and PhysX keeps
     contact state across resets: spoon config 4 played after config 3 departed from the same config played first
-    (by 3 cm, or by two steps to success, in separate runs). With a fresh scene per episode the two are identical."""
+    (by up to 0.03 in the state vector, or by two steps to success, in separate runs). With a fresh scene per
+    episode the two are identical."""
     from cover.sim.simpler.env import SimplerEnv
     from cover.sim.simpler.expert import SimplerExpert
 
