@@ -62,9 +62,13 @@ def closed_loop(argv: list[str]) -> None:
         total *= max(len(v) for v in load_instruction_file(args.instructions).values())
     manifest = load_manifest(args.artifacts)
     if args.verifier:
-        if not (Path(args.verifier) / "config.json").is_file():
-            raise SystemExit(f"--verifier {args.verifier}: not a verifier folder (no config.json); pass the "
-                             "'verifier' folder that `cover train verifier --out DIR` writes under DIR")
+        from cover.verifier import CheckpointError, read_checkpoint_meta
+
+        try:
+            read_checkpoint_meta(args.verifier)
+        except CheckpointError as e:
+            raise SystemExit(f"--verifier {args.verifier}: not a verifier folder ({e}); pass the 'verifier' folder "
+                             "that `cover train verifier --out DIR` writes under DIR") from None
         manifest = {**manifest, "verifier": {**manifest.get("verifier", {}), "dir": args.verifier}}
     with tqdm(total=total, desc="closed loop", unit="episode") as bar:
         results = closed_loop_from_manifest(

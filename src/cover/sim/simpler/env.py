@@ -22,6 +22,7 @@ is resized to `image_size` squared, as Bridge policies resize theirs.
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import math
 import os
@@ -144,17 +145,6 @@ def _quiet_rebuild(active: bool) -> Iterator[None]:
         logger.setLevel(level)
 
 
-def _copy(x: Any) -> Any:
-    """A deep copy of nested dicts of tensors / arrays (ManiSkill's state dicts), sharing no storage."""
-    if isinstance(x, dict):
-        return {k: _copy(v) for k, v in x.items()}
-    if hasattr(x, "clone"):
-        return x.clone()
-    if isinstance(x, np.ndarray):
-        return x.copy()
-    return x
-
-
 def _np(x: Any) -> np.ndarray:
     return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
 
@@ -265,11 +255,11 @@ class SimplerEnv(gym.Env):
         b = self.base
         state = b.get_state_dict()  # includes "controller": {"arm": {"target_pose": ...}}
         return {
-            "state": _copy(state),
-            "elapsed": _copy(b._elapsed_steps),
-            "consecutive_grasp": _copy(getattr(b, "consecutive_grasp", None)),
-            "episode_stats": _copy(getattr(b, "episode_stats", None)),
-            "wrapper": (self._steps, self._success, None if self._frame is None else self._frame.copy()),
+            "state": copy.deepcopy(state),
+            "elapsed": copy.deepcopy(b._elapsed_steps),
+            "consecutive_grasp": copy.deepcopy(getattr(b, "consecutive_grasp", None)),
+            "episode_stats": copy.deepcopy(getattr(b, "episode_stats", None)),
+            "wrapper": copy.deepcopy((self._steps, self._success, self._frame)),
         }
 
     def restore(self, snap: dict[str, Any]) -> None:
@@ -280,19 +270,17 @@ class SimplerEnv(gym.Env):
         velocity 0.26 vs 1.37 rad/s after one step of a grasp); `imagine_simpler_chunk` looks ahead in a separate
         env instead."""
         b = self.base
-        state = _copy(snap["state"])
+        state = copy.deepcopy(snap["state"])
         controller = state.pop("controller", None)
         b.set_state_dict(state)
         if controller:  # ManiSkill's set_state_dict leaves the controller alone
             b.agent.set_controller_state(controller)
-        b._elapsed_steps = _copy(snap["elapsed"])
+        b._elapsed_steps = copy.deepcopy(snap["elapsed"])
         if snap["consecutive_grasp"] is not None:
-            b.consecutive_grasp = _copy(snap["consecutive_grasp"])
+            b.consecutive_grasp = copy.deepcopy(snap["consecutive_grasp"])
         if snap["episode_stats"] is not None:
-            b.episode_stats = _copy(snap["episode_stats"])
-        steps, success, frame = snap["wrapper"]
-        self._steps, self._success = steps, success
-        self._frame = None if frame is None else frame.copy()
+            b.episode_stats = copy.deepcopy(snap["episode_stats"])
+        self._steps, self._success, self._frame = copy.deepcopy(snap["wrapper"])
 
     def step_unobserved(self, action: Any) -> None:
         """Advance the physics by one action without rendering, evaluating success or counting the step: the
