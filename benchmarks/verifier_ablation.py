@@ -103,6 +103,8 @@ def main() -> None:
                          "--driver) added to the demo's training windows before the split")
     ap.add_argument("--history-dropout", type=float, default=0.0,
                     help="every row: share of training pairs whose action history is masked (TrainConfig.history_dropout)")
+    ap.add_argument("--proprio", action="store_true",
+                    help="every row: the verifier's context also reads the proprio state (VerifierConfig.state_dim)")
     ap.add_argument("--visited-episodes", type=int, default=10,
                     help="base-policy rollouts per red-team task for the visited-state G (0 = skip)")
     ap.add_argument("--closed-loop-episodes", type=int, default=0, help="> 0: rollouts per (row, task, seed)")
@@ -115,7 +117,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     from cover.ensemble import load_verifier
-    from cover.eval.stages.verifier import split_for_verifier
+    from cover.eval.stages.verifier import split_for_verifier, with_state
     from cover.training.trainer import train_verifier
 
     manifest = load_manifest(args.demo)
@@ -149,12 +151,15 @@ def main() -> None:
         if args.rephrased is not None:
             settings["rephrased"] = args.rephrased
         settings["history_dropout"] = args.history_dropout
+        settings["proprio"] = args.proprio
         if args.set_negatives and settings["negatives"].total:
             settings["negatives"] = override(settings["negatives"], args.set_negatives)
         samples = None
         if settings["negatives"].policy:
             samples = policy_samples(policy, train, state.bank, args, settings["rephrased"], out)
         cfg = train_config(settings, args.steps, tower_dir, out / "feature_cache", args.seed)
+        if settings["proprio"]:
+            cfg = with_state(cfg, train)
         t0 = time.perf_counter()
         if name == PRIVILEGED:
             from cover.eval.privileged import PrivilegedVerifier, train_privileged
@@ -203,7 +208,9 @@ def visited_states(policy: Any, out: Path, args: argparse.Namespace) -> Any:
 
     path = out / f"visited_{args.visited_episodes}.npz"
     if path.is_file():
-        return VisitedStates.load(path)
+        kept = VisitedStates.load(path)
+        if kept.states is not None:  # files recorded before states were kept are collected again
+            return kept
     tasks = sorted(load_redteam_instructions())
     instructions, rephrases, _ = redteam_plan(tasks)
     t0 = time.perf_counter()

@@ -105,6 +105,15 @@ def test_scores_read_the_verifiers_last_c_actions_or_none():
     ver.histories.clear()
     visited_scores(ver, v, "none")
     assert all(not mask.any() and not hist.any() for hist, mask in ver.histories)
+    # a verifier that reads the proprio state gets each decision's own; a file without states is refused
+    reader = _RecordingVerifier(history=3, chunk=2)
+    reader.state_dim, seen = 2, []
+    reader.encode_context = lambda images, instructions, states: seen.append(states) or torch.ones(1, 1)
+    with pytest.raises(ValueError, match="has none .recorded before states were kept"):
+        visited_scores(reader, v)
+    v.states = np.arange(6, dtype=np.float32).reshape(3, 2)
+    visited_scores(reader, v)
+    np.testing.assert_array_equal(torch.cat(seen).numpy(), v.states)
     with pytest.raises(ValueError, match="only 5 were recorded"):
         visited_scores(_RecordingVerifier(history=6, chunk=2), v)
     with pytest.raises(ValueError, match="action_history must be one of"):
@@ -136,17 +145,20 @@ def test_collect_records_what_cover_sees_against_an_independent_replay(tmp_path)
     np.testing.assert_allclose(v.histories[1, 2:], v.candidates[0, 0])
     # replay: reset a fresh env with the same layout, the expert chunk from there gives decision 0's RMSE
     env = SimEnvFactory().make("carrot_on_plate")
-    env.reset(seed=layout_seed(0, 0))
+    first, _ = env.reset(seed=layout_seed(0, 0))
+    np.testing.assert_array_equal(v.states[0], first["state"])  # the proprio state CoVer saw
     np.testing.assert_allclose(v.references[0], expert_chunk(env.unwrapped, 4), rtol=1e-6)
     np.testing.assert_allclose(v.rmse[0], reference_rmse(torch.as_tensor(v.candidates[0]),
                                                          expert_chunk(env.unwrapped, 4)).numpy(), rtol=1e-6)
     for action in v.candidates[0, 0]:
-        env.step(action)
+        second, *_ = env.step(action)
+    np.testing.assert_array_equal(v.states[1], second["state"])
     np.testing.assert_allclose(v.rmse[1], reference_rmse(torch.as_tensor(v.candidates[1]),
                                                          expert_chunk(env.unwrapped, 4)).numpy(), rtol=1e-6)
     env.close()
     back = VisitedStates.load(v.save(tmp_path / "visited.npz"))
     np.testing.assert_array_equal(back.candidates, v.candidates)
+    np.testing.assert_array_equal(back.states, v.states)
     assert back.tasks == v.tasks and (back.num_rephrases, back.num_samples) == (2, 2)
     with pytest.raises(ValueError, match="need K = 3"):
         collect_visited(_SeededPolicy(), {"carrot_on_plate": instruction}, rephrases,

@@ -59,3 +59,17 @@ def test_cli_trains_with_same_scene_negatives_template_split_and_score_ensemble(
             "train", "verifier", "--preset", "debug", "--data", str(tmp_path / "windows.npz"), "--out",
             str(tmp_path / "out2"), "--negatives.policy", "2", "--cache-dir", str(tmp_path / "cache"),
         ])  # fmt: skip
+
+
+def test_cli_proprio_sizes_the_state_input_from_the_data(tmp_path):
+    data = make_synthetic(preset("tiny"))
+    data.save(tmp_path / "windows.npz")
+    main([
+        "train", "verifier", "--preset", "debug", "--data", str(tmp_path / "windows.npz"), "--proprio",
+        "--out", str(tmp_path / "out"), "--val-fraction", "0", "--cache-dir", str(tmp_path / "cache"),
+        "--tensorboard", "False",
+    ])  # fmt: skip
+    v = load_verifier(tmp_path / "out" / "verifier")
+    assert v.state_dim == data.states.shape[1] > 0
+    saved = json.loads((tmp_path / "out" / "train_config.json").read_text())
+    assert saved["verifier"]["state_dim"] == data.states.shape[1]

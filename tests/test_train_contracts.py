@@ -60,7 +60,7 @@ def _hand_windows(n: int = 4, history: int = 2, chunk: int = 3, dim: int = 2) ->
     history_mask = np.arange(history)[None, :] >= (np.arange(n) % (history + 1))[:, None]
     chunk_mask = np.arange(chunk)[None, :] < (chunk - np.arange(n) % chunk)[:, None]
     return WindowDataset(
-        images=images, states=np.zeros((n, 3), np.float32), histories=histories, history_mask=history_mask,
+        images=images, states=np.arange(3 * n, dtype=np.float32).reshape(n, 3), histories=histories, history_mask=history_mask,
         chunks=chunks, chunk_mask=chunk_mask, task_index=np.zeros(n, np.int64), episode=np.arange(n),
         timestep=np.zeros(n, np.int64), tasks=["push the block"],
     )  # fmt: skip
@@ -159,9 +159,10 @@ class RecordingBackbone:
 def test_context_source_gathers_cached_rows_and_instructions():
     data = _hand_windows()
     cache = _hand_cache(len(data))
-    image, image_mask, text, text_mask = ContextSource(data, torch.device("cpu"), None, cache).context(
+    image, image_mask, text, text_mask, states = ContextSource(data, torch.device("cpu"), None, cache).context(
         np.array([3, 1, 3]), ["stop", "go left", "pick it up"]
     )
+    torch.testing.assert_close(states, torch.from_numpy(data.states[[3, 1, 3]]), rtol=0, atol=0)
     offsets = 0.5 * torch.arange(6.0).reshape(1, 2, 3)
     expected_image = torch.tensor([3.0, 1.0, 3.0])[:, None, None] + offsets
     torch.testing.assert_close(image, expected_image, rtol=0, atol=0)
@@ -181,7 +182,7 @@ def test_context_source_encodes_frames_and_strings_with_the_backbone():
     data = _hand_windows()
     backbone = RecordingBackbone()
     rows = np.array([2, 0])
-    image, image_mask, text, text_mask = ContextSource(data, torch.device("cpu"), backbone, None).context(
+    image, image_mask, text, text_mask, _ = ContextSource(data, torch.device("cpu"), backbone, None).context(
         rows, ["stop", "go left"]
     )
     assert len(backbone.frames) == 1 and backbone.frames[0].dtype == torch.uint8
@@ -191,7 +192,7 @@ def test_context_source_encodes_frames_and_strings_with_the_backbone():
     # frames from the tower, instructions from the cache (end-to-end mode)
     backbone = RecordingBackbone()
     mixed = ContextSource(data, torch.device("cpu"), backbone, _hand_cache(len(data), with_images=False))
-    _, _, text, text_mask = mixed.context(rows, ["pick it up", "stop"])
+    _, _, text, text_mask, _ = mixed.context(rows, ["pick it up", "stop"])
     assert len(backbone.frames) == 1 and backbone.texts == []
     assert text[:, 0, 0].tolist() == [-2.0, -3.0] and text_mask.tolist() == [[True, True], [True, False]]
 
@@ -200,13 +201,13 @@ def test_context_source_returns_every_input_on_its_device():
     data = _hand_windows()
     rows, texts = np.array([1, 2]), ["stop", "go left"]
     cached = ContextSource(data, META, None, _hand_cache(len(data))).context(rows, texts)
-    assert [t.device for t in cached] == [META] * 4
+    assert [t.device for t in cached] == [META] * 5
     backbone = RecordingBackbone()
     mixed = ContextSource(data, META, backbone, _hand_cache(len(data), with_images=False)).context(
         rows, texts
     )
     assert backbone.frames[0].device == META  # the frames go to the device before the tower sees them
-    assert [t.device for t in mixed] == [META] * 4
+    assert [t.device for t in mixed] == [META] * 5
 
 
 # -- one training step -----------------------------------------------------------------------------------------

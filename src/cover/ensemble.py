@@ -102,13 +102,16 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
         """Boot time: compute and keep the text-tower features of these instructions."""
         self.text_cache.add(self.backbone, instructions)
 
-    def encode_context(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
-        """images (B, H, W, 3) uint8 + B instructions -> averaged f (B, D); one backbone pass for all members."""
+    def encode_context(
+        self, images: torch.Tensor, instructions: list[str], states: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """images (B, H, W, 3) uint8 + B instructions [+ states (B, S)] -> averaged f (B, D); one backbone pass
+        for all members."""
         check_images(images)
         check_batch(images.shape[0], instructions)
         image_tokens, image_mask = self.backbone.encode_images(images)
         text_tokens, text_mask = self.text_cache.lookup(self.backbone, instructions)
-        return self.encode_context_features(image_tokens, image_mask, text_tokens, text_mask)
+        return self.encode_context_features(image_tokens, image_mask, text_tokens, text_mask, states)
 
     def encode_context_features(
         self,
@@ -116,11 +119,17 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
         image_mask: torch.Tensor,
         text_tokens: torch.Tensor,
         text_mask: torch.Tensor,
+        states: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Precomputed tower features -> combined f (B, D), or (B, E·D) with combine="scores"."""
+        """Precomputed tower features [+ states (B, S)] -> combined f (B, D), or (B, E·D) with combine="scores"."""
         return combine_embeddings(
-            [h.fuse(image_tokens, image_mask, text_tokens, text_mask) for h in self.heads], self.combine
+            [h.fuse(image_tokens, image_mask, text_tokens, text_mask, states) for h in self.heads], self.combine
         )
+
+    @property
+    def state_dim(self) -> int:
+        """S the context path reads (0 = none); members share one config."""
+        return self.heads[0].state_dim
 
     # -- actions and scores ------------------------------------------------------------------------------------
     def encode_actions(

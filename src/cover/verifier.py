@@ -2,6 +2,12 @@
 fuses frozen image and text tokens into F_combined, a transformer encodes the action history + future chunk
 into A, both are L2-normalised and their cosine is the alignment score s(f, a) = <f, a>.
 
+`VerifierConfig.state_dim` > 0 adds the robot's proprio state at t (for the embedded suite: TCP pose and the
+gripper's opening) to the context path, beside the image and the instruction. The paper's verifier reads pixels
+and the action history only; this is an extension, off by default (docs/results.md, "The proprio state"): a head
+trained without the history cannot tell from a 128 px frame whether the gripper holds the object, and with the
+history it learns "the chunk continues h_t", which repeats the policy's mistakes.
+
 The context (image + instruction) and action paths are separate methods because at test time the context is
 computed while the policy samples and only `encode_actions` + `score` sit on the critical path (paper §4.5).
 """
@@ -61,11 +67,16 @@ class VerifierConfig:
     action_heads: int = 4  # attention heads of the action encoder
     dropout: float = 0.0  # dropout inside both transformers
     logit_scale_init: float = 1 / 0.07  # initial InfoNCE temperature 1/tau (CLIP), stored as its log
+    # S, proprio state size the context path reads (0 = the paper: image + instruction only); must match the
+    # dataset's `states` (the embedded suite: 7 = TCP xyz, roll/pitch/yaw, gripper opening)
+    state_dim: int = 0
 
     def __post_init__(self) -> None:
         for name in ("embed_dim", "width", "fusion_heads", "fusion_layers", "action_layers", "action_heads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"VerifierConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.state_dim < 0:
+            raise ValueError(f"VerifierConfig.state_dim must be >= 0 (0 = no proprio state), got {self.state_dim}")
         for name in ("fusion_heads", "action_heads"):
             if self.width % getattr(self, name):
                 raise ValueError(
@@ -197,8 +208,16 @@ class VerifierHead(nn.Module):
         self.fusion = nn.ModuleList(
             CrossAttentionBlock(w, config.fusion_heads, config.dropout) for _ in range(config.fusion_layers)
         )
+        # -- proprio state (an extension, `state_dim` > 0): normalised, embedded, fused beside the image --
+        self.state_dim = int(config.state_dim)
+        parts = 3
+        if self.state_dim:
+            self.state_proj = nn.Sequential(nn.Linear(self.state_dim, w), nn.GELU(), nn.Linear(w, w))
+            self.register_buffer("state_mean", torch.zeros(self.state_dim))
+            self.register_buffer("state_std", torch.ones(self.state_dim))
+            parts = 4
         self.fuse_mlp = nn.Sequential(
-            nn.LayerNorm(3 * w), nn.Linear(3 * w, w), nn.GELU(), nn.Linear(w, config.embed_dim)
+            nn.LayerNorm(parts * w), nn.Linear(parts * w, w), nn.GELU(), nn.Linear(w, config.embed_dim)
         )
         # -- action encoder over [CLS, h_{t-C..t-1}, a_{t..t+T-1}] --
         steps = spec.history + spec.chunk
@@ -249,6 +268,38 @@ class VerifierHead(nn.Module):
     def action_stats(self) -> ActionStats:
         return ActionStats(self.action_mean.cpu().numpy().copy(), self.action_std.cpu().numpy().copy())
 
+    def set_state_stats(self, stats: ActionStats) -> None:
+        """Store per-dimension mean/std (S,) of the proprio state (`ActionStats.from_actions(data.states)`)."""
+        if not self.state_dim:
+            raise ValueError("this head reads no proprio state (VerifierConfig.state_dim = 0)")
+        mean = torch.as_tensor(stats.mean, dtype=torch.float32).reshape(-1)
+        std = torch.as_tensor(stats.std, dtype=torch.float32).reshape(-1)
+        if mean.numel() != self.state_dim or std.numel() != self.state_dim:
+            raise ValueError(
+                f"state stats have dimension {mean.numel()}/{std.numel()} but the verifier expects "
+                f"S={self.state_dim} (VerifierConfig.state_dim)"
+            )
+        if not (torch.isfinite(mean).all() and torch.isfinite(std).all()) or (std <= 0).any():
+            raise ValueError("state stats must be finite with std > 0 (use ActionStats.from_actions)")
+        self.state_mean.copy_(mean)
+        self.state_std.copy_(std)
+
+    def embed_state(self, states: torch.Tensor | None, batch: int) -> torch.Tensor:
+        """states (B, S) float -> (B, W); the error names what is missing or misshapen."""
+        if states is None:
+            raise ValueError(
+                f"this verifier reads the proprio state (VerifierConfig.state_dim = {self.state_dim}); pass "
+                f"states (B, {self.state_dim}), e.g. the observation's \"observation/state\""
+            )
+        if not isinstance(states, torch.Tensor):
+            states = torch.as_tensor(states)
+        if states.ndim != 2 or states.shape != (batch, self.state_dim):
+            raise ValueError(f"states must be (B, S) = ({batch}, {self.state_dim}), got {tuple(states.shape)}")
+        states = states.to(device=self.state_mean.device, dtype=torch.float32)
+        if not torch.isfinite(states).all():
+            raise ValueError("states contain NaN or Inf values")
+        return self.state_proj((states - self.state_mean) / self.state_std)
+
     # -- context path ------------------------------------------------------------------------------------------
     def fuse(
         self,
@@ -256,8 +307,10 @@ class VerifierHead(nn.Module):
         image_mask: torch.Tensor,
         text_tokens: torch.Tensor,
         text_mask: torch.Tensor,
+        states: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """image (B,P,Di) + mask (B,P), text (B,L,Dt) + mask (B,L) -> F_combined (B, D), L2-normalised."""
+        """image (B,P,Di) + mask (B,P), text (B,L,Dt) + mask (B,L)[, proprio states (B,S)] -> F_combined (B, D),
+        L2-normalised. `states` is read only by a head with `state_dim` > 0 (and required there)."""
         check_context_features(
             image_tokens, image_mask, text_tokens, text_mask, self.image_dim, self.text_dim
         )
@@ -269,7 +322,10 @@ class VerifierHead(nn.Module):
             x = block(x, patches, ~image_mask)  # each text token gathers the patches it refers to
         visual = masked_mean(x, text_mask)  # instruction-relevant visual features, (B, W)
         words = masked_mean(text, text_mask)  # (B, W)
-        fused = self.fuse_mlp(torch.cat([visual, words, visual * words], dim=-1))
+        parts = [visual, words, visual * words]
+        if self.state_dim:
+            parts.append(self.embed_state(states, visual.shape[0]).to(visual.dtype))
+        fused = self.fuse_mlp(torch.cat(parts, dim=-1))
         return F.normalize(fused, dim=-1)
 
     # -- action path -------------------------------------------------------------------------------------------
@@ -395,6 +451,19 @@ def cosine_scores(context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     context = F.normalize(context, dim=-1)
     actions = F.normalize(actions, dim=-1)
     return torch.einsum("bd,bnd->bn", context, actions.to(context.dtype))
+
+
+def reads_state(verifier: Any) -> bool:
+    """Whether a verifier-like object's context path reads the proprio state (`state_dim` > 0)."""
+    return bool(getattr(verifier, "state_dim", 0))
+
+
+def encode_context_at(verifier: Any, images: torch.Tensor, instructions: list[str], states: Any) -> torch.Tensor:
+    """`verifier.encode_context` with the proprio state passed only to a verifier that reads it, so verifier-like
+    objects with the paper's two-argument signature keep working."""
+    if reads_state(verifier):
+        return verifier.encode_context(images, instructions, torch.as_tensor(states).float())
+    return verifier.encode_context(images, instructions)
 
 
 def pad_tokens(items: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -635,8 +704,11 @@ class VerifierScoring:
         """context (B, D), actions (B, N, D) -> (B, N) cosine; also (D,), (N, D) -> (N,)."""
         return cosine_scores(context, actions)
 
-    def encode_context_texts(self, image: torch.Tensor, instructions: list[str]) -> torch.Tensor:
-        """One image (1, H, W, 3) uint8 under K instructions -> (K, D) contexts, the image tower run once."""
+    def encode_context_texts(
+        self, image: torch.Tensor, instructions: list[str], states: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """One image (1, H, W, 3) uint8 [and its state (1, S)] under K instructions -> (K, D) contexts, the image
+        tower run once."""
         check_images(image)
         if image.shape[0] != 1:
             raise ValueError(f"encode_context_texts takes one image (1, H, W, 3), got {tuple(image.shape)}")
@@ -645,7 +717,8 @@ class VerifierScoring:
         text_tokens, text_mask = self.text_cache.lookup(self.backbone, instructions)
         k = len(instructions)
         return self.encode_context_features(
-            image_tokens.expand(k, *image_tokens.shape[1:]), image_mask.expand(k, -1), text_tokens, text_mask
+            image_tokens.expand(k, *image_tokens.shape[1:]), image_mask.expand(k, -1), text_tokens, text_mask,
+            None if states is None else torch.as_tensor(states).reshape(1, -1).expand(k, -1),
         )
 
     def forward(
@@ -656,9 +729,10 @@ class VerifierScoring:
         chunks: torch.Tensor,
         history_mask: torch.Tensor | None = None,
         chunk_mask: torch.Tensor | None = None,
+        states: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """One window batch -> (f (B, D), a (B, D)), the two sides of the InfoNCE logits."""
-        return self.encode_context(images, instructions), self.encode_actions(
+        return self.encode_context(images, instructions, states), self.encode_actions(
             histories, chunks, history_mask, chunk_mask
         )
 
@@ -689,13 +763,15 @@ class Verifier(VerifierScoring, nn.Module):
         """Boot time: compute and keep the text-tower features of these instructions."""
         self.text_cache.add(self.backbone, instructions)
 
-    def encode_context(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
-        """images (B, H, W, 3) uint8 + B instructions -> f (B, D) L2-normalised."""
+    def encode_context(
+        self, images: torch.Tensor, instructions: list[str], states: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """images (B, H, W, 3) uint8 + B instructions [+ proprio states (B, S)] -> f (B, D) L2-normalised."""
         check_images(images)
         check_batch(images.shape[0], instructions)
         image_tokens, image_mask = self.backbone.encode_images(images)
         text_tokens, text_mask = self.text_cache.lookup(self.backbone, instructions)
-        return self.head.fuse(image_tokens, image_mask, text_tokens, text_mask)
+        return self.head.fuse(image_tokens, image_mask, text_tokens, text_mask, states)
 
     def encode_context_features(
         self,
@@ -703,9 +779,10 @@ class Verifier(VerifierScoring, nn.Module):
         image_mask: torch.Tensor,
         text_tokens: torch.Tensor,
         text_mask: torch.Tensor,
+        states: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Precomputed tower features (B,P,Di)/(B,P), (B,L,Dt)/(B,L) -> f (B, D)."""
-        return self.head.fuse(image_tokens, image_mask, text_tokens, text_mask)
+        """Precomputed tower features (B,P,Di)/(B,P), (B,L,Dt)/(B,L) [+ states (B,S)] -> f (B, D)."""
+        return self.head.fuse(image_tokens, image_mask, text_tokens, text_mask, states)
 
     # -- actions and scores ------------------------------------------------------------------------------------
     def encode_actions(
@@ -720,6 +797,11 @@ class Verifier(VerifierScoring, nn.Module):
 
     def set_action_stats(self, stats: ActionStats) -> None:
         self.head.set_action_stats(stats)
+
+    @property
+    def state_dim(self) -> int:
+        """S the context path reads (0 = none)."""
+        return self.head.state_dim
 
     def logit_scale(self) -> torch.Tensor:
         return self.head.logit_scale()

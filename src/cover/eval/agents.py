@@ -46,6 +46,7 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "base+cover_nohist": ("base", "cover"),  # Alg. 2 with the verifier's action history masked
     "base+cover_commit": ("base", "cover"),  # k* chosen at the first decision and kept for the episode
     "base+cover_commit_nohist": ("base", "cover"),  # the same with the action history masked (a history-free head)
+    "base+cover_samples_nohist": ("base", "cover"),  # K = 1 with the action history masked (a history-free head)
     "base+cover_commit_margin": ("base", "cover"),  # k* kept from the first decision, where it leaves the
     # user's instruction only for a clearly better rephrase
 }
@@ -58,6 +59,7 @@ ROW_OPTIONS: dict[str, dict[str, Any]] = {  # VerifyConfig fields
     "base+cover_nohist": {"action_history": "none"},
     "base+cover_commit": {"rephrase_commit": True},
     "base+cover_commit_nohist": {"rephrase_commit": True, "action_history": "none"},
+    "base+cover_samples_nohist": {"num_rephrases": 1, "action_history": "none"},
     "base+cover_commit_margin": {"rephrase_commit": True, "rephrase_margin": MARGIN_Z},
 }
 REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}

@@ -89,7 +89,8 @@ def verifier_train_cost(
         p.requires_grad_(True)
     try:
         def step() -> None:
-            f = head.fuse(img_tokens, img_mask, txt_tokens, txt_mask)
+            states = torch.zeros(b, head.state_dim) if head.state_dim else None  # the FLOPs do not depend on values
+            f = head.fuse(img_tokens, img_mask, txt_tokens, txt_mask, states)
             a = head.encode_actions(histories, chunks, history_mask, chunk_mask)
             info_nce(f, a, head.logit_scale()).backward()
 

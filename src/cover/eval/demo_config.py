@@ -57,6 +57,7 @@ class DemoConfig:
     policy_negative_samples: int = 8  # base-policy samples drawn per training window for the policy negatives
     policy_negative_rephrased: int = 0  # of those, drawn under a bank rephrase of the window's template
     verifier_history_dropout: float = 0.0  # TrainConfig.history_dropout: share of pairs trained without h_t
+    verifier_proprio: bool = False  # the verifier's context also reads the proprio state (VerifierConfig.state_dim)
     verifier_split: str = "template"  # verifier validation: "template" (held-out templates) or "episode"
     offline: off.OfflineConfig = off.QUICK  # offline metric sizes
     # the verifier at the base policy's own closed-loop states (`cover.eval.visited`, stage offline); None = skip

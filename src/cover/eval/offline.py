@@ -24,10 +24,12 @@ import torch
 from cover import metrics
 from cover.data.windows import WindowDataset
 from cover.policies.base import ChunkPolicy
+from cover.verifier import encode_context_at
 
 
 class VerifierLike(Protocol):
-    """The part of the verifier contract (docs/architecture.md) the evaluation uses."""
+    """The part of the verifier contract (docs/architecture.md) the evaluation uses. A verifier whose context
+    reads the proprio state also has `state_dim` > 0 and takes `encode_context(images, instructions, states)`."""
 
     def encode_context(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor: ...
 
@@ -64,7 +66,7 @@ def encode_windows(verifier: VerifierLike, data: WindowDataset, instructions: Se
     """(N, D) context and (N, D) action embeddings of every window, under the given instructions."""
     ctx, act = [], []
     for sl in _batches(len(data), batch_size):
-        ctx.append(verifier.encode_context(torch.from_numpy(data.images[sl]), list(instructions[sl])))
+        ctx.append(encode_context_at(verifier, torch.from_numpy(data.images[sl]), list(instructions[sl]), data.states[sl]))
         act.append(
             verifier.encode_actions(
                 torch.from_numpy(data.histories[sl]),
@@ -121,7 +123,7 @@ def policy_candidate_table(
             gen,
         )
         cands, cmask = _align_chunks(cands.float(), t)
-        ctx = verifier.encode_context(imgs, ins)
+        ctx = encode_context_at(verifier, imgs, ins, data.states[sl])
         hist = torch.from_numpy(data.histories[sl]).repeat_interleave(nmax, 0)
         hmask = torch.from_numpy(data.history_mask[sl]).repeat_interleave(nmax, 0)
         emb = verifier.encode_actions(hist, cands, hmask, cmask)
@@ -163,7 +165,7 @@ def same_scene_retrieval(
     q = bank.chunks.shape[1]
     for sl in _batches(len(data), batch_size):
         b = sl.stop - sl.start
-        ctx = verifier.encode_context(torch.from_numpy(data.images[sl]), list(instructions[sl]))
+        ctx = encode_context_at(verifier, torch.from_numpy(data.images[sl]), list(instructions[sl]), data.states[sl])
         hist, hmask = torch.from_numpy(data.histories[sl]), torch.from_numpy(data.history_mask[sl])
         act = verifier.encode_actions(hist, torch.from_numpy(data.chunks[sl]), hmask, torch.from_numpy(data.chunk_mask[sl]))
         extra = verifier.encode_actions(

@@ -65,20 +65,26 @@ class PrivilegedVerifier:
                 self.rows.setdefault(_key(d.images[i]), (t, i))
 
     @torch.no_grad()
-    def encode_context(self, images: torch.Tensor, instructions: list[str]) -> torch.Tensor:
+    def encode_context(
+        self, images: torch.Tensor, instructions: list[str], states: torch.Tensor | None = None
+    ) -> torch.Tensor:
         found = [self.rows.get(_key(img.numpy())) for img in images]
         if any(f is None for f in found):
             raise KeyError("a frame the privileged verifier has no object labels for; pass its dataset at init")
         tokens = torch.from_numpy(np.stack([self.tables[t].tokens[i] for t, i in found]))
         mask = torch.from_numpy(np.stack([self.tables[t].mask[i] for t, i in found]))
         text, text_mask = self.text_cache.lookup(self.backbone, list(instructions))
-        return combine_embeddings([h.fuse(tokens, mask, text, text_mask) for h in self.heads], self.combine)
+        return combine_embeddings([h.fuse(tokens, mask, text, text_mask, states) for h in self.heads], self.combine)
 
     @torch.no_grad()
     def encode_actions(self, histories, chunks, history_mask=None, chunk_mask=None) -> torch.Tensor:
         return combine_embeddings(
             [h.encode_actions(histories, chunks, history_mask, chunk_mask) for h in self.heads], self.combine
         )
+
+    @property
+    def state_dim(self) -> int:
+        return self.heads[0].state_dim
 
     def score(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return cosine_scores(F.normalize(context, dim=-1), F.normalize(actions, dim=-1))

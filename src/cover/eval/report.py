@@ -41,6 +41,7 @@ ROW_LABELS = {
     "base+cover_consensus": "base + CoVer, scored against the mean of the K phrasings",
     "base+cover_commit": "base + CoVer, rephrase chosen at the first decision and kept",
     "base+cover_commit_nohist": "base + CoVer, rephrase chosen once, action history masked",
+    "base+cover_samples_nohist": "base + verifier over the instruction's M samples (K = 1), action history masked",
     "base+cover_commit_margin": "base + CoVer, rephrase chosen once, only when clearly better (z = 1.645)",
     "base_rephrase+cover": "base (rephrase) + CoVer",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics

@@ -29,6 +29,7 @@ import torch
 from cover.eval.artifacts import write_bytes_atomic
 from cover.inference.selection import reference_rmse, select_flat, select_hierarchical
 from cover.inference.verified import ACTION_HISTORIES, fit_chunks
+from cover.verifier import encode_context_at, reads_state
 
 VISITED_FORMAT = "cover.visited_states"
 
@@ -65,6 +66,9 @@ class VisitedStates:
     rmse: np.ndarray  # (D, K·M) float64 distance of each candidate to it (`reference_rmse`, as the oracle row)
     num_rephrases: int
     num_samples: int
+    # (D, S) float32 proprio state at each decision (read by verifiers with `state_dim` > 0); None in files
+    # recorded before states were kept
+    states: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.tasks)
@@ -76,7 +80,8 @@ class VisitedStates:
         buf = io.BytesIO()
         np.savez(buf, meta=np.asarray(json.dumps(meta)), episode=self.episode, images=self.images,
                  histories=self.histories, history_mask=self.history_mask, candidates=self.candidates,
-                 references=self.references, rmse=self.rmse)
+                 references=self.references, rmse=self.rmse,
+                 **({} if self.states is None else {"states": self.states}))
         return write_bytes_atomic(path, buf.getvalue())
 
     @classmethod
@@ -90,7 +95,7 @@ class VisitedStates:
                 raise ValueError(f"{path} is not a visited-state file (format {meta.get('format')!r})")
             return cls(meta["tasks"], meta["instructions"], z["episode"], z["images"], z["histories"],
                        z["history_mask"], z["candidates"], z["references"], z["rmse"], int(meta["num_rephrases"]),
-                       int(meta["num_samples"]))
+                       int(meta["num_samples"]), z["states"] if "states" in z.files else None)
 
 
 def collect_visited(
@@ -111,7 +116,8 @@ def collect_visited(
     factory = env_factory or SimEnvFactory()
     k, m = cfg.num_rephrases, cfg.num_samples
     rows: dict[str, list[Any]] = {key: [] for key in
-                                  ("tasks", "instructions", "episode", "images", "histories", "mask", "cand", "ref", "rmse")}
+                                  ("tasks", "instructions", "episode", "images", "states", "histories", "mask", "cand",
+                                   "ref", "rmse")}
     generator = torch.Generator().manual_seed(cfg.seed)
     rollout = 0
     for task, instruction in instructions.items():
@@ -142,6 +148,7 @@ def collect_visited(
                     rows["instructions"].append(instruction)
                     rows["episode"].append(rollout)
                     rows["images"].append(np.asarray(obs["image"], np.uint8))
+                    rows["states"].append(np.asarray(obs["state"], np.float32))
                     rows["histories"].append(past)
                     rows["mask"].append(mask)
                     rows["cand"].append(chunks.numpy())
@@ -164,7 +171,7 @@ def collect_visited(
         raise ValueError("no decisions were recorded: every rollout started in a success state")
     return VisitedStates(rows["tasks"], rows["instructions"], np.asarray(rows["episode"]), np.stack(rows["images"]),
                          np.stack(rows["histories"]), np.stack(rows["mask"]), np.stack(rows["cand"]),
-                         np.stack(rows["ref"]), np.stack(rows["rmse"]), k, m)
+                         np.stack(rows["ref"]), np.stack(rows["rmse"]), k, m, np.stack(rows["states"]))
 
 
 def _spec(verifier: Any, fallback_chunk: int) -> tuple[int, int]:
@@ -183,10 +190,16 @@ def visited_scores(verifier: Any, visited: VisitedStates, action_history: str = 
     c, t = _spec(verifier, visited.candidates.shape[2])
     if c > visited.histories.shape[1]:
         raise ValueError(f"the verifier reads {c} past actions but only {visited.histories.shape[1]} were recorded")
+    if reads_state(verifier) and visited.states is None:
+        raise ValueError(
+            "this verifier reads the proprio state, but the visited-state file has none (recorded before states "
+            "were kept); collect it again with collect_visited"
+        )
     out = np.zeros(visited.rmse.shape, np.float64)
     n = visited.candidates.shape[1]
     for d in range(len(visited)):
-        ctx = verifier.encode_context(torch.as_tensor(visited.images[d])[None], [visited.instructions[d]])
+        state = None if visited.states is None else visited.states[d][None]
+        ctx = encode_context_at(verifier, torch.as_tensor(visited.images[d])[None], [visited.instructions[d]], state)
         hist = torch.as_tensor(visited.histories[d, visited.histories.shape[1] - c:])
         hmask = torch.as_tensor(visited.history_mask[d, visited.history_mask.shape[1] - c:])
         if action_history == "none":

@@ -44,6 +44,7 @@ from cover.inference.selection import (
 )
 from cover.policies.base import IMAGE_KEY, ChunkPolicy, as_batch
 from cover.rephrase.boot import OfflineRephrases, RephraseSource, boot
+from cover.verifier import encode_context_at, reads_state
 
 logger = logging.getLogger(__name__)
 
@@ -371,7 +372,7 @@ class VerifiedPolicy:
         return noise[None]
 
     def _context_job(
-        self, images: torch.Tensor, instruction: str, on_worker: bool = True
+        self, images: torch.Tensor, instruction: str, states: torch.Tensor, on_worker: bool = True
     ) -> tuple[torch.Tensor, float, float]:
         """encode_context(o_t, l'); on the worker with its own thread budget and CUDA stream."""
         if on_worker and self.config.context_threads and not getattr(self._worker_ready, "done", False):
@@ -382,18 +383,20 @@ class VerifiedPolicy:
         with torch.inference_mode():  # grad mode is thread-local
             if self._stream is not None:
                 with torch.cuda.stream(self._stream):
-                    ctx = self._encode_context(images, instruction)
+                    ctx = self._encode_context(images, instruction, states)
                 self._stream.synchronize()
             else:
-                ctx = self._encode_context(images, instruction)
+                ctx = self._encode_context(images, instruction, states)
         return ctx, start, time.perf_counter()
 
-    def _encode_context(self, images: torch.Tensor, instruction: str) -> torch.Tensor:
-        """(1, D) context the candidates are scored against (see `VerifyConfig.score_text`)."""
+    def _encode_context(self, images: torch.Tensor, instruction: str, states: torch.Tensor) -> torch.Tensor:
+        """(1, D) context the candidates are scored against (see `VerifyConfig.score_text`); `states` (1, S) is
+        read only by a verifier with a proprio input (`VerifierConfig.state_dim`)."""
         if self.config.score_text == "rephrases" and len(self.rephrases) > 1:
             # the mean of K unit contexts: its cosine with a is proportional to the mean of the K cosines
-            return self.verifier.encode_context_texts(images, list(self.rephrases)).mean(0, keepdim=True)
-        return self.verifier.encode_context(images, [instruction])
+            extra = (states,) if reads_state(self.verifier) else ()
+            return self.verifier.encode_context_texts(images, list(self.rephrases), *extra).mean(0, keepdim=True)
+        return encode_context_at(self.verifier, images, [instruction], states)
 
     def _sample_and_context(
         self, images: torch.Tensor, states: torch.Tensor, instructions: list[str], prompt: str
@@ -404,7 +407,7 @@ class VerifiedPolicy:
         future: Future | None = None
         start = time.perf_counter()
         if self._pool is not None:
-            future = self._pool.submit(self._context_job, images, prompt)
+            future = self._pool.submit(self._context_job, images, prompt, states)
         chunks = self.policy.sample_chunks(
             images.expand(n, -1, -1, -1), states.expand(n, -1), instructions, noise=noise
         )
@@ -414,7 +417,7 @@ class VerifiedPolicy:
             if self._stream is not None:
                 ctx.record_stream(torch.cuda.current_stream(ctx.device))
         else:
-            ctx, c_start, c_end = self._context_job(images, prompt, on_worker=False)
+            ctx, c_start, c_end = self._context_job(images, prompt, states, on_worker=False)
         overlap = max(0.0, min(policy_end, c_end) - max(start, c_start))
         context_s = c_end - c_start
         timing = {
@@ -633,9 +636,12 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
 
     verifier = lead.verifier
     if lead.config.score_text == "rephrases":  # each agent's own phrasings: one image pass per agent
-        ctx = torch.cat([a._encode_context(im, p) for a, (im, _, p) in zip(agents, batch)])  # (N, D)
+        ctx = torch.cat([a._encode_context(im, p, st) for a, (im, st, p) in zip(agents, batch)])  # (N, D)
     else:
-        ctx = verifier.encode_context(torch.cat([im for im, _, _ in batch]), [p for _, _, p in batch])  # (N, D)
+        ctx = encode_context_at(  # (N, D)
+            verifier, torch.cat([im for im, _, _ in batch]), [p for _, _, p in batch],
+            torch.cat([st for _, st, _ in batch]),
+        )
     context_end = time.perf_counter()
     if mode == "gaussian":
         per_agent = [a._gaussian_draws(c) for a, c in zip(agents, per_agent)]  # (G, T, A) each

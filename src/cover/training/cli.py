@@ -51,6 +51,7 @@ class TrainVerifierArgs:
     tensorboard: bool | None = None  # TensorBoard scalars under --out/tensorboard
     num_threads: int | None = None  # torch CPU threads (1 avoids stalls on a shared CPU)
     history_dropout: float | None = None  # share of pairs trained with the action history masked (1 = never a history)
+    proprio: bool = False  # the context also reads the robot's proprio state at t (VerifierConfig.state_dim from the data)
 
 
 def _config(args: TrainVerifierArgs):
@@ -86,6 +87,12 @@ def train_verifier(argv: list[str]) -> None:
     train, val = load_split(
         args.data, spec.history, spec.chunk, args.val_fraction, cfg.seed, args.synthetic_preset, args.val_split
     )
+    if args.proprio:
+        from cover.eval.stages.verifier import with_state
+
+        if train.states.ndim != 2 or train.states.shape[1] < 1:
+            raise SystemExit(f"--proprio needs proprio states (N, S) in the data, got {tuple(train.states.shape)}")
+        cfg = with_state(cfg, train)
     bank = load_bank(args.rephrase_bank, args.data)
     samples = None
     if cfg.negatives.policy:

@@ -1,6 +1,6 @@
 """Where the verifier head's inputs come from: the frozen-feature cache, or the towers run on the fly.
 
-A source turns (window rows, instruction strings) into the four tensors `VerifierHead.fuse` takes and the
+A source turns (window rows, instruction strings) into the tensors `VerifierHead.fuse` takes and the
 action tensors `VerifierHead.encode_actions` takes, so the training step, GradCache and evaluation are written
 once for the three training modes (`TrainConfig.mode`).
 """
@@ -17,8 +17,8 @@ from cover.data.features import FeatureCache
 from cover.data.windows import WindowDataset
 
 ContextInputs = tuple[
-    torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor
-]  # img (B,P,Di), mask, txt (B,L,Dt), mask
+    torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor
+]  # img (B,P,Di), mask, txt (B,L,Dt), mask, proprio states (B,S) (read only by heads with state_dim > 0)
 
 
 @dataclass
@@ -60,6 +60,7 @@ class ContextSource:
             raise ValueError("a ContextSource needs a feature cache, a backbone, or both")
         self.data, self.device, self.backbone, self.cache = data, device, backbone, cache
         self.use_image_cache = cache is not None and cache.images is not None
+        self.states = torch.from_numpy(np.ascontiguousarray(data.states)).float().to(device)
 
     def context(self, rows: np.ndarray, texts: list[str]) -> ContextInputs:
         """rows (B,) into the dataset and B instruction strings -> fuse() inputs on the device."""
@@ -75,4 +76,4 @@ class ContextSource:
         else:
             assert self.backbone is not None
             text, text_mask = self.backbone.encode_texts(texts)
-        return image, image_mask, text, text_mask
+        return image, image_mask, text, text_mask, self.states[torch.as_tensor(rows, device=self.device)]

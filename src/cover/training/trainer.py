@@ -34,7 +34,7 @@ import torch
 from cover.backbones import Backbone, build_backbone
 from cover.data.augment import RephrasePairs, rephrase_pairs, validate_bank
 from cover.data.features import TokenTable, feature_cache
-from cover.data.windows import WindowDataset
+from cover.data.windows import ActionStats, WindowDataset
 from cover.ensemble import VerifierEnsemble
 from cover.loss import batch_top1, info_nce, same_scene_ranking, sigmoid_loss
 from cover.training import checkpoint as ckpt
@@ -162,6 +162,8 @@ def _new_member(
     torch.manual_seed(seed)  # member init depends on its seed only
     head = VerifierHead(cfg.verifier, image_dim, backbone.text_dim)
     head.set_action_stats(train.action_stats())
+    if cfg.verifier.state_dim:
+        head.set_state_stats(ActionStats.from_actions(train.states))
     head.to(device).train()
     params = [(f"head.{n}", p) for n, p in head.named_parameters()]
     if cfg.mode == "end_to_end":
@@ -492,7 +494,14 @@ def save_privileged(directory: Path, cfg: TrainConfig, backbone: Backbone, heads
 
 
 def _resolve_actions(cfg: TrainConfig, data: WindowDataset) -> TrainConfig:
-    """The data decides the action layout (A, C, T); the head is built for it."""
+    """The data decides the action layout (A, C, T); the head is built for it. A head that reads the proprio
+    state must be told its size S (`VerifierConfig.state_dim`), which has to be the data's."""
+    s = cfg.verifier.state_dim
+    if s and (data.states.ndim != 2 or data.states.shape[1] != s):
+        raise ValueError(
+            f"VerifierConfig.state_dim={s} but the data's proprio states are {tuple(data.states.shape[1:])}; set "
+            f"state_dim to {data.states.shape[-1]} (`cover train verifier --proprio` reads it from the data)"
+        )
     spec = ActionSpec(dim=data.action_dim, history=data.histories.shape[1], chunk=data.chunks.shape[1])
     if spec == cfg.verifier.actions:
         return cfg

@@ -54,6 +54,11 @@ def verifier_train_config(cfg: DemoConfig, **overrides: Any) -> Any:
     return dataclasses.replace(base, **fields)
 
 
+def with_state(tcfg: Any, data: Any) -> Any:
+    """tcfg whose verifier reads the proprio state, sized from the data's `states` (N, S)."""
+    return dataclasses.replace(tcfg, verifier=dataclasses.replace(tcfg.verifier, state_dim=int(data.states.shape[1])))
+
+
 def split_for_verifier(cfg: DemoConfig, data: Any) -> tuple[Any, Any]:
     """(train, val): whole held-out templates (no val template or rephrase of it is trained on) or episodes."""
     if cfg.verifier_split == "template":
@@ -84,6 +89,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
 
     tcfg = verifier_train_config(cfg, tower_dir=state.manifest.get("tower", {}).get("dir", ""))
     train, val = split_for_verifier(cfg, state.train)
+    if cfg.verifier_proprio:
+        tcfg = with_state(tcfg, train)
     import torch
 
     threads = torch.get_num_threads()
