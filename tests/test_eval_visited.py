@@ -13,6 +13,7 @@ from cover.eval.visited import (
     VisitedConfig,
     VisitedStates,
     collect_visited,
+    gripper_phases,
     visited_metrics,
     visited_scores,
 )
@@ -54,6 +55,30 @@ def test_gap_closure_of_hand_made_grids():
     assert r["tasks"]["carrot_on_plate"]["decisions"] == 2
     with pytest.raises(ValueError, match="scores must be"):
         visited_metrics(liking[:, :3], v)
+
+
+def test_gripper_phases_of_a_hand_made_pair_of_decisions():
+    # K = 2 rephrases x M = 1 sample, T = 2 steps, the action is the gripper command alone (1 = open)
+    ref = np.array([[[0.0], [0.0]], [[1.0], [0.2]]], np.float32)  # carrying; closing at step 2
+    cand = np.array([
+        [[[0.1], [0.0]], [[0.9], [0.6]]],  # candidate 0 keeps the grip, candidate 1 releases at both steps
+        [[[1.0], [1.0]], [[0.8], [0.1]]],  # candidate 0 never closes (1 of 2 steps wrong), candidate 1 closes
+    ], np.float32)
+    rmse = np.array([[0.05, 0.8], [0.6, 0.1]])
+    v = VisitedStates(
+        tasks=["t"] * 2, instructions=["i"] * 2, episode=np.arange(2), images=np.zeros((2, 4, 4, 3), np.uint8),
+        histories=np.zeros((2, 1, 1), np.float32), history_mask=np.zeros((2, 1), bool), candidates=cand,
+        references=ref, rmse=rmse, num_rephrases=2, num_samples=1,
+    )  # fmt: skip
+    r = gripper_phases(np.array([[0.0, 1.0], [0.0, 1.0]]), v)  # the verifier prefers candidate 1 both times
+    assert set(r["all"]) == {"keep_closed", "close"}
+    assert r["all"]["keep_closed"] == {"decisions": 1, "random": 0.5, "selected": 1.0, "oracle": 0.0}
+    assert r["all"]["close"] == {"decisions": 1, "random": 0.25, "selected": 0.0, "oracle": 0.0}
+    # over the instruction's own single sample every rule takes candidate 0
+    assert r["instruction"]["keep_closed"] == {"decisions": 1, "random": 0.0, "selected": 0.0, "oracle": 0.0}
+    assert r["instruction"]["close"] == {"decisions": 1, "random": 0.5, "selected": 0.5, "oracle": 0.5}
+    with pytest.raises(ValueError, match="scores must be"):
+        gripper_phases(np.zeros((2, 3)), v)
 
 
 def test_bootstrap_interval_covers_the_estimate_and_shrinks_with_more_episodes():

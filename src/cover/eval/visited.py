@@ -283,8 +283,51 @@ def visited_metrics(
     return everything
 
 
+GRIPPER_PHASES = ("keep_open", "close", "keep_closed", "open")
+
+
+def gripper_phases(
+    scores: np.ndarray, visited: VisitedStates, gripper_dim: int = -1, closed_below: float = 0.5
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Where a pick goes wrong, by what the scripted expert's gripper does over the decision's chunk.
+
+    Each decision falls in one phase of the reference's open / closed command (`closed_below`: the
+    environment's threshold, 1 = open): keep_open, close (open then closed), keep_closed (carrying), open
+    (releasing). Per phase, the share of chunk steps whose open / closed state differs from the reference, for
+    a random candidate (the mean over candidates), the verifier's pick, and the oracle's (nearest to the
+    reference): over all K·M candidates with Alg. 2's pick ("all"), and over the instruction's own M samples
+    with the argmax among them ("instruction", the K = 1 row). Most of the oracle's distance is the gripper
+    command (docs/results.md), and a wrong release while carrying is a failed episode."""
+    k, m = visited.num_rephrases, visited.num_samples
+    if scores.shape != visited.rmse.shape:
+        raise ValueError(f"scores must be {visited.rmse.shape} (decisions, K·M), got {scores.shape}")
+    ref = visited.references[..., gripper_dim] >= closed_below  # (D, T) open
+    t = min(ref.shape[1], visited.candidates.shape[2])
+    ref = ref[:, :t]
+    cand = visited.candidates[:, :, :t, gripper_dim] >= closed_below  # (D, N, T)
+    wrong = (cand != ref[:, None, :]).mean(-1)  # (D, N)
+    phase = np.where(ref.all(1), 0, np.where((~ref).all(1), 2, np.where(ref[:, 0], 1, 3)))
+    d = np.arange(len(visited))
+    picks = np.array([(lambda kj: kj[0] * m + kj[1])(select_hierarchical(torch.as_tensor(row).reshape(k, m)))
+                      for row in scores])
+    scopes = {
+        "all": (wrong, picks, visited.rmse.argmin(1)),
+        "instruction": (wrong[:, :m], scores[:, :m].argmax(1), visited.rmse[:, :m].argmin(1)),
+    }
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for scope, (w, pick, best) in scopes.items():
+        out[scope] = {}
+        for p, name in enumerate(GRIPPER_PHASES):
+            i = phase == p
+            if i.any():
+                out[scope][name] = {"decisions": int(i.sum()), "random": float(w[i].mean()),
+                                    "selected": float(w[d, pick][i].mean()), "oracle": float(w[d, best][i].mean())}
+    return out
+
+
 def evaluate_visited(
     verifier: Any, visited: VisitedStates, action_history: str = "executed", boot: int = 1000, seed: int = 0
 ) -> dict[str, Any]:
-    """`visited_metrics` of `verifier`'s scores on the recorded candidates."""
-    return visited_metrics(visited_scores(verifier, visited, action_history), visited, boot, seed)
+    """`visited_metrics` of `verifier`'s scores on the recorded candidates, with their `gripper_phases`."""
+    scores = visited_scores(verifier, visited, action_history)
+    return {**visited_metrics(scores, visited, boot, seed), "gripper": gripper_phases(scores, visited)}
