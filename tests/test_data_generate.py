@@ -54,7 +54,7 @@ def test_perturbed_rollouts_record_the_expert_command_not_the_executed_action():
     env = TabletopEnv("train", image_size=32)
     drift = {}
     for perturbation in (0.0, 0.02):
-        episode = rollout((11, 32, None, 0.0, perturbation, False, "", 0.0))
+        episode = rollout((11, 32, None, 0.0, perturbation, False, "", 0.0, 0.0))
         assert episode is not None  # the expert still succeeds under perturbation
         env.reset(seed=11, options={"task": "train"})
         replayed = [env.step(a)[0]["state"] for a in episode.actions[:-1]]
@@ -62,6 +62,30 @@ def test_perturbed_rollouts_record_the_expert_command_not_the_executed_action():
     env.close()
     assert drift[0.0] < 1e-6, drift
     assert drift[0.02] > 0.01, drift  # centimetres off the recorded path
+
+
+def test_premature_closes_are_executed_and_the_expert_label_reopens():
+    """Gripper perturbation: the executed gripper closes early on the way to the object, so the recorded states
+    close more than once; the label at the first closed frame of each early close opens again (the expert
+    resumed from that state), and the episode still succeeds. Unperturbed, the gripper closes once (the grasp)."""
+    from cover.data.generate import GRIP_FLIP_STEPS, rollout
+
+    closes = {}
+    for grip in (0.0, 0.15):
+        episode = rollout((11, 32, None, 0.0, 0.0, False, "", 0.0, grip))
+        assert episode is not None  # recovers and succeeds
+        closed = episode.states[:, 6] < 0.5
+        starts = np.flatnonzero(closed[1:] & ~closed[:-1]) + 1  # frames where the recorded gripper is newly closed
+        closes[grip] = len(starts)
+        if grip:
+            early = starts[:-1]  # every close before the grasp
+            assert len(early) >= 1
+            # the expert's label at an early-closed frame opens; the frame before it was labelled open too
+            # (the close was executed, never recorded)
+            assert (episode.actions[early, 6] >= 0.5).all() and (episode.actions[early - 1, 6] >= 0.5).all()
+            # each early close lasts the executed flip (its later steps too are labelled open)
+            assert all(closed[s : s + GRIP_FLIP_STEPS - 1].all() for s in early)
+    assert closes[0.0] == 1, closes
 
 
 def test_counterfactual_tasks_pick_another_target_and_another_receiver():
@@ -99,7 +123,7 @@ def test_scene_labels_leave_the_rollout_unchanged_and_hold_imagined_chunks():
     from cover.sim.objects import OBJECTS
 
     job = (5, 32, "redbull_on_plate", 0.0, 0.02)
-    plain, labelled = rollout((*job, False, "", 0.0)), rollout((*job, True, "", 0.0))
+    plain, labelled = rollout((*job, False, "", 0.0, 0.0)), rollout((*job, True, "", 0.0, 0.0))
     assert plain is not None and labelled is not None and plain.objects is None
     for name in ("images", "states", "actions", "keypoints", "positions"):
         np.testing.assert_array_equal(getattr(plain, name), getattr(labelled, name), err_msg=name)
@@ -159,7 +183,7 @@ def test_driven_rollouts_execute_the_driver_and_record_the_expert_from_each_stat
     policy = FlowPolicy(cfg, ActionStats(np.zeros(7, np.float32), np.full(7, 0.02, np.float32)),
                         ActionStats(np.zeros(STATE_DIM, np.float32), np.ones(STATE_DIM, np.float32)))
     policy.save_pretrained(tmp_path / "driver")
-    episode = rollout((11, 32, None, 0.0, 0.0, False, str(tmp_path / "driver"), 1.0))
+    episode = rollout((11, 32, None, 0.0, 0.0, False, str(tmp_path / "driver"), 1.0, 0.0))
     assert episode is not None  # kept: an untrained driver does not finish the task
     env = TabletopEnv("train", image_size=32)
     obs, _ = env.reset(seed=11, options={"task": "train"})
@@ -181,7 +205,7 @@ def test_driven_rollouts_execute_the_driver_and_record_the_expert_from_each_stat
     assert label_replay_differs  # the recorded labels are not what was executed
     assert episode.executed.shape == episode.actions.shape and episode.expert_chunks.shape == (len(episode.actions), 4, 7)
     # undriven episodes record neither
-    plain = rollout((11, 32, None, 0.0, 0.0, False, "", 0.0))
+    plain = rollout((11, 32, None, 0.0, 0.0, False, "", 0.0, 0.0))
     assert plain is not None and plain.executed is None and plain.expert_chunks is None
     with pytest.raises(ValueError, match="driver_share"):
         generate_dataset(tmp_path / "d", 1, driver=tmp_path / "driver", driver_share=0.0)

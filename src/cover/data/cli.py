@@ -28,6 +28,7 @@ class GenerateConfig:
     suite: Literal["tabletop", "simpler"] = "tabletop"  # the embedded MuJoCo suite, or SIMPLER scenes (needs MS_ASSET_DIR)
     driver: str | None = None  # FlowPolicy checkpoint that executes a share of the chunks (expert-labelled, DAgger)
     driver_share: float = 0.5  # with --driver: the share of chunks the driver executes
+    grip_perturbation: float = 0.0  # per approach step: probability of a premature close (executed, not recorded)
 
 
 def generate(argv: list[str]) -> None:

@@ -97,9 +97,10 @@ def _env(image_size: int) -> Any:
 
 
 PERTURBED_SHARE = 1 / 3  # share of moving steps whose executed Δxyz is perturbed (`perturbation` > 0)
+GRIP_FLIP_STEPS = 3  # executed steps a premature close lasts (`grip_perturbation` > 0)
 # seed, image size, eval task id or None, noise, perturbation, scene labels (objects + counterfactuals),
-# driver policy checkpoint or "" (none), share of chunks the driver executes
-Job = tuple[int, int, str | None, float, float, bool, str, float]
+# driver policy checkpoint or "" (none), share of chunks the driver executes, premature-close probability
+Job = tuple[int, int, str | None, float, float, bool, str, float, float]
 _DRIVERS: dict[str, Any] = {}  # driver policy per checkpoint folder, one per process
 
 
@@ -164,6 +165,13 @@ def rollout(job: Job) -> Rollout | None:
     the expert's command at the recorded state. The data then shows states off the expert's own path — a gripper a few centimetres beside
     the object — labelled with the correction, which a cloned policy needs once its own errors take it there.
 
+    `grip_perturbation` > 0 is the same idea for the gripper: on an approach step (the expert moving with the
+    gripper open, nothing held) a premature close starts with that probability and is executed for
+    `GRIP_FLIP_STEPS` steps, while each recorded action is the expert's from the state it was taken in
+    (`ScriptedExpert.resume`: a gripper closed on nothing opens first, then approaches again). A base policy's
+    commonest failure is exactly that state — closed early, next to the object, never reopened
+    (docs/results.md, "Stuck closed") — which the expert's own demonstrations never show.
+
     A driver policy (DAgger-style relabelling, Ross et al., 2011) executes a seeded random `driver share` of
     the chunks instead of the expert, so the data visits the states that policy reaches — its own near misses;
     every frame is still labelled with the expert's action from that frame's state (`ScriptedExpert.resume`
@@ -173,7 +181,9 @@ def rollout(job: Job) -> Rollout | None:
     """
     from cover.sim.expert import ScriptedExpert, imagine_chunk
 
-    seed, image_size, task_id, noise, perturbation, scene_labels, driver_path, driver_share = job
+    seed, image_size, task_id, noise, perturbation, scene_labels, driver_path, driver_share, grip_perturbation = job
+    grip_rng = np.random.default_rng([seed, 4])
+    flip_left, resume_next = 0, False
     driver = _driver(driver_path) if driver_path else None
     driver_rng = np.random.default_rng([seed, 3])
     driven_chunk: np.ndarray | None = None
@@ -195,10 +205,11 @@ def rollout(job: Job) -> Rollout | None:
         if boundary:  # who executes the next chunk
             driven = driver_rng.random() < driver_share
             driven_chunk = _driver_chunk(driver, obs, env.unwrapped.task.instruction, seed * 997 + step) if driven else None
-        if boundary or driven_chunk is not None:
-            # the driver may have moved the scene on since the expert's last action: label = the expert's action
-            # from this state
+        if boundary or driven_chunk is not None or resume_next:
+            # the driver (or a premature close) may have moved the scene on since the expert's last action:
+            # label = the expert's action from this state
             expert.resume(env)
+        resume_next = flip_left > 0
         action = np.asarray(expert.act(env), dtype=np.float32)
         images.append(obs["image"])
         states.append(np.asarray(obs["state"], dtype=np.float32))
@@ -217,6 +228,16 @@ def rollout(job: Job) -> Rollout | None:
         if driven_chunk is None and perturbation > 0 and np.any(action[:3] != 0) and perturb_rng.random() < PERTURBED_SHARE:
             executed = action.copy()
             executed[:3] += perturb_rng.normal(0.0, perturbation, 3).astype(np.float32)
+        if driven_chunk is None and grip_perturbation > 0:
+            e = env.unwrapped
+            approaching = action[6] >= 0.5 and np.any(action[:3] != 0) and e.grasped is None and e.opening >= 0.5
+            if flip_left == 0 and approaching and grip_rng.random() < grip_perturbation:
+                flip_left = GRIP_FLIP_STEPS
+            if flip_left > 0:
+                executed = executed.copy() if executed is action else executed
+                executed[6] = 0.0
+                flip_left -= 1
+                resume_next = True
         obs, _, terminated, truncated, info = env.step(executed)
         if driver is not None:
             ran.append(np.asarray(executed, np.float32))
@@ -251,13 +272,14 @@ def rollout(job: Job) -> Rollout | None:
 
 def _jobs(
     seed: int, image_size: int, split: Split, noise: float, perturbation: float, scene_labels: bool,
-    driver: str = "", driver_share: float = 0.0,
+    driver: str = "", driver_share: float = 0.0, grip_perturbation: float = 0.0,
 ) -> Iterator[Job]:
     eval_ids = _eval_task_ids() if split == "eval" else None
     i = 0
     while True:
         task_id = eval_ids[i % len(eval_ids)] if eval_ids else None
-        yield (seed * 1_000_003 + i, image_size, task_id, noise, perturbation, scene_labels, driver, driver_share)
+        yield (seed * 1_000_003 + i, image_size, task_id, noise, perturbation, scene_labels, driver, driver_share,
+               grip_perturbation)
         i += 1
 
 
@@ -292,6 +314,7 @@ def generate_dataset(
     suite: Literal["tabletop", "simpler"] = "tabletop",
     driver: str | Path | None = None,
     driver_share: float = 0.5,
+    grip_perturbation: float = 0.0,
 ) -> GenerateSummary:
     """Write `episodes` successful expert episodes to a LeRobot v3.0 dataset at `out`.
 
@@ -309,8 +332,8 @@ def generate_dataset(
     the expert (`rollout`); driven episodes are written whether or not they succeed.
     """
     if suite == "simpler":
-        if perturbation > 0:
-            raise ValueError("perturbation is not supported for suite='simpler'; use expert_noise")
+        if perturbation > 0 or grip_perturbation > 0:
+            raise ValueError("perturbation / grip_perturbation are not supported for suite='simpler'; use expert_noise")
         if driver is not None:
             raise ValueError("a driver policy is not supported for suite='simpler'")
         scene_labels = False
@@ -319,6 +342,8 @@ def generate_dataset(
             raise FileNotFoundError(f"driver policy {driver} does not exist; pass a FlowPolicy checkpoint folder")
         if not 0.0 < driver_share <= 1.0:
             raise ValueError(f"driver_share must be in (0, 1], got {driver_share}")
+    if not 0.0 <= grip_perturbation < 1.0:
+        raise ValueError(f"grip_perturbation must be in [0, 1), got {grip_perturbation}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if split not in ("train", "eval"):
@@ -352,7 +377,8 @@ def generate_dataset(
             jobs, roll = simpler_jobs(seed, image_size, split, expert_noise), simpler_rollout
         else:
             jobs = _jobs(seed, image_size, split, expert_noise, perturbation, scene_labels,
-                         str(driver) if driver is not None else "", driver_share if driver is not None else 0.0)
+                         str(driver) if driver is not None else "", driver_share if driver is not None else 0.0,
+                         grip_perturbation)
             roll = rollout
         bounded = (next(jobs) for _ in range(max_attempts))
         results = in_order(pool, roll, bounded, window=2 * workers) if pool else map(roll, bounded)
