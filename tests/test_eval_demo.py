@@ -85,6 +85,12 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert before and after and before != after, (before, after)
     with pytest.raises(SystemExit, match="not a verifier folder"):
         closed_loop([*cl_args, "--out", str(tmp_path / "cl_bad"), "--verifier", str(tmp_path)])
+    # --policy deploys another base policy (here the instruction-augmented one): other candidates, other scores
+    closed_loop([*cl_args, "--out", str(tmp_path / "cl_policy"), "--policy", str(out / "policies" / "inst_aug")])
+    swapped = load_episodes(tmp_path / "cl_policy" / "episodes.jsonl")[0].scores
+    assert swapped and swapped != before, (before, swapped)
+    with pytest.raises(SystemExit, match="not a policy folder"):
+        closed_loop([*cl_args, "--out", str(tmp_path / "cl_bad"), "--policy", str(tmp_path)])
 
     assert "## Base policies" in report and "| base |" in report.split("## Base policies")[1]
 

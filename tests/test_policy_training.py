@@ -148,6 +148,13 @@ def test_keypoint_loss_teaches_where_the_named_object_is(tmp_path) -> None:
         assert result.val_keypoint_error == pytest.approx(errors[weight], rel=1e-4)  # reported either way
     assert errors[1.0] < 0.25, errors  # about 4 px of a 32 px image
     assert errors[1.0] < 0.5 * errors[0.0], errors
+    # a held-out batch with repeated observations (one shared context row each) scores every row, as one row at
+    # a time does (no repeats within a batch of one)
+    held = data.split_by_episode(0.1, seed=0)[1]
+    repeated = held.subset(np.concatenate([np.arange(len(held)), np.zeros(5, dtype=np.int64)]))
+    together = heldout_label_errors(policy, repeated, len(repeated))
+    alone = heldout_label_errors(policy, repeated, len(repeated), batch_size=1)
+    assert together[0] == pytest.approx(alone[0], rel=1e-5) and together[0] != pytest.approx(errors[0.0], rel=1e-3)
 
 
 def test_keypoint_loss_is_lowest_when_the_softmax_matches_the_label() -> None:

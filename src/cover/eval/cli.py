@@ -44,6 +44,7 @@ class ClosedLoopArgs:
     videos_per_cell: int = 1  # videos saved per (row, task)
     max_chunks: int = 0  # cap on chunk decisions per episode; 0 = the environment's time limit
     verifier: str = ""  # a verifier folder to deploy instead of the manifest's (same policies, layouts and seeds)
+    policy: str = ""  # a base-policy folder to deploy instead of the manifest's (same verifier, layouts and seeds)
 
 
 def closed_loop(argv: list[str]) -> None:
@@ -70,6 +71,13 @@ def closed_loop(argv: list[str]) -> None:
             raise SystemExit(f"--verifier {args.verifier}: not a verifier folder ({e}); pass the 'verifier' folder "
                              "that `cover train verifier --out DIR` writes under DIR") from None
         manifest = {**manifest, "verifier": {**manifest.get("verifier", {}), "dir": args.verifier}}
+    if args.policy:
+        if not (Path(args.policy) / "config.json").is_file() or not (Path(args.policy) / "model.safetensors").is_file():
+            raise SystemExit(f"--policy {args.policy}: not a policy folder (config.json + model.safetensors, as "
+                             "`cover train policy --out DIR` writes)")
+        policies = dict(manifest.get("policies", {}))
+        policies["base"] = {**policies.get("base", {}), "dir": args.policy}
+        manifest = {**manifest, "policies": policies}
     with tqdm(total=total, desc="closed loop", unit="episode") as bar:
         results = closed_loop_from_manifest(
             manifest, cfg, args.out, args.instructions or None,

@@ -336,16 +336,20 @@ def heldout_label_errors(
     kp_errors, goal_errors = [], []
     for start in range(0, len(idx), batch_size):
         rows = idx[start : start + batch_size]
-        ctx, _ = policy.context(
+        ctx, index = policy.context(
             torch.from_numpy(data.images[rows]), torch.from_numpy(data.states[rows]), [data.instruction(i) for i in rows]
         )
+        # repeated observations (e.g. a gripper-only step that leaves the frame unchanged) share one context row
+        def per_row(x: torch.Tensor, index: torch.Tensor | None = index) -> torch.Tensor:
+            return x if index is None else x[index]
+
         if points:
             assert ctx.keypoints is not None and data.keypoints is not None
             labels = torch.from_numpy(data.keypoints[rows]).view(len(rows), points, 2)
-            kp_errors.append((ctx.keypoints[:, :points].cpu() - labels).norm(dim=-1).flatten())
+            kp_errors.append((per_row(ctx.keypoints)[:, :points].cpu() - labels).norm(dim=-1).flatten())
         if goals is not None:
             assert ctx.goals is not None
-            predicted = ctx.goals.cpu().view(len(rows), -1, 3) * policy.config.goal_scale_m
+            predicted = per_row(ctx.goals).cpu().view(len(rows), -1, 3) * policy.config.goal_scale_m
             goal_errors.append((predicted - torch.from_numpy(goals[rows]).view(len(rows), -1, 3)).norm(dim=-1).flatten())
     mean = lambda parts: float(torch.cat(parts).mean()) if parts else math.nan  # noqa: E731
     return mean(kp_errors), mean(goal_errors)
