@@ -167,3 +167,28 @@ def test_demo_config_refuses_more_policy_slots_than_samples():
 
     with pytest.raises(ValueError, match="policy_negative_samples >= that"):
         dataclasses.replace(QUICK, policy_negative_samples=4)  # the ranked recipe ranks 8 policy slots
+
+
+def test_grip_perturbation_reaches_the_training_demos_and_not_the_heldout_ones(tmp_path, monkeypatch):
+    from cover.eval.demo_config import DemoConfig
+    from cover.eval.progress import Hooks
+    from cover.eval.stages.data import _sim_data
+
+    calls = []
+
+    class Recorded(Exception):
+        pass
+
+    def record(root, episodes, **kwargs):
+        calls.append((episodes, kwargs))
+        if len(calls) == 2:
+            raise Recorded
+
+    monkeypatch.setattr("cover.data.generate.generate_dataset", record)
+    with pytest.raises(Recorded):
+        _sim_data(DemoConfig(episodes=5, heldout_episodes=3, grip_perturbation=0.1), tmp_path, Hooks())
+    (train_n, train), (held_n, held) = calls
+    assert (train_n, train["split"], train["grip_perturbation"]) == (5, "train", 0.1)
+    assert (held_n, held["split"], held["grip_perturbation"]) == (3, "eval", 0.0)  # the expert's clean paths
+    with pytest.raises(ValueError, match="grip_perturbation must be 0"):
+        DemoConfig(data_source="simpler", grip_perturbation=0.1)

@@ -35,6 +35,9 @@ class DemoConfig:
     expert_noise: float = 0.0  # std (m) of the scripted expert's Δxyz noise in the training demos (SIMPLER's diversity)
     episodes: int = 48  # expert demonstrations of the training mix (sim)
     perturbation: float = 0.02  # DART noise (m) on the training demos' executed Δxyz (cover.data.generate)
+    # per approach step, the probability of an executed premature close in the training demos (the expert's
+    # reopening is recorded; cover.data.generate `grip_perturbation`); 0 = none
+    grip_perturbation: float = 0.0
     heldout_episodes: int = 14  # expert demonstrations of the 7 evaluation tasks, unseen layouts (sim)
     testtime_rephrases: int = 40  # offline rephrases per held-out template for the scaling analysis
     bank_size: int = 16  # training rephrases per template (the paper's 16x)
@@ -85,6 +88,7 @@ class DemoConfig:
                     ("negatives.counterfactual must be 0", self.negatives.counterfactual > 0),
                     ("visited must be None", self.visited is not None),
                     ("perturbation must be 0 (use expert_noise)", self.perturbation > 0),
+                    ("grip_perturbation must be 0", self.grip_perturbation > 0),
                     ("closed_loop.tasks must be simpler/... tasks",
                      any(not t.startswith("simpler/") for t in self.closed_loop.tasks)),
                 ) if bad

@@ -33,10 +33,10 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
     from cover.sim.tasks import TASKS
 
     roots = {"train": folder / "lerobot_train", "heldout": folder / "lerobot_heldout"}
-    for name, episodes, split, seed, perturbation in (
-        ("train", cfg.episodes, "train", cfg.seed, cfg.perturbation),
+    for name, episodes, split, seed, perturbation, grip in (
+        ("train", cfg.episodes, "train", cfg.seed, cfg.perturbation, cfg.grip_perturbation),
         # unseen layouts of the 7 eval tasks, clean expert paths (the offline metrics score the expert's chunks)
-        ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0),
+        ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0, 0.0),
     ):
         advance = hooks.stage(f"expert demos ({name})", episodes)
         last = [0]
@@ -47,7 +47,7 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
 
         generate_dataset(
             roots[name], episodes, seed=seed, split=split, workers=2, perturbation=perturbation, overwrite=True,
-            progress=tick,
+            progress=tick, grip_perturbation=grip,
         )
     train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
