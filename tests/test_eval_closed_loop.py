@@ -201,3 +201,35 @@ def test_diagnostic_rows_run_end_to_end_in_the_simulator(tmp_path, one_torch_thr
     assert {e.row for e in episodes} == {"oracle", "rephrase_2"} and all(e.decisions == 2 for e in episodes)
     assert all(e.rephrases == [2, 2] for e in episodes if e.row == "rephrase_2")
     assert all(len(e.rephrases) == 2 and set(e.rephrases) <= {0, 1, 2} for e in episodes if e.row == "oracle")
+
+
+def test_flow_steps_replace_the_policys_sampling_steps_and_only_them(tmp_path):
+    """CoverAgents(flow_steps=n) samples with n Euler steps: the same chunk as the checkpoint's own policy
+    integrated with n steps by hand, another than with its own steps; the cached default policy is untouched."""
+    import torch
+
+    from cover.data.windows import ActionStats
+    from cover.eval.agents import CoverAgents
+    from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+
+    torch.manual_seed(0)
+    cfg = POLICY_PRESETS["tiny"].replace(state_dim=7)
+    stats = ActionStats(np.zeros(7, np.float32), np.full(7, 0.02, np.float32))
+    policy = FlowPolicy(cfg, stats, ActionStats(np.zeros(7, np.float32), np.ones(7, np.float32)))
+    with torch.no_grad():  # a velocity field that varies along the path (fresh output layers are zero)
+        for param in policy.net.parameters():
+            param.add_(0.2 * torch.randn_like(param))
+    policy.save_pretrained(tmp_path / "p")
+    folders = {"base": str(tmp_path / "p"), "inst_aug": str(tmp_path / "p")}
+    fast = CoverAgents(folders, "", flow_steps=2).build("base", "carrot_on_plate", "put carrot on plate").policy
+    own = CoverAgents(folders, "").build("base", "carrot_on_plate", "put carrot on plate").policy
+    assert fast.config.num_steps == 2 and own.config.num_steps == cfg.num_steps != 2
+    image = torch.zeros(1, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8)
+    state, noise = torch.zeros(1, 7), torch.randn(1, cfg.chunk_size, 7)
+    by_hand = FlowPolicy.from_pretrained(tmp_path / "p")
+    by_hand.config = by_hand.config.replace(num_steps=2)
+    got = fast.sample_chunks(image, state, ["put carrot on plate"], noise=noise)
+    torch.testing.assert_close(got, by_hand.sample_chunks(image, state, ["put carrot on plate"], noise=noise))
+    assert not torch.allclose(got, own.sample_chunks(image, state, ["put carrot on plate"], noise=noise))
+    with pytest.raises(ValueError, match="flow_steps must be >= 0"):
+        CoverAgents(folders, "", flow_steps=-1)

@@ -114,6 +114,11 @@ class CoverAgents:
     num_samples: int = 5  # M
     fixed_rephrases: dict[str, list[str]] = field(default_factory=dict)  # instruction -> VLM rephrases (paper)
     random_rephrase: dict[str, str] = field(default_factory=dict)  # instruction -> the paper's random rephrase
+    flow_steps: int = 0  # Euler steps every policy samples with (fewer = faster, coarser); 0 = the checkpoint's
+
+    def __post_init__(self) -> None:
+        if self.flow_steps < 0:
+            raise ValueError(f"flow_steps must be >= 0 (0 = the checkpoint's own), got {self.flow_steps}")
 
     def build(self, row: str, task: str, instruction: str, seed: int = 0) -> Any:
         from cover.inference.verified import VerifiedPolicy, VerifyConfig
@@ -122,7 +127,7 @@ class CoverAgents:
         policy_name, mode, index = row_spec(row)
         if index >= self.num_rephrases:
             raise ValueError(f"row {row!r} needs rephrase {index}, but base+cover uses K = {self.num_rephrases}")
-        policy = _load_policy(self.policies[policy_name])
+        policy = _load_policy(self.policies[policy_name], self.flow_steps)
         verifier = _load_verifier(self.verifier) if mode in ("cover", "gaussian") else None
         source = None
         k = self.num_rephrases
@@ -153,16 +158,21 @@ class CoverAgents:
 
 
 # Per-process caches: a worker builds many agents over the same two policies and one verifier.
-_POLICIES: dict[str, Any] = {}
+_POLICIES: dict[tuple[str, int], Any] = {}
 _VERIFIERS: dict[str, Any] = {}
 
 
-def _load_policy(path: str) -> Any:
-    if path not in _POLICIES:
+def _load_policy(path: str, flow_steps: int = 0) -> Any:
+    """The policy at `path`, loaded once per process; `flow_steps` > 0 replaces its sampling steps."""
+    key = (path, flow_steps)
+    if key not in _POLICIES:
         from cover.policies.flow import FlowPolicy
 
-        _POLICIES[path] = FlowPolicy.from_pretrained(path)
-    return _POLICIES[path]
+        policy = FlowPolicy.from_pretrained(path)
+        if flow_steps:
+            policy.config = policy.config.replace(num_steps=flow_steps)
+        _POLICIES[key] = policy
+    return _POLICIES[key]
 
 
 def _load_verifier(path: str) -> Any:

@@ -45,6 +45,7 @@ class ClosedLoopArgs:
     max_chunks: int = 0  # cap on chunk decisions per episode; 0 = the environment's time limit
     verifier: str = ""  # a verifier folder to deploy instead of the manifest's (same policies, layouts and seeds)
     policy: str = ""  # a base-policy folder to deploy instead of the manifest's (same verifier, layouts and seeds)
+    flow_steps: int = 0  # Euler steps every policy samples with (0 = each checkpoint's own; fewer = faster)
 
 
 def closed_loop(argv: list[str]) -> None:
@@ -81,7 +82,7 @@ def closed_loop(argv: list[str]) -> None:
     with tqdm(total=total, desc="closed loop", unit="episode") as bar:
         results = closed_loop_from_manifest(
             manifest, cfg, args.out, args.instructions or None,
-            args.num_rephrases, args.num_samples, progress=bar.update,
+            args.num_rephrases, args.num_samples, progress=bar.update, flow_steps=args.flow_steps,
         )
     print(closed_loop_markdown(results))
     diagnostic = oracle_rephrase_markdown(results, cl.load_episodes(Path(args.out) / "episodes.jsonl"))

@@ -25,6 +25,7 @@ def closed_loop_from_manifest(
     num_samples: int = 5,
     progress: Callable[[int], None] | None = None,
     env_factory: Any = None,
+    flow_steps: int = 0,
 ) -> dict[str, Any]:
     """The closed-loop table over the manifest's checkpoints (paper appendix table; K = 8, M = 5 by default).
 
@@ -45,6 +46,7 @@ def closed_loop_from_manifest(
         num_samples=num_samples,
         fixed_rephrases=fixed,
         random_rephrase=random,
+        flow_steps=flow_steps,
     )
     out = Path(out_dir)
     results = cl.run_closed_loop(cfg, agents, instructions, out, env_factory=env_factory, progress=progress)
