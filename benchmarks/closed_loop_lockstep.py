@@ -11,6 +11,11 @@ sampling time that scales with the number of candidates is arithmetic no batchin
 
     .venv/bin/python benchmarks/closed_loop_lockstep.py                  # rows base and base+cover, 10 episodes
     .venv/bin/python benchmarks/closed_loop_lockstep.py --episodes 5 --repeats 2
+    .venv/bin/python benchmarks/closed_loop_lockstep.py --flow-steps 0 5 3  # also fewer Euler steps (0 = own)
+
+With several `--flow-steps` each row is also compared with the first setting's one-by-one rate (today's loop):
+fewer flow steps are cheaper samples, and `cover eval closed-loop --flow-steps N` measures what they cost in
+success.
 """
 
 from __future__ import annotations
@@ -147,6 +152,8 @@ def main() -> None:
     ap.add_argument("--num-rephrases", type=int, default=8)
     ap.add_argument("--num-samples", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--flow-steps", type=int, nargs="+", default=[0],
+                    help="Euler steps the policy samples with, one pass per value (0 = the checkpoint's own)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     policy, verifier, what = _models()
@@ -157,38 +164,48 @@ def main() -> None:
           f"{args.max_chunks} chunks, K x M = {args.num_rephrases} x {args.num_samples}")
     envs = _BuiltEnvs(args.task, args.episodes)
     seq_decision_s: dict[str, float] = {}
+    own_steps = policy.config.num_steps
+    baseline: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for row in args.rows:
-            rates: dict[bool, list[float]] = {False: [], True: []}
-            decisions: dict[bool, list[float]] = {False: [], True: []}
-            mismatched = 0
-            policy_s: dict[bool, list[float]] = {False: [], True: []}
-            for r in range(args.repeats):
-                seen = {}
-                for lockstep in (False, True):
-                    cfg = ClosedLoopConfig(rows=(row,), tasks=(args.task,), episodes=args.episodes, seeds=(0,),
-                                           workers=0, videos_per_cell=0, max_chunks=args.max_chunks,
-                                           lockstep=lockstep)
-                    out = Path(tmp) / f"{row}-{r}-{lockstep}"
-                    envs.next = 0
-                    sampling.reset()
-                    t0 = time.perf_counter()
-                    run_closed_loop(cfg, agents, instructions, out, env_factory=envs)
-                    wall = time.perf_counter() - t0
-                    eps = load_episodes(out / "episodes.jsonl")
-                    rates[lockstep].append(len(eps) / wall)
-                    policy_s[lockstep].append(sampling.seconds / wall)
-                    decisions[lockstep].append(sum(e.decisions for e in eps) / wall)
-                    seen[lockstep] = [(e.success, e.steps, e.decisions) for e in eps]
-                mismatched += sum(a != b for a, b in zip(seen[False], seen[True]))
-            seq, lock = statistics.median(rates[False]), statistics.median(rates[True])
-            seq_decision_s[row] = 1.0 / statistics.median(decisions[False])
-            print(f"{row:>12}: one by one {seq:6.3f} rollouts/s ({statistics.median(decisions[False]):6.2f} "
-                  f"decisions/s) | lockstep {lock:6.3f} rollouts/s ({statistics.median(decisions[True]):6.2f} "
-                  f"decisions/s) | ratio {lock / seq:5.2f}x | episodes differing {mismatched}/"
-                  f"{args.repeats * args.episodes}")
-            print(f"{'':>12}  policy sampling: {100 * statistics.median(policy_s[False]):4.1f} % of the wall time "
-                  f"one by one, {100 * statistics.median(policy_s[True]):4.1f} % in lockstep")
+        for steps in args.flow_steps:
+            policy.config = policy.config.replace(num_steps=steps or own_steps)
+            print(f"-- {policy.config.num_steps} flow steps" + (" (the checkpoint's own)" if not steps else ""))
+            for row in args.rows:
+                rates: dict[bool, list[float]] = {False: [], True: []}
+                decisions: dict[bool, list[float]] = {False: [], True: []}
+                mismatched = 0
+                policy_s: dict[bool, list[float]] = {False: [], True: []}
+                for r in range(args.repeats):
+                    seen = {}
+                    for lockstep in (False, True):
+                        cfg = ClosedLoopConfig(rows=(row,), tasks=(args.task,), episodes=args.episodes, seeds=(0,),
+                                               workers=0, videos_per_cell=0, max_chunks=args.max_chunks,
+                                               lockstep=lockstep)
+                        out = Path(tmp) / f"{row}-{r}-{lockstep}-{steps}"
+                        envs.next = 0
+                        sampling.reset()
+                        t0 = time.perf_counter()
+                        run_closed_loop(cfg, agents, instructions, out, env_factory=envs)
+                        wall = time.perf_counter() - t0
+                        eps = load_episodes(out / "episodes.jsonl")
+                        rates[lockstep].append(len(eps) / wall)
+                        policy_s[lockstep].append(sampling.seconds / wall)
+                        decisions[lockstep].append(sum(e.decisions for e in eps) / wall)
+                        seen[lockstep] = [(e.success, e.steps, e.decisions) for e in eps]
+                    mismatched += sum(a != b for a, b in zip(seen[False], seen[True]))
+                seq, lock = statistics.median(rates[False]), statistics.median(rates[True])
+                seq_decision_s.setdefault(row, 1.0 / statistics.median(decisions[False]))  # the first setting
+                print(f"{row:>12}: one by one {seq:6.3f} rollouts/s ({statistics.median(decisions[False]):6.2f} "
+                      f"decisions/s) | lockstep {lock:6.3f} rollouts/s ({statistics.median(decisions[True]):6.2f} "
+                      f"decisions/s) | ratio {lock / seq:5.2f}x | episodes differing {mismatched}/"
+                      f"{args.repeats * args.episodes}")
+                print(f"{'':>12}  policy sampling: {100 * statistics.median(policy_s[False]):4.1f} % of the wall time "
+                      f"one by one, {100 * statistics.median(policy_s[True]):4.1f} % in lockstep")
+                baseline.setdefault(row, seq)
+                if len(args.flow_steps) > 1:
+                    print(f"{'':>12}  against the first setting one by one: one by one {seq / baseline[row]:5.2f}x, "
+                          f"lockstep {lock / baseline[row]:5.2f}x")
+    policy.config = policy.config.replace(num_steps=own_steps)
     rows = args.num_rephrases * args.num_samples
     gflop, sec_1, sec_n = _sampling_cost(policy, rows, args.episodes)
     print(f"one sampling call, {rows} candidates: {gflop:.2f} GFLOP, {1e3 * sec_1:.1f} ms "
