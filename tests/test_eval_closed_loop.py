@@ -233,3 +233,18 @@ def test_flow_steps_replace_the_policys_sampling_steps_and_only_them(tmp_path):
     assert not torch.allclose(got, own.sample_chunks(image, state, ["put carrot on plate"], noise=noise))
     with pytest.raises(ValueError, match="flow_steps must be >= 0"):
         CoverAgents(folders, "", flow_steps=-1)
+
+
+def test_closed_loop_cli_defaults_to_the_tasks_the_demo_ran(tmp_path):
+    """A SIMPLER demo's folder runs its simpler/... tasks unless --tasks says otherwise; a folder whose config
+    names none runs the embedded seven."""
+    import json
+
+    from cover.eval.cli import demo_tasks
+    from cover.eval.report import ID_TASKS, OOD_TASKS
+
+    (tmp_path / "simpler").mkdir()
+    (tmp_path / "simpler" / "demo_config.json").write_text(
+        json.dumps({"closed_loop": {"tasks": ["simpler/carrot_on_plate", "simpler/eggplant_on_plate"]}}))
+    assert demo_tasks(tmp_path / "simpler") == ("simpler/carrot_on_plate", "simpler/eggplant_on_plate")
+    assert demo_tasks(tmp_path / "nothing") == ID_TASKS + OOD_TASKS

@@ -35,7 +35,7 @@ class ClosedLoopArgs:
     artifacts: str = str(DEFAULT_OUT)  # folder of the demo run whose manifest.json names the checkpoints
     instructions: str = ""  # JSON {task id: [instruction, ...]}; "" = the packaged red-team set
     rows: tuple[str, ...] = ROWS  # which table rows to run; diagnostic: oracle, rephrase_0 .. rephrase_<K-1>
-    tasks: tuple[str, ...] = ID_TASKS + OOD_TASKS  # which tasks
+    tasks: tuple[str, ...] = ()  # which tasks; none = the demo's own (its demo_config.json), else the embedded seven
     episodes: int = 10  # rollouts per (row, task, instruction, seed)
     seeds: tuple[int, ...] = (0, 1, 2)  # mean ± std over these
     num_rephrases: int = 8  # K
@@ -48,11 +48,22 @@ class ClosedLoopArgs:
     flow_steps: int = 0  # Euler steps every policy samples with (0 = each checkpoint's own; fewer = faster)
 
 
+def demo_tasks(artifacts: str | Path) -> tuple[str, ...]:
+    """The closed-loop tasks the demo in `artifacts` was run on (a SIMPLER demo's are `simpler/...`), or the
+    embedded suite's seven when its demo_config.json names none."""
+    path = Path(artifacts) / "demo_config.json"
+    if path.is_file():
+        tasks = json.loads(path.read_text()).get("closed_loop", {}).get("tasks")
+        if tasks:
+            return tuple(str(t) for t in tasks)
+    return ID_TASKS + OOD_TASKS
+
+
 def closed_loop(argv: list[str]) -> None:
     args = tyro.cli(ClosedLoopArgs, args=argv)
     _setup_logging()
     cfg = cl.ClosedLoopConfig(
-        rows=args.rows, tasks=args.tasks, episodes=args.episodes, seeds=args.seeds, workers=args.workers,
+        rows=args.rows, tasks=args.tasks or demo_tasks(args.artifacts), episodes=args.episodes, seeds=args.seeds, workers=args.workers,
         videos_per_cell=args.videos_per_cell, max_chunks=args.max_chunks,
     )
     from tqdm import tqdm
