@@ -187,6 +187,24 @@ class CrossAttentionBlock(nn.Module):
         return x + self.mlp(self.norm_mlp(x))
 
 
+def checked_stats(
+    stats: ActionStats, dim: int, what: str, symbol: str, where: str = ""
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean, std) float32 tensors of `stats`, checked to have `dim` finite entries with std > 0."""
+    mean = torch.as_tensor(stats.mean, dtype=torch.float32).reshape(-1)
+    std = torch.as_tensor(stats.std, dtype=torch.float32).reshape(-1)
+    if mean.numel() != dim or std.numel() != dim:
+        raise ValueError(
+            f"{what} stats have dimension {mean.numel()}/{std.numel()} but the verifier expects {symbol}={dim}"
+            + (f" ({where})" if where else "")
+        )
+    if not (torch.isfinite(mean).all() and torch.isfinite(std).all()) or (std <= 0).any():
+        raise ValueError(
+            f"{what} stats must be finite with std > 0 (use ActionStats.from_actions, which floors std)"
+        )
+    return mean, std
+
+
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of x (B, L, W) over the L positions where mask (B, L) is True -> (B, W)."""
     weights = mask.to(x.dtype).unsqueeze(-1)
@@ -251,17 +269,7 @@ class VerifierHead(nn.Module):
 
     def set_action_stats(self, stats: ActionStats) -> None:
         """Store per-dimension mean/std (A,) used to normalise every action before encoding."""
-        a = self.config.actions.dim
-        mean = torch.as_tensor(stats.mean, dtype=torch.float32).reshape(-1)
-        std = torch.as_tensor(stats.std, dtype=torch.float32).reshape(-1)
-        if mean.numel() != a or std.numel() != a:
-            raise ValueError(
-                f"action stats have dimension {mean.numel()}/{std.numel()} but the verifier expects A={a}"
-            )
-        if not (torch.isfinite(mean).all() and torch.isfinite(std).all()) or (std <= 0).any():
-            raise ValueError(
-                "action stats must be finite with std > 0 (use ActionStats.from_actions, which floors std)"
-            )
+        mean, std = checked_stats(stats, self.config.actions.dim, "action", "A")
         self.action_mean.copy_(mean)
         self.action_std.copy_(std)
 
@@ -272,15 +280,7 @@ class VerifierHead(nn.Module):
         """Store per-dimension mean/std (S,) of the proprio state (`ActionStats.from_actions(data.states)`)."""
         if not self.state_dim:
             raise ValueError("this head reads no proprio state (VerifierConfig.state_dim = 0)")
-        mean = torch.as_tensor(stats.mean, dtype=torch.float32).reshape(-1)
-        std = torch.as_tensor(stats.std, dtype=torch.float32).reshape(-1)
-        if mean.numel() != self.state_dim or std.numel() != self.state_dim:
-            raise ValueError(
-                f"state stats have dimension {mean.numel()}/{std.numel()} but the verifier expects "
-                f"S={self.state_dim} (VerifierConfig.state_dim)"
-            )
-        if not (torch.isfinite(mean).all() and torch.isfinite(std).all()) or (std <= 0).any():
-            raise ValueError("state stats must be finite with std > 0 (use ActionStats.from_actions)")
+        mean, std = checked_stats(stats, self.state_dim, "state", "S", "VerifierConfig.state_dim")
         self.state_mean.copy_(mean)
         self.state_std.copy_(std)
 

@@ -84,9 +84,13 @@ def closed_loop(argv: list[str]) -> None:
                              "that `cover train verifier --out DIR` writes under DIR") from None
         manifest = {**manifest, "verifier": {**manifest.get("verifier", {}), "dir": args.verifier}}
     if args.policy:
-        if not (Path(args.policy) / "config.json").is_file() or not (Path(args.policy) / "model.safetensors").is_file():
-            raise SystemExit(f"--policy {args.policy}: not a policy folder (config.json + model.safetensors, as "
-                             "`cover train policy --out DIR` writes)")
+        from cover.policies.flow import FlowPolicy
+
+        try:
+            FlowPolicy.read_metadata(args.policy)
+        except (FileNotFoundError, ValueError) as e:
+            raise SystemExit(f"--policy {args.policy}: not a policy folder ({e}); pass the folder "
+                             "`cover train policy --out DIR` writes") from None
         policies = dict(manifest.get("policies", {}))
         policies["base"] = {**policies.get("base", {}), "dir": args.policy}
         manifest = {**manifest, "policies": policies}

@@ -90,8 +90,6 @@ def train_verifier(argv: list[str]) -> None:
     if args.proprio:
         from cover.eval.stages.verifier import with_state
 
-        if train.states.ndim != 2 or train.states.shape[1] < 1:
-            raise SystemExit(f"--proprio needs proprio states (N, S) in the data, got {tuple(train.states.shape)}")
         cfg = with_state(cfg, train)
     bank = load_bank(args.rephrase_bank, args.data)
     samples = None

@@ -56,6 +56,9 @@ def verifier_train_config(cfg: DemoConfig, **overrides: Any) -> Any:
 
 def with_state(tcfg: Any, data: Any) -> Any:
     """tcfg whose verifier reads the proprio state, sized from the data's `states` (N, S)."""
+    if data.states.ndim != 2 or data.states.shape[1] < 1:
+        raise ValueError(f"a verifier that reads the proprio state needs states (N, S) in the data, got "
+                         f"{tuple(data.states.shape)}")
     return dataclasses.replace(tcfg, verifier=dataclasses.replace(tcfg.verifier, state_dim=int(data.states.shape[1])))
 
 
