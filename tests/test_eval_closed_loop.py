@@ -92,6 +92,30 @@ def test_closed_loop_json_shape_and_ordering(tmp_path, workers):
     assert (tmp_path / "scores.png").stat().st_size > 1000
 
 
+class _FailingAgents(_Agents):
+    """Builds agents until the OOD task tennis_in_basket, whose agent cannot boot."""
+
+    def build(self, row, task, instruction, seed):
+        if task == "tennis_in_basket":
+            raise ValueError("rephrase_index 7 but boot produced only 7 distinct rephrases")
+        return super().build(row, task, instruction, seed)
+
+
+def test_a_failed_run_keeps_its_finished_episodes_apart_and_a_later_run_supersedes_them(tmp_path):
+    from cover.eval.closed_loop import PARTIAL_EPISODES
+
+    cfg = ClosedLoopConfig(rows=("base",), episodes=2, seeds=(0,), workers=0, videos_per_cell=0)
+    with pytest.raises(ValueError, match="boot produced only 7"):
+        run_closed_loop(cfg, _FailingAgents(), _instructions(), tmp_path, env_factory=_Envs())
+    assert not (tmp_path / "results.json").exists() and not (tmp_path / "episodes.jsonl").exists()
+    kept = load_episodes(tmp_path / PARTIAL_EPISODES)
+    # the tasks before tennis_in_basket (task-major order), 2 instructions x 2 episodes each
+    assert sorted({e.task for e in kept}) == sorted(set(ID_TASKS + OOD_TASKS) - {"tennis_in_basket"})
+    assert len(kept) == 6 * 2 * 2
+    run_closed_loop(cfg, _Agents(), _instructions(), tmp_path, env_factory=_Envs())
+    assert (tmp_path / "results.json").exists() and not (tmp_path / PARTIAL_EPISODES).exists()
+
+
 def test_closed_loop_names_missing_task(tmp_path):
     cfg = ClosedLoopConfig(episodes=1, seeds=(0,), workers=0, videos_per_cell=0)
     with pytest.raises(ValueError, match="no instructions for task 'carrot_on_plate'"):
@@ -142,6 +166,39 @@ def test_the_harness_hands_the_expert_chunk_only_to_agents_that_ask_for_it():
     finally:
         for e in (*envs, replay):
             e.close()
+
+
+def test_first_choice_replay_values_rules_by_hand():
+    from types import SimpleNamespace
+
+    from cover.eval.diagnostics import first_choice_markdown, first_choice_outcomes, rephrase_outcomes
+
+    ep = lambda row, task, e, ok: SimpleNamespace(row=row, task=task, instruction="i", seed=0, episode=e,  # noqa: E731
+                                                  success=ok)
+    # carrot: rephrase 1 succeeds at layout 0, rephrase 0 at layout 1; redbull: only rephrase 1, at layout 0
+    won = {("carrot_on_plate", 0): 1, ("carrot_on_plate", 1): 0, ("redbull_on_plate", 0): 1}
+    episodes = [ep(f"rephrase_{k}", t, e, won.get((t, e)) == k)
+                for t in ("carrot_on_plate", "redbull_on_plate") for e in (0, 1) for k in (0, 1)]
+    episodes.append(ep("base", "carrot_on_plate", 0, True))  # other rows are ignored
+    outcomes = rephrase_outcomes(episodes)
+    assert outcomes[("carrot_on_plate", "i", 0, 0)].tolist() == [0.0, 1.0]
+    lay = sorted(outcomes)
+    always0 = {x: 0 for x in lay}
+    assert first_choice_outcomes(outcomes, always0) == {"carrot_on_plate": [0.0, 1.0], "redbull_on_plate": [0.0, 0.0]}
+    uniform = {x: np.array([0.5, 0.5]) for x in lay}
+    assert first_choice_outcomes(outcomes, uniform)["redbull_on_plate"] == [0.5, 0.0]
+    best = {x: int(np.argmax(outcomes[x])) for x in lay}
+    lines = first_choice_markdown(outcomes, {"k0": always0, "best": best}, reference="k0").splitlines()
+    assert lines[2] == "| k0 | 50 | 0 | 50.0 | – | 0.0 | – |"
+    assert lines[3].startswith("| best | 100 | 50 | 100.0 | +50.0 [+0.0, +100.0] | 50.0 | +50.0 [")
+    with pytest.raises(ValueError, match=r"no outcome for rephrase k = \[1\]"):
+        rephrase_outcomes(episodes[:-2])  # redbull layout 1 lost its rephrase_1 episode
+    with pytest.raises(ValueError, match="no rephrase_<k> rows"):
+        rephrase_outcomes(episodes[-1:])
+    with pytest.raises(ValueError, match="outside the K = 2 rephrases"):
+        first_choice_outcomes(outcomes, {x: 2 for x in lay})
+    with pytest.raises(KeyError, match="no pick for layout"):
+        first_choice_outcomes(outcomes, {lay[0]: 0})
 
 
 def test_oracle_rephrase_table_by_hand():

@@ -46,6 +46,8 @@ CASES = [(m, {}) for m in ("base", "random_rephrase", "gaussian", "cover", "flat
     ("cover", {"rephrase_margin": 0.5}),
     ("cover", {"rephrase_memory": True}),
     ("cover", {"rephrase_commit": True}),
+    ("cover", {"rephrase_boot": True}),
+    ("cover", {"rephrase_boot": True, "boot_samples": 6}),
 ]
 
 
@@ -67,6 +69,25 @@ def test_infer_batch_matches_infer_per_episode(models, mode, options):
     for a, b in zip(alone, together):
         for x, y in zip(a._history.batch(1), b._history.batch(1)):
             torch.testing.assert_close(x, y, atol=1e-5, rtol=0)
+
+
+def test_infer_batch_mixes_booted_and_fresh_episodes_like_infer(models):
+    """rephrase_boot in lockstep: an episode that restarts mid-run is verified again while the others run the
+    policy alone under their k*; every episode gets what it gets alone."""
+    policy, verifier = models
+    alone, together = (agents(policy, verifier, "cover", 3, rephrase_boot=True) for _ in range(2))
+    for t in range(4):
+        if t == 2:
+            alone[1].reset(), together[1].reset()
+        obs = [observation(policy, e, t) for e in range(3)]
+        want = [a.infer(o) for a, o in zip(alone, obs)]
+        got = infer_batch(together, obs)
+        verified = [g["scores"].size > 0 for g in got]
+        assert verified == ([True] * 3 if t == 0 else [False, t == 2, False])
+        for w, g in zip(want, got):
+            assert (g["k"], g["j"], g["rephrase"]) == (w["k"], w["j"], w["rephrase"])
+            np.testing.assert_allclose(g["actions"], w["actions"], atol=1e-5)
+            np.testing.assert_allclose(g["scores"], w["scores"], atol=1e-5)
 
 
 def test_infer_batch_rejects_mixed_agents(models):

@@ -547,6 +547,38 @@ def test_rephrase_commit_keeps_the_first_decisions_rephrase_for_the_episode():
     assert out["k"] == int(np.argmax(grid.mean(axis=1)))
 
 
+def test_rephrase_boot_verifies_the_first_decision_then_runs_the_policy_alone_under_its_rephrase():
+    agent, policy, verifier = make(k=4, m=3, rephrase_boot=True)
+    agent.reset()
+    first = agent.infer(obs(seed=0))
+    grid = _expected_grid(policy, 0, 4, 3)
+    k = int(np.argmax(grid.mean(axis=1)))
+    assert k == 2 and (first["k"], first["j"]) == (k, int(np.argmax(grid[k])))  # Alg. 2 at decision 1
+    scored = len(verifier.action_calls)
+    for step in range(1, 4):
+        out = agent.infer(obs(seed=step))
+        call = policy.calls[step]
+        assert call["n"] == 1 and call["instructions"] == [REPHRASES[2]]  # one sample under k*, no grid
+        assert np.array_equal(out["actions"], call["out"][0].numpy())
+        assert (out["k"], out["j"], out["rephrase"], out["score"]) == (2, 0, REPHRASES[2], None)
+    assert len(verifier.action_calls) == scored  # the verifier never ran after the first decision
+    agent.reset()  # a new episode verifies its first decision again
+    agent.infer(obs(seed=9))
+    assert policy.calls[-1]["n"] == 12 and len(verifier.action_calls) == scored + 1
+
+
+def test_boot_samples_size_only_the_verified_first_decision():
+    agent, policy, _ = make(k=4, m=3, rephrase_boot=True, boot_samples=7)
+    agent.reset()
+    first = agent.infer(obs(seed=0))
+    assert policy.calls[0]["n"] == 28 and first["scores"].shape == (4, 7)  # K x boot_samples at decision 1
+    grid = _expected_grid(policy, 0, 4, 7)
+    k = int(np.argmax(grid.mean(axis=1)))
+    assert (first["k"], first["j"]) == (k, int(np.argmax(grid[k])))
+    agent.infer(obs(seed=1))
+    assert policy.calls[1]["n"] == 1 and policy.calls[1]["instructions"] == [REPHRASES[k]]
+
+
 def test_rephrase_margin_keeps_the_instruction_unless_a_rephrase_is_clearly_better():
     agent, policy, _ = make(k=4, m=3, policy=FakePolicy(scale=4.0), rephrase_margin=1.0)
     agent.reset()
@@ -572,3 +604,9 @@ def test_rephrase_rules_are_validated():
     with pytest.raises(ValueError, match="rephrase_memory is its own rephrase rule"):
         VerifyConfig(rephrase_commit=True, rephrase_memory=True)
     assert VerifyConfig(rephrase_commit=True, rephrase_margin=1.645).rephrase_margin == 1.645  # these two combine
+    with pytest.raises(ValueError, match="rephrase_memory is its own rephrase rule"):
+        VerifyConfig(rephrase_boot=True, rephrase_memory=True)
+    with pytest.raises(ValueError, match="rephrase_boot is a rule of mode 'cover', got mode 'flat'"):
+        VerifyConfig(mode="flat", rephrase_boot=True)
+    with pytest.raises(ValueError, match="boot_samples must be >= 0 and needs rephrase_boot"):
+        VerifyConfig(boot_samples=10)

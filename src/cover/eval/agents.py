@@ -49,8 +49,12 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "base+cover_samples_nohist": ("base", "cover"),  # K = 1 with the action history masked (a history-free head)
     "base+cover_commit_margin": ("base", "cover"),  # k* kept from the first decision, where it leaves the
     # user's instruction only for a clearly better rephrase
+    "base+cover_boot": ("base", "cover"),  # verified at the first decision only; then the policy alone under k*
+    "base+cover_boot_margin": ("base", "cover"),  # the same, k* by the margin rule
+    "base+cover_boot_wide": ("base", "cover"),  # base+cover_boot with BOOT_SAMPLES per rephrase at that decision
 }
 MARGIN_Z = 1.645  # one-sided 95 % normal quantile; fixed in advance, not tuned on any evaluation set
+BOOT_SAMPLES = 20  # M of base+cover_boot_wide's one verified decision (4 × the paper's M = 5); fixed in advance
 ROW_OPTIONS: dict[str, dict[str, Any]] = {  # VerifyConfig fields
     "base+cover_memory": {"rephrase_memory": True},
     "base+cover_margin": {"rephrase_margin": MARGIN_Z},
@@ -61,6 +65,9 @@ ROW_OPTIONS: dict[str, dict[str, Any]] = {  # VerifyConfig fields
     "base+cover_commit_nohist": {"rephrase_commit": True, "action_history": "none"},
     "base+cover_samples_nohist": {"num_rephrases": 1, "action_history": "none"},
     "base+cover_commit_margin": {"rephrase_commit": True, "rephrase_margin": MARGIN_Z},
+    "base+cover_boot": {"rephrase_boot": True},
+    "base+cover_boot_margin": {"rephrase_boot": True, "rephrase_margin": MARGIN_Z},
+    "base+cover_boot_wide": {"rephrase_boot": True, "boot_samples": BOOT_SAMPLES},
 }
 REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}
 

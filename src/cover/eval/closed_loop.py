@@ -417,6 +417,9 @@ def decision_rates(episodes: Sequence[EpisodeResult]) -> dict[str, float]:
     return out
 
 
+PARTIAL_EPISODES = "episodes.partial.jsonl"  # the finished episodes of a run that failed part-way
+
+
 def run_closed_loop(
     cfg: ClosedLoopConfig,
     agent_factory: AgentFactory,
@@ -439,21 +442,34 @@ def run_closed_loop(
     episodes: list[EpisodeResult] = []
     t0 = time.perf_counter()
     init_args = (agent_factory, env_factory, None if video_dir is None else str(video_dir), cfg.video_fps, instructions)
-    if cfg.workers == 0:
-        _init_worker(*init_args)
-        for u in units:
-            episodes += _run_unit(u, cfg.max_chunks, cfg.lockstep)
-            if progress:
-                progress(u.episodes)
-    else:
-        ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch / OpenGL state
-        with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=init_args) as pool:
-            futures = [pool.submit(_run_unit, u, cfg.max_chunks, cfg.lockstep) for u in units]
-            for fut in as_completed(futures):
-                res = fut.result()
-                episodes += res
+    try:
+        if cfg.workers == 0:
+            _init_worker(*init_args)
+            for u in units:
+                episodes += _run_unit(u, cfg.max_chunks, cfg.lockstep)
                 if progress:
-                    progress(len(res))
+                    progress(u.episodes)
+        else:
+            ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch / OpenGL state
+            with ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=init_args) as pool:
+                futures = [pool.submit(_run_unit, u, cfg.max_chunks, cfg.lockstep) for u in units]
+                try:
+                    for fut in as_completed(futures):
+                        res = fut.result()
+                        episodes += res
+                        if progress:
+                            progress(len(res))
+                except BaseException:
+                    for f in futures:
+                        f.cancel()
+                    raise
+    except BaseException:
+        if episodes:  # keep the finished cells: a late failure must not throw away a long run's rollouts
+            partial = out / PARTIAL_EPISODES
+            write_text_atomic(partial, "".join(json.dumps(asdict(e)) + "\n" for e in episodes))
+            log.error("closed loop failed after %d of %d episodes; the finished ones are in %s (not a result: "
+                      "no results.json was written)", len(episodes), sum(u.episodes for u in units), partial)
+        raise
     wall = time.perf_counter() - t0
     episodes.sort(key=lambda e: (cfg.rows.index(e.row), cfg.tasks.index(e.task), e.instruction, e.seed, e.episode))
     results = aggregate(episodes, cfg)
@@ -464,6 +480,7 @@ def run_closed_loop(
     write_json_atomic(out / "results.json", results)
     write_text_atomic(out / "episodes.jsonl", "".join(json.dumps(asdict(e)) + "\n" for e in episodes))
     write_json_atomic(out / "config.json", {"closed_loop": cfg, "instructions": instructions})
+    (out / PARTIAL_EPISODES).unlink(missing_ok=True)  # an earlier failed run's leftovers are superseded
     log.info("closed loop: %d episodes in %.1f s", len(episodes), wall)
     return results
 

@@ -84,8 +84,17 @@ class VerifyConfig:
     # mode "cover": k* chosen by Alg. 2 at the episode's first decision (empty h_t) and kept; later decisions
     # choose only among that rephrase's M samples (`select_committed`)
     rephrase_commit: bool = False
+    # mode "cover": the verifier runs at the episode's first decision only, where Alg. 2 (or the margin rule)
+    # picks k* and its best chunk; every later chunk is ONE policy sample under l'_{k*}, unverified. The
+    # phrasing is chosen once, at the start, and the policy's own samples are kept from then on (at the
+    # policy's later states no verifier here ranks its samples better than chance: docs/results.md, "Choosing
+    # the phrasing at the start"). After the first decision a chunk costs what the base policy's does.
+    rephrase_boot: bool = False
+    # with rephrase_boot: M at that first decision only (0 = num_samples). The choice is made once, so more
+    # samples per rephrase buy a less noisy S_k for a one-time cost of K × boot_samples candidates
+    boot_samples: int = 0
     # mode "cover": leave the user's instruction (row 0) only for a rephrase whose mean score is z standard
-    # errors above it (`select_margin`); 0 = Alg. 2. With rephrase_commit, the rule of the first decision
+    # errors above it (`select_margin`); 0 = Alg. 2. With rephrase_commit / _boot, the rule of the first decision
     rephrase_margin: float = 0.0
     # what the candidates are scored against: "instruction" = the user's l' (paper §3.3); "rephrases" = the mean
     # context of all K phrasings (l' and its rephrases), a prompt ensemble over the same image
@@ -115,10 +124,18 @@ class VerifyConfig:
             raise ValueError(f"action_history must be one of {ACTION_HISTORIES}, got {self.action_history!r}")
         if not self.rephrase_margin >= 0:
             raise ValueError(f"rephrase_margin must be >= 0 (a z-score; 0 = Alg. 2), got {self.rephrase_margin!r}")
-        if self.rephrase_memory and (self.rephrase_margin > 0 or self.rephrase_commit):
+        if self.rephrase_memory and (self.rephrase_margin > 0 or self.rephrase_commit or self.rephrase_boot):
             raise ValueError(
-                "rephrase_memory is its own rephrase rule: it does not combine with rephrase_margin or "
-                "rephrase_commit (those two combine: the margin rule picks the rephrase that is then kept)"
+                "rephrase_memory is its own rephrase rule: it does not combine with rephrase_margin, "
+                "rephrase_commit or rephrase_boot (the margin rule combines with either of the last two: it "
+                "picks the rephrase that is then kept)"
+            )
+        if self.rephrase_boot and self.mode != "cover":
+            raise ValueError(f"rephrase_boot is a rule of mode 'cover', got mode {self.mode!r}")
+        if self.boot_samples < 0 or (self.boot_samples and not self.rephrase_boot):
+            raise ValueError(
+                f"boot_samples must be >= 0 and needs rephrase_boot (it sizes the one verified decision), "
+                f"got boot_samples={self.boot_samples}, rephrase_boot={self.rephrase_boot}"
             )
         if not -1 <= self.rephrase_index < self.num_rephrases:
             raise ValueError(f"rephrase_index must be -1 (random) or in [0, {self.num_rephrases}), got {self.rephrase_index}")
@@ -226,7 +243,7 @@ class VerifiedPolicy:
         self.rephrases: list[str] = []
         self._random_k = 0
         self._rephrase_totals: torch.Tensor | None = None  # Σ S_k over this episode's decisions (rephrase_memory)
-        self._committed: int | None = None  # the episode's rephrase k* (rephrase_commit), None before decision 1
+        self._committed: int | None = None  # the episode's k* (rephrase_commit, rephrase_boot); None before decision 1
         self.boot_latency_s = 0.0
         needs_worker = verifier is not None and config.mode in VERIFIED_MODES and config.concurrent_context
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="cover-context") if needs_worker else None
@@ -294,9 +311,19 @@ class VerifiedPolicy:
                 images.expand(n, -1, -1, -1), states.expand(n, -1), instructions, noise=self._noise(n)
             )
             out = self._oracle(torch.as_tensor(chunks).float(), obs, start, time.perf_counter())
+        elif self._booted():
+            out = self._unverified(images, states, self.rephrases[self._committed], self._committed, None)
         else:
             out = self._search(images, states, prompt)
         return self._end(out)
+
+    def _booted(self) -> bool:
+        """True once rephrase_boot has chosen this episode's k*: the policy then runs alone under it."""
+        return self.config.rephrase_boot and self._committed is not None
+
+    def _samples_now(self) -> int:
+        """M of this decision's grid: `boot_samples` at rephrase_boot's one verified decision, else M."""
+        return self.config.boot_samples or self.config.num_samples
 
     def _begin(self, obs: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, str]:
         """Commit the executed steps to h_t and boot on a new instruction; the observation as a batch of one."""
@@ -353,7 +380,11 @@ class VerifiedPolicy:
         self._random_k = int(torch.randint(1, k, (1,), generator=self._generator)) if k > 1 else 0
         if self.config.rephrase_index >= 0:  # the oracle-rephrase diagnostic rows: rephrase k for the whole episode
             if self.config.rephrase_index >= k:
-                raise ValueError(f"rephrase_index {self.config.rephrase_index} but boot produced only {k} rephrases")
+                raise ValueError(
+                    f"rephrase_index {self.config.rephrase_index} but boot produced only {k} distinct rephrases of "
+                    f"{instruction!r} (the instruction included); run the rows rephrase_0 .. rephrase_{k - 1} only, "
+                    f"or lower --num-rephrases to {k}"
+                )
             self._random_k = self.config.rephrase_index
 
     # ----------------------------------------------------------------------------------------------- steps
@@ -490,7 +521,7 @@ class VerifiedPolicy:
 
     def _search(self, images: torch.Tensor, states: torch.Tensor, prompt: str) -> dict[str, Any]:
         """Modes "cover", "flat", "gated", "softmax" over the K×M grid (paper Alg. 2 steps 1-4)."""
-        cfg, kk, m = self.config, len(self.rephrases), self.config.num_samples
+        cfg, kk, m = self.config, len(self.rephrases), self._samples_now()
         instructions = [r for r in self.rephrases for _ in range(m)]  # rephrase k repeated M times
         chunks, ctx, timing = self._sample_and_context(images, states, instructions, prompt)
         t0 = time.perf_counter()
@@ -518,7 +549,7 @@ class VerifiedPolicy:
         if self.config.rephrase_memory:
             k, j, self._rephrase_totals = select_accumulated(grid, self._rephrase_totals)
             return k, j
-        if self.config.rephrase_commit:
+        if self.config.rephrase_commit or self.config.rephrase_boot:
             k, j = select_committed(grid, self._committed, self.config.rephrase_margin)
             self._committed = k
             return k, j
@@ -590,27 +621,31 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
         return []
     lead = agents[0]
     shared = lambda a: (a.policy, a.verifier, a.config.mode, a.config.num_rephrases, a.config.num_samples,  # noqa: E731
-                        a.config.score_text)
+                        a.config.boot_samples, a.config.score_text)
     if any(not isinstance(a, VerifiedPolicy) or shared(a) != shared(lead) for a in agents):
         raise ValueError(
-            "infer_batch needs VerifiedPolicy agents sharing one policy, verifier, mode, K, M and score_text"
+            "infer_batch needs VerifiedPolicy agents sharing one policy, verifier, mode, K, M, boot_samples and "
+            "score_text"
         )
     mode = lead.config.mode
     start = time.perf_counter()
     batch = [a._begin(obs) for a, obs in zip(agents, observations)]  # (images (1,H,W,3), states (1,S), prompt)
     rows: list[list[str]] = []  # per agent, the instruction of each candidate row
     noise: list[torch.Tensor] = []
-    for a, obs, (_, _, prompt) in zip(agents, observations, batch):
+    # agents whose chunk is one unverified sample now: the unverified modes, and rephrase_boot after decision 1
+    plain = [mode in ("base", "random_rephrase") or a._booted() for a in agents]
+    fixed_k = [a._random_k if mode == "random_rephrase" else a._committed if a._booted() else 0 for a in agents]
+    for a, obs, (_, _, prompt), one, k in zip(agents, observations, batch, plain, fixed_k):
         if mode == "base":
             rows.append([prompt])
             noise.append(a._given_noise(obs.get(NOISE_KEY)))
             continue
-        if mode == "random_rephrase":
-            rows.append([a.rephrases[a._random_k]])
+        if one:
+            rows.append([a.rephrases[k]])
         elif mode == "gaussian":
             rows.append([prompt] * a.config.gaussian_fit_samples)
         else:
-            rows.append([r for r in a.rephrases for _ in range(a.config.num_samples)])  # k repeated M times
+            rows.append([r for r in a.rephrases for _ in range(a._samples_now())])  # k repeated M times
         noise.append(a._noise(len(rows[-1])))
     sizes = [len(r) for r in rows]
     chunks = lead.policy.sample_chunks(
@@ -623,17 +658,34 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
     policy_end = time.perf_counter()
     timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0, "actions_ms": 0.0, "overlap_ms": 0.0,
               "overlap": 0.0, "wait_ms": 0.0, "batch": float(len(agents))}
-    if mode in ("base", "random_rephrase"):
-        outs = [
-            a._finish(c[0], r[0], a._random_k if mode == "random_rephrase" else 0, 0, torch.zeros(0),
-                      {**timing, "_start": start})
-            for a, c, r in zip(agents, per_agent, rows)
-        ]
-        return [a._end(out) for a, out in zip(agents, outs)]
     if mode == "oracle":
         return [a._end(a._oracle(c, obs, start, policy_end, {"batch": float(len(agents))}))
                 for a, c, obs in zip(agents, per_agent, observations)]
+    outs: list[dict[str, Any] | None] = [
+        a._finish(c[0], r[0], k, 0, torch.zeros(0), {**timing, "_start": start}) if one else None
+        for a, c, r, one, k in zip(agents, per_agent, rows, plain, fixed_k)
+    ]
+    scored = [i for i, one in enumerate(plain) if not one]  # the agents whose candidates are verified now
+    if scored:
+        for i, out in zip(scored, _verified_batch(
+            [agents[i] for i in scored], [per_agent[i] for i in scored], [batch[i] for i in scored],
+            timing, start, policy_end,
+        )):
+            outs[i] = out
+    return [a._end(out) for a, out in zip(agents, outs)]
 
+
+def _verified_batch(
+    agents: Sequence[VerifiedPolicy],
+    per_agent: list[torch.Tensor],
+    batch: list[tuple[torch.Tensor, torch.Tensor, str]],
+    timing: dict[str, float],
+    start: float,
+    policy_end: float,
+) -> list[dict[str, Any]]:
+    """`infer_batch`'s verifying half: one encode_context and one encode_actions call for these agents'
+    candidates (each (N_a, T, A), the same N_a for all), then each agent's own selection rule."""
+    lead, mode = agents[0], agents[0].config.mode
     verifier = lead.verifier
     if lead.config.score_text == "rephrases":  # each agent's own phrasings: one image pass per agent
         ctx = torch.cat([a._encode_context(im, p, st) for a, (im, st, p) in zip(agents, batch)])  # (N, D)
@@ -650,8 +702,8 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
     n = len(per_agent[0])
     scores = torch.as_tensor(verifier.score(ctx.to(actions.device), actions.view(len(agents), n, -1)))
     scores = scores.float().cpu()  # (N, candidates)
-    timing["context_ms"] = 1e3 * (context_end - policy_end)
-    timing["actions_ms"] = 1e3 * (time.perf_counter() - context_end)
+    timing = {**timing, "context_ms": 1e3 * (context_end - policy_end),
+              "actions_ms": 1e3 * (time.perf_counter() - context_end)}
     outs = []
     for a, c, s, (_, _, prompt) in zip(agents, per_agent, scores, batch):
         if mode == "gaussian":
@@ -659,7 +711,7 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
             k, j = select_flat(grid)
             outs.append(a._finish(c[j], prompt, k, j, grid, {**timing, "_start": start}))
             continue
-        m = a.config.num_samples
+        m = a._samples_now()
         grid = s.reshape(len(a.rephrases), m)
         if mode == "gated" and gated(float(grid[0, 0]), a.config.gate_threshold):
             first, grid = grid[0, 0], torch.full_like(grid, float("nan"))
@@ -668,4 +720,4 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
         else:
             k, j = a._pick(grid)
         outs.append(a._finish(c[k * m + j], a.rephrases[k], k, j, grid, {**timing, "_start": start}))
-    return [a._end(out) for a, out in zip(agents, outs)]
+    return outs

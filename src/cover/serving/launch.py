@@ -32,6 +32,7 @@ class LaunchConfig:
     num_samples: int = 5  # M chunks per rephrase
     rephrase_memory: bool = False  # mode cover: k* by the rephrase scores summed over the episode so far
     rephrase_commit: bool = False  # mode cover: k* chosen at the episode's first decision and kept
+    rephrase_boot: bool = False  # mode cover: verify the first decision only, then the policy alone under k*
     rephrase_margin: float = 0.0  # mode cover: leave the instruction only for a rephrase z std. errors better
     score_text: ScoreText = "instruction"  # score against the instruction, or the mean of all K phrasings
     action_history: ActionHistory = "executed"  # the verifier's h_t: the executed actions, or "none" (masked)
@@ -118,6 +119,7 @@ def build_agent(cfg: LaunchConfig) -> VerifiedSessions:
     verify = VerifyConfig(
         mode=cfg.mode, num_rephrases=cfg.num_rephrases, num_samples=cfg.num_samples, seed=cfg.seed,
         rephrase_memory=cfg.rephrase_memory, rephrase_margin=cfg.rephrase_margin, rephrase_commit=cfg.rephrase_commit,
+        rephrase_boot=cfg.rephrase_boot,
         score_text=cfg.score_text, action_history=cfg.action_history,
     )
     return VerifiedSessions(policy, verifier, verify, VLMRephraser(vlm), boot_timeout_s=cfg.boot_timeout_s)
