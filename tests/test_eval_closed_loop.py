@@ -116,6 +116,35 @@ def test_a_failed_run_keeps_its_finished_episodes_apart_and_a_later_run_supersed
     assert (tmp_path / "results.json").exists() and not (tmp_path / PARTIAL_EPISODES).exists()
 
 
+def test_every_row_is_compared_with_base_and_extra_pairs_by_hand(tmp_path):
+    from types import SimpleNamespace
+
+    from cover.eval.closed_loop import compare_rows, comparison_pairs
+
+    cfg = ClosedLoopConfig(rows=("base", "base+cover", "oracle"), tasks=("carrot_on_plate", "redbull_on_plate"),
+                           comparisons=(("oracle", "base+cover"), ("base+cover", "base")), bootstrap_resamples=200)
+    assert comparison_pairs(cfg) == [("oracle", "base+cover"), ("base+cover", "base"), ("oracle", "base")]
+    assert comparison_pairs(ClosedLoopConfig(rows=("base+cover", "oracle"), comparisons=())) == []
+    won = {"base": [1, 0, 0, 0], "base+cover": [1, 1, 0, 0], "oracle": [1, 1, 1, 0]}  # per layout, both tasks
+    episodes = [SimpleNamespace(row=r, task=t, instruction="i", seed=0, episode=e, success=bool(ok))
+                for r, outcome in won.items() for t in cfg.tasks for e, ok in enumerate(outcome)]
+    out = compare_rows(episodes, cfg)
+    assert list(out) == ["oracle - base+cover", "base+cover - base", "oracle - base"]
+    assert out["oracle - base"]["id"]["estimate"] == pytest.approx(50.0)  # 75 % - 25 %
+    assert out["oracle - base+cover"]["ood"]["estimate"] == pytest.approx(25.0)
+
+
+def test_cli_compare_specs_are_parsed_and_checked():
+    from cover.eval.cli import parse_comparisons
+
+    rows = ("base", "base+cover", "base+cover_boot")
+    assert parse_comparisons(("base+cover_boot:base+cover",), rows) == (("base+cover_boot", "base+cover"),)
+    with pytest.raises(SystemExit, match="write ROW_A:ROW_B"):
+        parse_comparisons(("base+cover_boot",), rows)
+    with pytest.raises(SystemExit, match="oracle not among --rows"):
+        parse_comparisons(("oracle:base",), rows)
+
+
 def test_closed_loop_names_missing_task(tmp_path):
     cfg = ClosedLoopConfig(episodes=1, seeds=(0,), workers=0, videos_per_cell=0)
     with pytest.raises(ValueError, match="no instructions for task 'carrot_on_plate'"):

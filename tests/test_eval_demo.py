@@ -55,13 +55,15 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     ins.write_text(json.dumps({"carrot_on_plate": ["place the orange vegetable onto the dish"]}))
     cl_out = tmp_path / "cl"
     closed_loop([
-        "--artifacts", str(out), "--out", str(cl_out), "--instructions", str(ins), "--rows", "base+cover",
+        "--artifacts", str(out), "--out", str(cl_out), "--instructions", str(ins), "--rows", "base", "base+cover",
         "--tasks", "carrot_on_plate", "--episodes", "1", "--seeds", "0", "--max-chunks", "2", "--workers", "0",
         "--num-rephrases", "3", "--num-samples", "2", "--videos-per-cell", "0",
     ])
     res = json.loads((cl_out / "results.json").read_text())
-    assert set(res["rows"]) == {"base+cover"} and "carrot_on_plate" in res["rows"]["base+cover"]["tasks"]
-    assert "base+cover" in capsys.readouterr().out
+    assert set(res["rows"]) == {"base", "base+cover"} and "carrot_on_plate" in res["rows"]["base+cover"]["tasks"]
+    printed = capsys.readouterr().out
+    assert "base+cover" in printed and list(res["comparisons"]) == ["base+cover - base"]
+    assert "paired differences" in printed and "base + CoVer − base (π0)" in printed
 
     # --verifier deploys another verifier on the same checkpoints and layouts: perturbed weights, other scores
     import torch
@@ -80,7 +82,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
         "--num-samples", "2", "--videos-per-cell", "0",
     ]
     closed_loop([*cl_args, "--out", str(tmp_path / "cl_other"), "--verifier", str(tmp_path / "other_verifier")])
-    before = load_episodes(cl_out / "episodes.jsonl")[0].scores
+    before = next(e for e in load_episodes(cl_out / "episodes.jsonl") if e.row == "base+cover").scores
     after = load_episodes(tmp_path / "cl_other" / "episodes.jsonl")[0].scores
     assert before and after and before != after, (before, after)
     with pytest.raises(SystemExit, match="not a verifier folder"):

@@ -16,7 +16,7 @@ from cover.eval import scaling as sc
 from cover.eval import sweeps as sw
 from cover.eval.diagnostics import oracle_rephrase_markdown
 from cover.eval.manifest import DEFAULT_OUT, load_manifest
-from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, closed_loop_markdown
+from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, closed_loop_markdown, comparisons_markdown
 from cover.eval.stages.closed_loop import closed_loop_from_manifest
 from cover.eval.stages.offline import offline_from_manifest, offline_summary
 from cover.eval.stages.scaling import scaling_from_manifest
@@ -46,6 +46,22 @@ class ClosedLoopArgs:
     verifier: str = ""  # a verifier folder to deploy instead of the manifest's (same policies, layouts and seeds)
     policy: str = ""  # a base-policy folder to deploy instead of the manifest's (same verifier, layouts and seeds)
     flow_steps: int = 0  # Euler steps every policy samples with (0 = each checkpoint's own; fewer = faster)
+    # paired differences to report beside every row minus base: "A:B" = row A minus row B, e.g. base+cover_boot:base+cover
+    compare: tuple[str, ...] = ()
+
+
+def parse_comparisons(specs: tuple[str, ...], rows: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
+    """("A:B", ...) -> ((A, B), ...), each A and B a row that runs; a bad spec is an error naming it."""
+    out = []
+    for spec in specs:
+        a, sep, b = spec.partition(":")
+        if not sep or not a or not b:
+            raise SystemExit(f"--compare {spec!r}: write ROW_A:ROW_B, e.g. base+cover_boot:base+cover")
+        missing = [r for r in (a, b) if r not in rows]
+        if missing:
+            raise SystemExit(f"--compare {spec!r}: {', '.join(missing)} not among --rows {' '.join(rows)}")
+        out.append((a, b))
+    return tuple(out)
 
 
 def demo_tasks(artifacts: str | Path) -> tuple[str, ...]:
@@ -65,6 +81,7 @@ def closed_loop(argv: list[str]) -> None:
     cfg = cl.ClosedLoopConfig(
         rows=args.rows, tasks=args.tasks or demo_tasks(args.artifacts), episodes=args.episodes, seeds=args.seeds, workers=args.workers,
         videos_per_cell=args.videos_per_cell, max_chunks=args.max_chunks,
+        comparisons=cl.ClosedLoopConfig.comparisons + parse_comparisons(args.compare, args.rows),
     )
     from tqdm import tqdm
 
@@ -100,6 +117,9 @@ def closed_loop(argv: list[str]) -> None:
             args.num_rephrases, args.num_samples, progress=bar.update, flow_steps=args.flow_steps,
         )
     print(closed_loop_markdown(results))
+    differences = comparisons_markdown(results)
+    if differences:
+        print("\npaired differences (the same layouts and seeds)\n" + differences)
     diagnostic = oracle_rephrase_markdown(results, cl.load_episodes(Path(args.out) / "episodes.jsonl"))
     if diagnostic:
         print("\n*diagnostic*: the base policy with each rephrase fixed\n" + diagnostic)

@@ -55,6 +55,7 @@ class ClosedLoopConfig:
     lockstep: bool = True  # step a cell's episodes together, one batched agent call each chunk; False = one by one
     # paired differences (row A - row B) reported with a bootstrap 95 % interval on the ID and OOD averages
     comparisons: tuple[tuple[str, str], ...] = (("base+cover", "base"), ("base+cover", "base+inst_aug"))
+    compare_to_base: bool = True  # also every other row that ran minus "base", when base ran
     bootstrap_resamples: int = 10_000  # resamples of every bootstrap interval
     bootstrap_seed: int = 0  # seed of those resamples (so the intervals are reproducible)
 
@@ -382,12 +383,21 @@ def aggregate(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[
     return {"rows": rows, "comparisons": compare_rows(episodes, cfg)}
 
 
+def comparison_pairs(cfg: ClosedLoopConfig) -> list[tuple[str, str]]:
+    """(A, B) pairs whose paired difference A - B is reported: `cfg.comparisons`, then (with compare_to_base)
+    every other row of `cfg.rows` against "base", each pair once, in that order."""
+    pairs = list(dict.fromkeys(tuple(p) for p in cfg.comparisons))
+    if cfg.compare_to_base and "base" in cfg.rows:
+        pairs += [(r, "base") for r in cfg.rows if r != "base" and (r, "base") not in pairs]
+    return pairs
+
+
 def compare_rows(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[str, Any]:
-    """Paired bootstrap intervals (percent) of row A's ID / OOD average minus row B's, for `cfg.comparisons`."""
+    """Paired bootstrap intervals (percent) of row A's ID / OOD average minus row B's, for `comparison_pairs`."""
     from cover.eval.stats import bootstrap_interval
 
     out: dict[str, Any] = {}
-    for a, b in cfg.comparisons:
+    for a, b in comparison_pairs(cfg):
         if a not in cfg.rows or b not in cfg.rows:
             continue
         entry: dict[str, Any] = {}

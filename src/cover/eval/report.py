@@ -43,6 +43,9 @@ ROW_LABELS = {
     "base+cover_commit_nohist": "base + CoVer, rephrase chosen once, action history masked",
     "base+cover_samples_nohist": "base + verifier over the instruction's M samples (K = 1), action history masked",
     "base+cover_commit_margin": "base + CoVer, rephrase chosen once, only when clearly better (z = 1.645)",
+    "base+cover_boot": "base + CoVer at the first decision, then the policy alone under that rephrase",
+    "base+cover_boot_margin": "the same, the rephrase only when clearly better (z = 1.645)",
+    "base+cover_boot_wide": "the same, 20 samples per rephrase at that decision",
     "base_rephrase+cover": "base (rephrase) + CoVer",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
 }
