@@ -449,6 +449,42 @@ def test_oracle_mode_executes_the_candidate_nearest_to_the_privileged_reference(
         agent.infer(obs())
 
 
+class _ScaledPolicy(FakePolicy):
+    """FakePolicy with action statistics: dimension 0 spans 100x the range of dimension 1."""
+
+    std = torch.tensor([10.0, 0.1])
+
+    def normalize_actions(self, actions):
+        return torch.as_tensor(actions) / self.std
+
+
+def test_oracle_distance_normalised_weighs_every_dimension_by_the_policys_action_std():
+    from cover.inference.verified import EXPERT_CHUNK_KEY
+
+    reference = np.zeros((3, 2), np.float32)
+    picks = {}
+    for distance in ("env", "normalised"):
+        policy = _ScaledPolicy(scale=1.0)
+        config = VerifyConfig(mode="oracle", num_rephrases=4, num_samples=3, seed=3, oracle_distance=distance)
+        agent = VerifiedPolicy(policy, None, config, rephrase_source=FixedRephrases(REPHRASES[1:]))
+        agent.reset()
+        out = agent.infer({**obs(), EXPERT_CHUNK_KEY: reference})
+        c = policy.calls[0]["out"].numpy()  # (12, 3, 2)
+        scale = np.array([10.0, 0.1]) if distance == "normalised" else np.ones(2)
+        naive = [np.sqrt(np.mean(((x - reference) / scale) ** 2)) for x in c]  # naive per-candidate distance
+        assert out["k"] * 3 + out["j"] == int(np.argmin(naive))
+        picks[distance] = out["k"] * 3 + out["j"]
+    assert picks["env"] != picks["normalised"]  # the case tells the two distances apart
+    with pytest.raises(TypeError, match="needs a policy with normalize_actions"):
+        agent = VerifiedPolicy(FakePolicy(), None, VerifyConfig(mode="oracle", num_rephrases=4, num_samples=3,
+                                                                oracle_distance="normalised"),
+                               rephrase_source=FixedRephrases(REPHRASES[1:]))
+        agent.reset()
+        agent.infer({**obs(), EXPERT_CHUNK_KEY: reference})
+    with pytest.raises(ValueError, match="oracle_distance must be one of"):
+        VerifyConfig(oracle_distance="meters")
+
+
 def test_oracle_sees_exactly_the_candidates_cover_sees():
     cover, cover_policy, _ = make(mode="cover", k=4, m=3, seed=5)
     oracle, oracle_policy = _oracle(seed=5, scale=0.5)

@@ -39,6 +39,7 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "base+cover": ("base", "cover"),
     "base_rephrase+cover": ("inst_aug", "cover"),
     "oracle": ("base", "oracle"),  # diagnostic
+    "oracle_normalised": ("base", "oracle"),  # diagnostic: the same, distance in normalised action units
     "base+cover_memory": ("base", "cover"),  # k* by the rephrase scores summed over the episode so far
     "base+cover_margin": ("base", "cover"),  # leave the instruction only for a clearly better rephrase
     "base+cover_samples": ("base", "cover"),  # K = 1: the verifier chooses among the instruction's M samples
@@ -68,6 +69,7 @@ ROW_OPTIONS: dict[str, dict[str, Any]] = {  # VerifyConfig fields
     "base+cover_boot": {"rephrase_boot": True},
     "base+cover_boot_margin": {"rephrase_boot": True, "rephrase_margin": MARGIN_Z},
     "base+cover_boot_wide": {"rephrase_boot": True, "boot_samples": BOOT_SAMPLES},
+    "oracle_normalised": {"oracle_distance": "normalised"},
 }
 REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}
 

@@ -48,6 +48,7 @@ ROW_LABELS = {
     "base+cover_boot_wide": "the same, 20 samples per rephrase at that decision",
     "base_rephrase+cover": "base (rephrase) + CoVer",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
+    "oracle_normalised": "*diagnostic* oracle, distance in normalised action units",
 }
 
 # Paper appendix, Table "Success rates ... SIMPLER ... red-team instructions": mean per task, then ID / OOD avg.

@@ -52,6 +52,7 @@ Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian
 MODES: tuple[str, ...] = get_args(Mode)
 ScoreText = Literal["instruction", "rephrases"]
 ActionHistory = Literal["executed", "none"]
+OracleDistance = Literal["env", "normalised"]
 ACTION_HISTORIES: tuple[str, ...] = get_args(ActionHistory)
 VERIFIED_MODES = frozenset({"cover", "flat", "gated", "softmax", "gaussian"})  # modes that need a verifier
 NOISE_KEY = "noise"  # optional (T, A) flow noise in an observation, honoured by mode "base"
@@ -104,6 +105,10 @@ class VerifyConfig:
     # continues the history; in closed loop the history is the policy's own, and continuing it is what the
     # policy's mistakes do (docs/results.md, "The action history")
     action_history: ActionHistory = "executed"
+    # mode "oracle": the distance to the expert's chunk, in env units ("env": about 94 % of it is the gripper
+    # command, docs/results.md) or per dimension divided by the policy's action std ("normalised": every
+    # dimension weighs alike, as in the verifier's ranking term)
+    oracle_distance: OracleDistance = "env"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -122,6 +127,8 @@ class VerifyConfig:
             raise ValueError(f"score_text must be one of {get_args(ScoreText)}, got {self.score_text!r}")
         if self.action_history not in ACTION_HISTORIES:
             raise ValueError(f"action_history must be one of {ACTION_HISTORIES}, got {self.action_history!r}")
+        if self.oracle_distance not in get_args(OracleDistance):
+            raise ValueError(f"oracle_distance must be one of {get_args(OracleDistance)}, got {self.oracle_distance!r}")
         if not self.rephrase_margin >= 0:
             raise ValueError(f"rephrase_margin must be >= 0 (a z-score; 0 = Alg. 2), got {self.rephrase_margin!r}")
         if self.rephrase_memory and (self.rephrase_margin > 0 or self.rephrase_commit or self.rephrase_boot):
@@ -569,8 +576,16 @@ class VerifiedPolicy:
                 "the closed-loop harness adds it for agents with privileged_reference_steps > 0"
             )
         t0 = time.perf_counter()
-        reference = np.asarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32)
-        rmse = reference_rmse(chunks, reference).reshape(len(self.rephrases), -1)  # (K, M)
+        reference = torch.as_tensor(np.asarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32))
+        if self.config.oracle_distance == "normalised":
+            normalize = getattr(self.policy, "normalize_actions", None)
+            if normalize is None:
+                raise TypeError(f"oracle_distance 'normalised' needs a policy with normalize_actions (its action "
+                                f"statistics); {type(self.policy).__name__} has none: use 'env'")
+            chunks_for_distance, reference = normalize(chunks), normalize(reference)
+        else:
+            chunks_for_distance = chunks
+        rmse = reference_rmse(chunks_for_distance, reference).reshape(len(self.rephrases), -1)  # (K, M)
         k, j = select_flat(-rmse)  # nearest; ties to the lowest index
         timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0,
                   "actions_ms": 1e3 * (time.perf_counter() - t0), "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0,
