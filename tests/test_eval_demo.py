@@ -43,6 +43,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     visited = offline["visited"]  # one base rollout per red-team task, at most 2 decisions each
     assert 7 <= visited["decisions"] <= 14 and (out / "offline" / "visited.npz").is_file()
     assert set(visited) >= {"executed", "none"} and "G, Alg. 2" in report.split("## Offline verifier metrics")[1]
+    assert -10 < visited["executed"]["normalised"]["gap_closure"] < 10 and "normalised units" in report
     compute = json.loads((out / "compute" / "compute.json").read_text())
     assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())

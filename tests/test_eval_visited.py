@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,6 +56,20 @@ def test_gap_closure_of_hand_made_grids():
     assert r["tasks"]["carrot_on_plate"]["decisions"] == 2
     with pytest.raises(ValueError, match="scores must be"):
         visited_metrics(liking[:, :3], v)
+
+
+def test_normalised_distance_weighs_each_dimension_by_the_action_std():
+    # one decision, 2 candidates of 1 step x 2 dims; the reference is (0, 0); dim 0 spans 100x dim 1's range
+    v = _states(np.zeros((1, 2)), k=1, m=2)
+    v = dataclasses.replace(v, candidates=np.array([[[[3.0, 0.0]], [[0.0, 0.2]]]], np.float32),
+                            references=np.zeros((1, 1, 2), np.float32))
+    n = v.normalised(np.array([10.0, 0.1]))
+    # by hand: sqrt(((3/10)^2 + 0) / 2) and sqrt((0 + (0.2/0.1)^2) / 2)
+    np.testing.assert_allclose(n.rmse, [[np.sqrt(0.09 / 2), np.sqrt(4.0 / 2)]], rtol=1e-6)
+    assert n.rmse[0].argmin() == 0 and reference_rmse(v.candidates[0], v.references[0]).argmin() == 1
+    assert v.rmse.shape == (1, 2) and (v.rmse == 0).all()  # the original is untouched
+    with pytest.raises(ValueError, match="action_std must be 2 positive finite values"):
+        v.normalised(np.array([1.0, 0.0]))
 
 
 def test_gripper_phases_of_a_hand_made_pair_of_decisions():

@@ -16,6 +16,7 @@ and closeness to the expert, each with a 95 % bootstrap interval over episodes.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from collections.abc import Callable, Mapping, Sequence
@@ -72,6 +73,16 @@ class VisitedStates:
 
     def __len__(self) -> int:
         return len(self.tasks)
+
+    def normalised(self, action_std: np.ndarray) -> VisitedStates:
+        """The same decisions with `rmse` in normalised action units: each dimension of the candidates and the
+        reference divided by `action_std` (A,), the base policy's action std. In env units about 94 % of the
+        distance is the gripper command; normalised, every dimension weighs alike (row `oracle_normalised`)."""
+        std = np.asarray(action_std, dtype=np.float64).reshape(-1)
+        if std.shape != (self.candidates.shape[-1],) or not (np.isfinite(std).all() and (std > 0).all()):
+            raise ValueError(f"action_std must be {self.candidates.shape[-1]} positive finite values, got {std}")
+        diff = (self.candidates.astype(np.float64) - self.references[:, None].astype(np.float64)) / std
+        return dataclasses.replace(self, rmse=np.sqrt((diff ** 2).mean(axis=(2, 3))))
 
     def save(self, path: str | Path) -> Path:
         """One .npz, written to a temp file and renamed (`write_bytes_atomic`)."""
@@ -326,8 +337,14 @@ def gripper_phases(
 
 
 def evaluate_visited(
-    verifier: Any, visited: VisitedStates, action_history: str = "executed", boot: int = 1000, seed: int = 0
+    verifier: Any, visited: VisitedStates, action_history: str = "executed", boot: int = 1000, seed: int = 0,
+    action_std: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """`visited_metrics` of `verifier`'s scores on the recorded candidates, with their `gripper_phases`."""
+    """`visited_metrics` of `verifier`'s scores on the recorded candidates (env-unit distance), with their
+    `gripper_phases`; given the policy's `action_std`, also "normalised": the metrics in normalised units."""
     scores = visited_scores(verifier, visited, action_history)
-    return {**visited_metrics(scores, visited, boot, seed), "gripper": gripper_phases(scores, visited)}
+    out = {**visited_metrics(scores, visited, boot, seed), "gripper": gripper_phases(scores, visited)}
+    if action_std is not None:
+        metrics = visited_metrics(scores, visited.normalised(action_std), boot, seed)
+        out["normalised"] = {k: v for k, v in metrics.items() if k != "tasks"}
+    return out

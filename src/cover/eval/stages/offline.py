@@ -61,14 +61,16 @@ def visited_run(state: DemoState, cfg: Any, tasks: tuple[str, ...], folder: Path
     hooks = hooks or Hooks()
     instructions, rephrases, _ = redteam_plan(list(tasks))
     advance = hooks.stage("visited states", len(tasks) * cfg.episodes + 2)
-    states = collect_visited(load_policy(state, "base"), {t: instructions[t][0] for t in tasks}, rephrases, cfg,
+    policy = load_policy(state, "base")
+    states = collect_visited(policy, {t: instructions[t][0] for t in tasks}, rephrases, cfg,
                              on_episode=lambda *_: advance(1))
     states.save(folder / "visited.npz")
     verifier = load_verifier(state.manifest)
     out: dict[str, Any] = {"decisions": len(states), "episodes_per_task": cfg.episodes,
                            "num_rephrases": cfg.num_rephrases, "num_samples": cfg.num_samples}
     for history in ("executed", "none"):
-        out[history] = evaluate_visited(verifier, states, history, seed=cfg.seed)
+        out[history] = evaluate_visited(verifier, states, history, seed=cfg.seed,
+                                        action_std=np.asarray(policy.action_stats.std))
         advance(1)
     return out
 

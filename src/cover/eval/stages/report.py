@@ -151,11 +151,17 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
                 "history; here h_t is what the base policy executed.",
                 "",
                 rp.markdown_table(
-                    ["verifier history h_t", "G, Alg. 2", "G, flat argmax", "G, rephrase choice", "Spearman"],
+                    ["verifier history h_t", "G, Alg. 2", "G, flat argmax", "G, rephrase choice", "Spearman",
+                     "G, Alg. 2, normalised units"],
                     [[name, _ci(visited[key], "gap_closure"), _ci(visited[key], "gap_closure_flat"),
-                      _ci(visited[key], "rephrase_gap_closure"), _ci(visited[key], "spearman")]
+                      _ci(visited[key], "rephrase_gap_closure"), _ci(visited[key], "spearman"),
+                      _ci(visited[key]["normalised"], "gap_closure") if "normalised" in visited[key] else "–"]
                      for name, key in (("executed (deployed)", "executed"), ("masked", "none"))],
                 ),
+                "",
+                "G is measured in env units, where about 94 % of the distance is the gripper command. The last "
+                "column measures it in normalised action units (each dimension over the policy's action std), "
+                "the distance of the `oracle_normalised` row.",
             ]
         sections.append(("Offline verifier metrics", "\n".join(body)))
     scaling = read_json(m.get("scaling", {}).get("json"))
