@@ -10,8 +10,8 @@ The same rows, one outcome per (layout, k), also value any rule that picks the r
 episode's first decision (`VerifyConfig.rephrase_boot`), without a closed loop per rule: rule r picking k_r(l)
 at layout l is worth the mean over layouts of the rephrase_<k_r(l)> row's outcome there
 (`first_choice_outcomes`, `first_choice_markdown`; `benchmarks/boot_choice.py` computes the first decision's
-grids and runs it). It is a replay: the rule's own rollout would differ from the rephrase row's after the
-first chunk only by the policy's noise.
+grids and runs it). It is a replay: the rule's own rollout would differ from the rephrase row's only in its
+first chunk (the verifier's pick instead of one sample) and in the policy's noise.
 """
 
 from __future__ import annotations

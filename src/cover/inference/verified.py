@@ -582,7 +582,9 @@ class VerifiedPolicy:
             if normalize is None:
                 raise TypeError(f"oracle_distance 'normalised' needs a policy with normalize_actions (its action "
                                 f"statistics); {type(self.policy).__name__} has none: use 'env'")
-            chunks_for_distance, reference = normalize(chunks), normalize(reference)
+            dev = getattr(self.policy, "device", torch.device("cpu"))  # the action statistics live there
+            chunks_for_distance = normalize(chunks.to(dev)).cpu()
+            reference = normalize(reference.to(dev)).cpu()
         else:
             chunks_for_distance = chunks
         rmse = reference_rmse(chunks_for_distance, reference).reshape(len(self.rephrases), -1)  # (K, M)
