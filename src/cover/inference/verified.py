@@ -576,7 +576,7 @@ class VerifiedPolicy:
                 "the closed-loop harness adds it for agents with privileged_reference_steps > 0"
             )
         t0 = time.perf_counter()
-        reference = torch.as_tensor(np.asarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32))
+        reference = torch.as_tensor(np.ascontiguousarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32))
         if self.config.oracle_distance == "normalised":
             normalize = getattr(self.policy, "normalize_actions", None)
             if normalize is None:
