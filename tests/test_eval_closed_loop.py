@@ -321,6 +321,38 @@ def test_flow_steps_replace_the_policys_sampling_steps_and_only_them(tmp_path):
         CoverAgents(folders, "", flow_steps=-1)
 
 
+def test_bf16_sampling_stays_near_fp32_and_leaves_the_default_policy_alone(tmp_path):
+    """CoverAgents(bf16=True) samples under bf16 autocast: chunks within bf16 rounding of fp32's under the same
+    noise, yet not bit-identical (the autocast really ran); the cached fp32 policy keeps sampling in fp32."""
+    import torch
+
+    from cover.data.windows import ActionStats
+    from cover.eval.agents import CoverAgents
+    from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+
+    torch.manual_seed(0)
+    cfg = POLICY_PRESETS["tiny"].replace(state_dim=7)
+    stats = ActionStats(np.zeros(7, np.float32), np.full(7, 0.02, np.float32))
+    policy = FlowPolicy(cfg, stats, ActionStats(np.zeros(7, np.float32), np.ones(7, np.float32)))
+    with torch.no_grad():
+        for param in policy.net.parameters():
+            param.add_(0.2 * torch.randn_like(param))
+    policy.save_pretrained(tmp_path / "p")
+    folders = {"base": str(tmp_path / "p"), "inst_aug": str(tmp_path / "p")}
+    half = CoverAgents(folders, "", bf16=True).build("base", "carrot_on_plate", "put carrot on plate").policy
+    full = CoverAgents(folders, "").build("base", "carrot_on_plate", "put carrot on plate").policy
+    assert half.sampling_bf16 and not full.sampling_bf16 and half is not full
+    image = torch.randint(0, 255, (4, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8)
+    state, noise = torch.randn(4, 7), torch.randn(4, cfg.chunk_size, 7)
+    reference = FlowPolicy.from_pretrained(tmp_path / "p").sample_chunks(image, state, ["put carrot"] * 4, noise=noise)
+    got = half.sample_chunks(image, state, ["put carrot"] * 4, noise=noise)
+    assert got.dtype == torch.float32 and not torch.equal(got, reference)
+    drift = float(((got - reference) / 0.02).pow(2).mean().sqrt())  # normalised units
+    scale = float((reference / 0.02).pow(2).mean().sqrt())
+    assert drift < 0.05 * scale, (drift, scale)
+    torch.testing.assert_close(full.sample_chunks(image, state, ["put carrot"] * 4, noise=noise), reference)
+
+
 def test_closed_loop_cli_defaults_to_the_tasks_the_demo_ran(tmp_path):
     """A SIMPLER demo's folder runs its simpler/... tasks unless --tasks says otherwise; a folder whose config
     names none runs the embedded seven."""

@@ -124,6 +124,7 @@ class CoverAgents:
     fixed_rephrases: dict[str, list[str]] = field(default_factory=dict)  # instruction -> VLM rephrases (paper)
     random_rephrase: dict[str, str] = field(default_factory=dict)  # instruction -> the paper's random rephrase
     flow_steps: int = 0  # Euler steps every policy samples with (fewer = faster, coarser); 0 = the checkpoint's
+    bf16: bool = False  # every policy samples under bf16 autocast (`FlowPolicy.sampling_bf16`)
 
     def __post_init__(self) -> None:
         if self.flow_steps < 0:
@@ -136,7 +137,7 @@ class CoverAgents:
         policy_name, mode, index = row_spec(row)
         if index >= self.num_rephrases:
             raise ValueError(f"row {row!r} needs rephrase {index}, but base+cover uses K = {self.num_rephrases}")
-        policy = _load_policy(self.policies[policy_name], self.flow_steps)
+        policy = _load_policy(self.policies[policy_name], self.flow_steps, self.bf16)
         verifier = _load_verifier(self.verifier) if mode in ("cover", "gaussian") else None
         source = None
         k = self.num_rephrases
@@ -171,15 +172,17 @@ _POLICIES: dict[tuple[str, int], Any] = {}
 _VERIFIERS: dict[str, Any] = {}
 
 
-def _load_policy(path: str, flow_steps: int = 0) -> Any:
-    """The policy at `path`, loaded once per process; `flow_steps` > 0 replaces its sampling steps."""
-    key = (path, flow_steps)
+def _load_policy(path: str, flow_steps: int = 0, bf16: bool = False) -> Any:
+    """The policy at `path`, loaded once per process; `flow_steps` > 0 replaces its sampling steps, `bf16`
+    samples under bf16 autocast."""
+    key = (path, flow_steps, bf16)
     if key not in _POLICIES:
         from cover.policies.flow import FlowPolicy
 
         policy = FlowPolicy.from_pretrained(path)
         if flow_steps:
             policy.config = policy.config.replace(num_steps=flow_steps)
+        policy.sampling_bf16 = bf16
         _POLICIES[key] = policy
     return _POLICIES[key]
 

@@ -46,6 +46,7 @@ class ClosedLoopArgs:
     verifier: str = ""  # a verifier folder to deploy instead of the manifest's (same policies, layouts and seeds)
     policy: str = ""  # a base-policy folder to deploy instead of the manifest's (same verifier, layouts and seeds)
     flow_steps: int = 0  # Euler steps every policy samples with (0 = each checkpoint's own; fewer = faster)
+    bf16: bool = False  # every policy samples under bf16 autocast (faster at large batches; see benchmarks/policy_precision.py)
     # paired differences to report beside every row minus base: "A:B" = row A minus row B, e.g. base+cover_boot:base+cover
     compare: tuple[str, ...] = ()
 
@@ -115,6 +116,7 @@ def closed_loop(argv: list[str]) -> None:
         results = closed_loop_from_manifest(
             manifest, cfg, args.out, args.instructions or None,
             args.num_rephrases, args.num_samples, progress=bar.update, flow_steps=args.flow_steps,
+            bf16=args.bf16,
         )
     print(closed_loop_markdown(results))
     differences = comparisons_markdown(results)

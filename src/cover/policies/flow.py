@@ -546,6 +546,9 @@ class FlowPolicy:
         self.state_stats = state_stats
         self.net = net if net is not None else FlowNet(config)
         self.device = next(self.net.parameters()).device
+        # sample under bf16 autocast (the flow steps' matmuls; on this project's CPU 1.27x at 400 candidates and
+        # closed-loop success unchanged, benchmarks/policy_precision.py and docs/results.md); training is fp32
+        self.sampling_bf16 = False
         self._text_encoder = text_encoder
         self._text: TextCache | None = None
         self._stats_tensors()
@@ -676,11 +679,12 @@ class FlowPolicy:
                     b, self.config.chunk_size, self.config.action_dim, generator=generator, device=gen_device
                 )
             x = noise.to(self.device, torch.float32)
-            ctx, index = self.context(images, states, instructions)
-            dt = 1.0 / self.config.num_steps
-            for step in range(self.config.num_steps):  # Euler from τ=0 (noise) to τ=1 (data)
-                tau = torch.full((b,), step * dt, device=self.device)
-                x = x + dt * self.net.velocity(x, tau, ctx, index)
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.sampling_bf16):
+                ctx, index = self.context(images, states, instructions)
+                dt = 1.0 / self.config.num_steps
+                for step in range(self.config.num_steps):  # Euler from τ=0 (noise) to τ=1 (data)
+                    tau = torch.full((b,), step * dt, device=self.device)
+                    x = x + dt * self.net.velocity(x, tau, ctx, index).float()  # the state x stays fp32
             return self.denormalize_actions(x).float().cpu()
         finally:
             self.net.train(was_training)

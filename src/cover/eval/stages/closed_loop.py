@@ -26,6 +26,7 @@ def closed_loop_from_manifest(
     progress: Callable[[int], None] | None = None,
     env_factory: Any = None,
     flow_steps: int = 0,
+    bf16: bool = False,
 ) -> dict[str, Any]:
     """The closed-loop table over the manifest's checkpoints (paper appendix table; K = 8, M = 5 by default).
 
@@ -47,6 +48,7 @@ def closed_loop_from_manifest(
         fixed_rephrases=fixed,
         random_rephrase=random,
         flow_steps=flow_steps,
+        bf16=bf16,
     )
     out = Path(out_dir)
     results = cl.run_closed_loop(cfg, agents, instructions, out, env_factory=env_factory, progress=progress)
