@@ -81,8 +81,10 @@ class VisitedStates:
         std = np.asarray(action_std, dtype=np.float64).reshape(-1)
         if std.shape != (self.candidates.shape[-1],) or not (np.isfinite(std).all() and (std > 0).all()):
             raise ValueError(f"action_std must be {self.candidates.shape[-1]} positive finite values, got {std}")
-        diff = (self.candidates.astype(np.float64) - self.references[:, None].astype(np.float64)) / std
-        return dataclasses.replace(self, rmse=np.sqrt((diff ** 2).mean(axis=(2, 3))))
+        scale = torch.as_tensor(std)  # the distance `collect_visited` records, on scaled chunks
+        rmse = [reference_rmse(torch.as_tensor(c) / scale, torch.as_tensor(r) / scale).numpy()
+                for c, r in zip(self.candidates, self.references)]
+        return dataclasses.replace(self, rmse=np.stack(rmse) if rmse else np.zeros_like(self.rmse))
 
     def save(self, path: str | Path) -> Path:
         """One .npz, written to a temp file and renamed (`write_bytes_atomic`)."""
