@@ -44,6 +44,11 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert 7 <= visited["decisions"] <= 14 and (out / "offline" / "visited.npz").is_file()
     assert set(visited) >= {"executed", "none"} and "G, Alg. 2" in report.split("## Offline verifier metrics")[1]
     assert -10 < visited["executed"]["normalised"]["gap_closure"] < 10 and "normalised units" in report
+    # the verifier also trained at the base policy's own states on the training mix: 2 rollouts of <= 2 decisions
+    trained_at = manifest["verifier"]["visited"]
+    assert trained_at["rollouts"] == 2 and 2 <= trained_at["decisions"] <= 4
+    assert 0 < trained_at["windows"] <= trained_at["decisions"] and (out / "verifier" / "train_visited.npz").is_file()
+    assert f"{trained_at['windows']} windows at the base policy's own states" in report
     compute = json.loads((out / "compute" / "compute.json").read_text())
     assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())
@@ -170,6 +175,16 @@ def test_demo_config_refuses_more_policy_slots_than_samples():
 
     with pytest.raises(ValueError, match="policy_negative_samples >= that"):
         dataclasses.replace(QUICK, policy_negative_samples=4)  # the ranked recipe ranks 8 policy slots
+
+
+def test_demo_config_refuses_visited_training_with_fewer_candidates_than_policy_slots():
+    import dataclasses
+
+    from cover.eval.demo_config import QUICK
+    from cover.eval.visited import VisitedConfig
+
+    with pytest.raises(ValueError, match="K·M = 4 candidates per decision"):
+        dataclasses.replace(QUICK, verifier_visited=VisitedConfig(num_rephrases=2, num_samples=2))
 
 
 def test_grip_perturbation_reaches_the_training_demos_and_not_the_heldout_ones(tmp_path, monkeypatch):

@@ -17,6 +17,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("sim", "render"): ("cover.sim.cli:render", "render rollout videos and the task-suite grid image"),
     ("sim", "simpler-assets"): ("cover.sim.cli:simpler_assets", "lay out ManiSkill's SIMPLER asset tree from a SIMPLER checkout"),
     ("data", "generate"): ("cover.data.cli:generate", "generate expert demonstrations as a LeRobot v3.0 dataset"),
+    ("data", "visited"): ("cover.data.cli:visited", "record a base policy's own training-mix states for verifier training"),
     ("data", "rephrase-bank"): ("cover.rephrase.cli:build_bank", "build and curate the offline rephrase bank"),
     ("eval", "offline"): ("cover.eval.cli:offline", "offline verifier metrics (retrieval, P/R/F1, RMSE)"),
     ("eval", "scaling"): ("cover.eval.cli:scaling", "test-time scaling analysis: oracle NRMSE vs k and FLOPs"),

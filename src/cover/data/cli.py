@@ -40,3 +40,48 @@ def generate(argv: list[str]) -> None:
     with tqdm(total=cfg.episodes, desc="episodes", unit="ep") as bar:
         summary = generate_dataset(**dataclasses.asdict(cfg), progress=lambda n: bar.update(n - bar.n))
     print(json.dumps(dataclasses.asdict(summary), indent=2))
+
+
+@dataclass(frozen=True)
+class VisitedArgs:
+    """Roll a base policy on the training mix and record, at every chunk boundary, its K·M candidates and the
+    scripted expert's chunk from that state (`cover.eval.visited.collect_training_visited`): training windows at
+    the policy's own states for `cover train verifier --visited`."""
+
+    out: str  # .npz file to write (temp file, then renamed)
+    policy: str  # FlowPolicy checkpoint folder (the base policy CoVer will verify)
+    rephrase_bank: str  # JSON {template: [rephrases]}: the training bank of the policy's data
+    episodes: int = 200  # training-mix rollouts
+    seed: int = 0  # layouts and candidate noise (`training_layout_seed`)
+    first: int = 0  # index of the first rollout (split one collection over several runs)
+    num_rephrases: int = 8  # K phrasings per decision (the template + K - 1 bank rephrases)
+    num_samples: int = 5  # M samples per phrasing
+    max_chunks: int = 13  # decisions per rollout at most
+
+
+def visited(argv: list[str]) -> None:
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from cover.eval.visited import VisitedConfig, collect_training_visited
+    from cover.policies.flow import FlowPolicy
+
+    args = tyro.cli(VisitedArgs, args=argv)
+    bank_path = Path(args.rephrase_bank)
+    if not bank_path.is_file():
+        raise SystemExit(f"no rephrase bank at {bank_path}: pass the training bank (e.g. artifacts/demo/data/rephrase_bank.json)")
+    bank = json.loads(bank_path.read_text())
+    cfg = VisitedConfig(episodes=args.episodes, seed=args.seed, num_rephrases=args.num_rephrases,
+                        num_samples=args.num_samples, max_chunks=args.max_chunks)
+    wins = []
+    with tqdm(total=args.episodes, desc="rollouts", unit="ep") as bar:
+        def step(task: str, e: int, success: bool) -> None:
+            wins.append(success)
+            bar.update(1)
+
+        states = collect_training_visited(FlowPolicy.from_pretrained(args.policy), bank, cfg, on_episode=step,
+                                          first=args.first)
+    states.save(args.out)
+    print(json.dumps({"out": args.out, "rollouts": len(wins), "decisions": len(states),
+                      "success_rate": sum(wins) / max(1, len(wins))}, indent=2))

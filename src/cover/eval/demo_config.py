@@ -62,6 +62,9 @@ class DemoConfig:
     verifier_history_dropout: float = 0.0  # TrainConfig.history_dropout: share of pairs trained without h_t
     verifier_proprio: bool = False  # the verifier's context also reads the proprio state (VerifierConfig.state_dim)
     verifier_split: str = "template"  # verifier validation: "template" (held-out templates) or "episode"
+    # training windows at the base policy's own states on the training mix, added to the expert windows
+    # (`cover.training.visited`, stage verifier); None = expert windows only
+    verifier_visited: VisitedConfig | None = None
     offline: off.OfflineConfig = off.QUICK  # offline metric sizes
     # the verifier at the base policy's own closed-loop states (`cover.eval.visited`, stage offline); None = skip
     visited: VisitedConfig | None = VisitedConfig(episodes=1, max_chunks=6)
@@ -87,6 +90,7 @@ class DemoConfig:
                     ("tower_preset must be '' (the tower's object labels)", bool(self.tower_preset)),
                     ("negatives.counterfactual must be 0", self.negatives.counterfactual > 0),
                     ("visited must be None", self.visited is not None),
+                    ("verifier_visited must be None", self.verifier_visited is not None),
                     ("perturbation must be 0 (use expert_noise)", self.perturbation > 0),
                     ("grip_perturbation must be 0", self.grip_perturbation > 0),
                     ("closed_loop.tasks must be simpler/... tasks",
@@ -103,6 +107,14 @@ class DemoConfig:
             raise ValueError(f"ensemble_combine must be 'embeddings' or 'scores', got {self.ensemble_combine!r}")
         if self.verifier_split not in ("template", "episode"):
             raise ValueError(f"verifier_split must be 'template' or 'episode', got {self.verifier_split!r}")
+        if self.verifier_visited is not None and (
+            self.verifier_visited.num_rephrases * self.verifier_visited.num_samples < self.policy_negative_samples
+        ):
+            raise ValueError(
+                f"verifier_visited records K·M = {self.verifier_visited.num_rephrases * self.verifier_visited.num_samples}"
+                f" candidates per decision; the policy negatives take policy_negative_samples = "
+                f"{self.policy_negative_samples} of them"
+            )
         if self.negatives.policy > self.policy_negative_samples:
             raise ValueError(
                 f"negatives.policy={self.negatives.policy} slots need policy_negative_samples >= that, got "
@@ -144,6 +156,7 @@ SMOKE = dataclasses.replace(
     verifier_batch_size=16,
     offline=dataclasses.replace(off.QUICK, max_queries=96, max_policy_queries=8, pool_size=16),
     visited=VisitedConfig(episodes=1, num_rephrases=2, num_samples=2, max_chunks=2),
+    verifier_visited=VisitedConfig(episodes=2, num_rephrases=4, num_samples=2, max_chunks=2),
     scaling=dataclasses.replace(sc.QUICK, num_tuples=8, ks=(1, 2, 4)),
     closed_loop=dataclasses.replace(cl.QUICK, episodes=1, seeds=(0, 1), max_chunks=2, videos_per_cell=1),
 )
@@ -175,6 +188,7 @@ SIMPLER_SMOKE = dataclasses.replace(
     tower_preset="",
     negatives=NegativesConfig(time_shift=2, policy=4, rank_weight=1.0),
     visited=None,
+    verifier_visited=None,
     closed_loop=dataclasses.replace(SMOKE.closed_loop, tasks=("simpler/carrot_on_plate", "simpler/eggplant_on_plate"),
                                     seeds=(0,)),
 )

@@ -70,6 +70,10 @@ class VisitedStates:
     # (D, S) float32 proprio state at each decision (read by verifiers with `state_dim` > 0); None in files
     # recorded before states were kept
     states: np.ndarray | None = None
+    # (D,) int64 executed steps before the decision, and (D,) int64 the executed candidate's row; None in files
+    # recorded before they were kept
+    timestep: np.ndarray | None = None
+    executed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.tasks)
@@ -94,7 +98,8 @@ class VisitedStates:
         np.savez(buf, meta=np.asarray(json.dumps(meta)), episode=self.episode, images=self.images,
                  histories=self.histories, history_mask=self.history_mask, candidates=self.candidates,
                  references=self.references, rmse=self.rmse,
-                 **({} if self.states is None else {"states": self.states}))
+                 **{name: value for name, value in (("states", self.states), ("timestep", self.timestep),
+                                                     ("executed", self.executed)) if value is not None})
         return write_bytes_atomic(path, buf.getvalue())
 
     @classmethod
@@ -108,7 +113,65 @@ class VisitedStates:
                 raise ValueError(f"{path} is not a visited-state file (format {meta.get('format')!r})")
             return cls(meta["tasks"], meta["instructions"], z["episode"], z["images"], z["histories"],
                        z["history_mask"], z["candidates"], z["references"], z["rmse"], int(meta["num_rephrases"]),
-                       int(meta["num_samples"]), z["states"] if "states" in z.files else None)
+                       int(meta["num_samples"]),
+                       *(z[name] if name in z.files else None for name in ("states", "timestep", "executed")))
+
+
+def _record_rollout(
+    env: Any, obs: dict[str, Any], info: dict[str, Any], policy: Any, texts: list[str], executed_row: int,
+    cfg: VisitedConfig, generator: torch.Generator, rows: dict[str, list[Any]], task: str, instruction: str,
+    rollout: int,
+) -> bool:
+    """One rollout from a reset env: at every chunk boundary, one batched policy call over `texts` (K·M
+    candidates) recorded in `rows` with the expert's chunk from that state; candidate `executed_row` is executed.
+    Returns the rollout's success."""
+    from cover.sim.expert import expert_chunk
+
+    n = len(texts)
+    executed: list[np.ndarray] = []
+    success, done, decisions = bool(info.get("success", False)), False, 0
+    while not (success or done) and decisions < cfg.max_chunks:
+        reference = expert_chunk(env.unwrapped, policy.chunk_size)
+        image = torch.as_tensor(obs["image"])[None]
+        state = torch.as_tensor(obs["state"])[None]
+        chunks = torch.as_tensor(policy.sample_chunks(
+            image.expand(n, -1, -1, -1), state.expand(n, -1), texts, generator=generator
+        )).float()
+        past = np.zeros((cfg.history, chunks.shape[-1]), np.float32)
+        mask = np.zeros(cfg.history, bool)
+        recent = executed[-cfg.history:]
+        if recent:
+            past[cfg.history - len(recent):] = np.stack(recent)
+            mask[cfg.history - len(recent):] = True
+        for key, value in (("tasks", task), ("instructions", instruction), ("episode", rollout),
+                           ("timestep", len(executed)), ("executed", executed_row),
+                           ("images", np.asarray(obs["image"], np.uint8)),
+                           ("states", np.asarray(obs["state"], np.float32)), ("histories", past), ("mask", mask),
+                           ("cand", chunks.numpy()), ("ref", np.asarray(reference, np.float32)),
+                           ("rmse", reference_rmse(chunks, reference).numpy())):
+            rows[key].append(value)
+        decisions += 1
+        for action in chunks[executed_row].numpy():
+            obs, _, terminated, truncated, info = env.step(action)
+            executed.append(np.asarray(action, np.float32))
+            success = success or bool(info.get("success", False))
+            if terminated or truncated or success:
+                done = True
+                break
+    return success
+
+
+_ROW_KEYS = ("tasks", "instructions", "episode", "timestep", "executed", "images", "states", "histories", "mask",
+             "cand", "ref", "rmse")
+
+
+def _stack_rows(rows: dict[str, list[Any]], k: int, m: int) -> VisitedStates:
+    if not rows["tasks"]:
+        raise ValueError("no decisions were recorded: every rollout started in a success state")
+    return VisitedStates(rows["tasks"], rows["instructions"], np.asarray(rows["episode"]), np.stack(rows["images"]),
+                         np.stack(rows["histories"]), np.stack(rows["mask"]), np.stack(rows["cand"]),
+                         np.stack(rows["ref"]), np.stack(rows["rmse"]), k, m, np.stack(rows["states"]),
+                         np.asarray(rows["timestep"], np.int64), np.asarray(rows["executed"], np.int64))
 
 
 def collect_visited(
@@ -124,13 +187,10 @@ def collect_visited(
     The executed chunk is the instruction's own first sample (one sample under the instruction, as the `base` row
     executes); rephrases[instruction] gives the K − 1 rephrases that join it in the batched call."""
     from cover.eval.closed_loop import SimEnvFactory, layout_seed
-    from cover.sim.expert import expert_chunk
 
     factory = env_factory or SimEnvFactory()
     k, m = cfg.num_rephrases, cfg.num_samples
-    rows: dict[str, list[Any]] = {key: [] for key in
-                                  ("tasks", "instructions", "episode", "images", "states", "histories", "mask", "cand",
-                                   "ref", "rmse")}
+    rows: dict[str, list[Any]] = {key: [] for key in _ROW_KEYS}
     generator = torch.Generator().manual_seed(cfg.seed)
     rollout = 0
     for task, instruction in instructions.items():
@@ -142,49 +202,120 @@ def collect_visited(
         try:
             for e in range(cfg.episodes):
                 obs, info = env.reset(seed=layout_seed(cfg.seed, e))
-                executed: list[np.ndarray] = []
-                success, done, decisions = bool(info.get("success", False)), False, 0
-                while not (success or done) and decisions < cfg.max_chunks:
-                    reference = expert_chunk(env.unwrapped, policy.chunk_size)
-                    image = torch.as_tensor(obs["image"])[None]
-                    state = torch.as_tensor(obs["state"])[None]
-                    chunks = torch.as_tensor(policy.sample_chunks(
-                        image.expand(k * m, -1, -1, -1), state.expand(k * m, -1), texts, generator=generator
-                    )).float()
-                    past = np.zeros((cfg.history, chunks.shape[-1]), np.float32)
-                    mask = np.zeros(cfg.history, bool)
-                    recent = executed[-cfg.history:]
-                    if recent:
-                        past[cfg.history - len(recent):] = np.stack(recent)
-                        mask[cfg.history - len(recent):] = True
-                    rows["tasks"].append(task)
-                    rows["instructions"].append(instruction)
-                    rows["episode"].append(rollout)
-                    rows["images"].append(np.asarray(obs["image"], np.uint8))
-                    rows["states"].append(np.asarray(obs["state"], np.float32))
-                    rows["histories"].append(past)
-                    rows["mask"].append(mask)
-                    rows["cand"].append(chunks.numpy())
-                    rows["ref"].append(np.asarray(reference, np.float32))
-                    rows["rmse"].append(reference_rmse(chunks, reference).numpy())
-                    decisions += 1
-                    for action in chunks[0].numpy():  # the instruction's own first sample, as the base row
-                        obs, _, terminated, truncated, info = env.step(action)
-                        executed.append(np.asarray(action, np.float32))
-                        success = success or bool(info.get("success", False))
-                        if terminated or truncated or success:
-                            done = True
-                            break
+                success = _record_rollout(env, obs, info, policy, texts, 0, cfg, generator, rows, task, instruction,
+                                          rollout)
                 if on_episode is not None:
                     on_episode(task, e, success)
                 rollout += 1
         finally:
             env.close()
-    if not rows["tasks"]:
-        raise ValueError("no decisions were recorded: every rollout started in a success state")
-    return VisitedStates(rows["tasks"], rows["instructions"], np.asarray(rows["episode"]), np.stack(rows["images"]),
-                         np.stack(rows["histories"]), np.stack(rows["mask"]), np.stack(rows["cand"]),
-                         np.stack(rows["ref"]), np.stack(rows["rmse"]), k, m, np.stack(rows["states"]))
+    return _stack_rows(rows, k, m)
+
+
+def concat_visited(parts: Sequence[VisitedStates]) -> VisitedStates:
+    """One VisitedStates from several with the same K, M and recorded fields (e.g. collection jobs); the
+    episode ids are kept as they are (`collect_training_visited` numbers rollouts globally)."""
+    if not parts:
+        raise ValueError("concat_visited needs at least one VisitedStates")
+    k, m = parts[0].num_rephrases, parts[0].num_samples
+    if any((p.num_rephrases, p.num_samples) != (k, m) for p in parts):
+        raise ValueError("every part must have the same K rephrases and M samples")
+    arrays: dict[str, Any] = {}
+    for f in dataclasses.fields(VisitedStates):
+        values = [getattr(p, f.name) for p in parts]
+        if f.name in ("tasks", "instructions"):
+            arrays[f.name] = [x for v in values for x in v]
+        elif f.name in ("num_rephrases", "num_samples"):
+            arrays[f.name] = values[0]
+        elif all(v is None for v in values):
+            arrays[f.name] = None
+        elif any(v is None for v in values):
+            raise ValueError(f"some parts record {f.name} and some do not")
+        else:
+            arrays[f.name] = np.concatenate(values)
+    return VisitedStates(**arrays)
+
+
+TRAINING_DRAWS = 10_000  # training tasks one rollout may draw before one has a template the bank holds
+
+
+def training_layout_seed(seed: int, rollout: int) -> int:
+    """Environment seed of training-mix rollout `rollout` (< 100,000) under seed `seed`: apart from every
+    evaluation layout of an evaluation seed below 499 (`cover.eval.closed_loop.layout_seed`) and from the
+    episodes `cover data generate` draws for a data seed below 50."""
+    if not 0 <= rollout < 100_000:
+        raise ValueError(f"rollout must be in [0, 100000), got {rollout}")
+    return 50_000_000 + 100_000 * seed + rollout
+
+
+def collect_training_visited(
+    policy: Any,
+    bank: Mapping[str, Sequence[str]],
+    cfg: VisitedConfig = VisitedConfig(),
+    env_factory: Callable[[], Any] | None = None,
+    on_episode: Callable[[str, int, bool], None] | None = None,
+    first: int = 0,
+) -> VisitedStates:
+    """The base policy's own states on the *training* mix (never an evaluation task or layout), for training a
+    verifier where it is used (`cover.training.visited`): rollouts `first` .. `first + cfg.episodes - 1` of
+    sampled training scenes.
+
+    A rollout draws training tasks (`sample_training_task`) until one has a template the bank holds and fits
+    the table (a task of another training combination has no training rephrases, and the verifier trains on
+    none of its windows). It takes K phrasings of that template — the template and K − 1 rephrases from the
+    training `bank` ({template: [rephrase, ...]}) — and executes the first sample of one of them, drawn per
+    rollout, so the states include those a misread phrasing leads to. Every decision records the K·M
+    candidates (rephrase-major) and their distance to the scripted expert's chunk from that state;
+    `instructions` holds the template (what the candidates are scored against), `executed` the executed
+    candidate's row and `episode` the rollout's index. Each rollout has its own seeds, so rollouts split over
+    several calls (`first`) give the same records as one call."""
+    from cover.sim import GENERIC_ID
+    from cover.sim.layout import LayoutError
+    from cover.sim.tasks import sample_training_task
+
+    k, m = cfg.num_rephrases, cfg.num_samples
+    if env_factory is None:
+        import gymnasium as gym
+
+        def env_factory() -> Any:
+            return gym.make(GENERIC_ID)
+
+    rows: dict[str, list[Any]] = {key: [] for key in _ROW_KEYS}
+    env = env_factory()
+    try:
+        for e in range(first, first + cfg.episodes):
+            rng = np.random.default_rng([cfg.seed, 13, e])
+            for _ in range(TRAINING_DRAWS):
+                task = sample_training_task(rng)
+                pool = list(bank.get(task.instruction, ()))
+                if not pool:
+                    continue
+                try:
+                    obs, info = env.reset(seed=training_layout_seed(cfg.seed, e), options={"task": task})
+                except LayoutError:  # this scene does not fit the table: draw another task
+                    continue
+                break
+            else:
+                raise ValueError(
+                    f"{TRAINING_DRAWS} training tasks drawn, none with a template the bank holds: pass the "
+                    "training bank of the data the policy was trained on"
+                )
+            if len(pool) < k - 1:
+                raise ValueError(
+                    f"the bank holds {len(pool)} rephrases of the training template {task.instruction!r}; K = {k} "
+                    "needs K - 1: rephrase more (`cover data rephrase`) or lower num_rephrases"
+                )
+            phrasings = [task.instruction, *(pool[i] for i in rng.choice(len(pool), k - 1, replace=False))]
+            texts = [p for p in phrasings for _ in range(m)]
+            executed_row = int(rng.integers(k)) * m
+            generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+            success = _record_rollout(env, obs, info, policy, texts, executed_row, cfg, generator, rows, task.id,
+                                      task.instruction, e)
+            if on_episode is not None:
+                on_episode(task.id, e, success)
+    finally:
+        env.close()
+    return _stack_rows(rows, k, m)
 
 
 def _spec(verifier: Any, fallback_chunk: int) -> tuple[int, int]:

@@ -51,6 +51,7 @@ class TrainVerifierArgs:
     tensorboard: bool | None = None  # TensorBoard scalars under --out/tensorboard
     num_threads: int | None = None  # torch CPU threads (1 avoids stalls on a shared CPU)
     history_dropout: float | None = None  # share of pairs trained with the action history masked (1 = never a history)
+    visited: tuple[Path, ...] = ()  # `cover data visited` files: windows at the base policy's own states, added to training
     proprio: bool = False  # the context also reads the robot's proprio state at t (VerifierConfig.state_dim from the data)
 
 
@@ -68,6 +69,22 @@ def _config(args: TrainVerifierArgs):
     if args.cache_dir is not None:
         cfg = dataclasses.replace(cfg, cache=dataclasses.replace(cfg.cache, root=args.cache_dir))
     return cfg
+
+
+def _with_visited(args: TrainVerifierArgs, train, val, samples):
+    """train (and its policy samples) followed by the --visited files' windows, none of a validation template."""
+    import numpy as np
+
+    from cover.data.windows import concat_windows
+    from cover.eval.visited import VisitedStates
+    from cover.training.visited import join_visited, visited_windows
+
+    held_out = {val.instruction(i) for i in range(len(val))} if val is not None else set()
+    count = samples.shape[1] if samples is not None else 1  # no policy negatives: the samples are dropped
+    parts = [visited_windows(VisitedStates.load(p), train.histories.shape[1], train.chunks.shape[1], count, held_out)
+             for p in args.visited]
+    windows = concat_windows([w for w, _ in parts])
+    return join_visited(train, samples, windows, np.concatenate([s for _, s in parts]))
 
 
 def train_verifier(argv: list[str]) -> None:
@@ -105,6 +122,8 @@ def train_verifier(argv: list[str]) -> None:
             FlowPolicy.from_pretrained(args.policy), train, args.policy_samples, cfg.seed,
             rephrases=bank, rephrased=args.policy_rephrased,
         )
+    if args.visited:
+        train, samples = _with_visited(args, train, val, samples)
     main_rank = int(os.environ.get("RANK", "0")) == 0
     with tqdm(total=cfg.steps * cfg.ensemble, desc="verifier", unit="step", disable=not main_rank) as bar:
 

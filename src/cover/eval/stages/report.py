@@ -25,6 +25,17 @@ def _rel(path: str, out: Path) -> str:
         return str(path)
 
 
+def _visited_training(v: dict[str, Any] | None) -> str:
+    if not v:
+        return ""
+    return (
+        f" The verifier also trained on {v['windows']} windows at the base policy's own states ({v['rollouts']} "
+        f"training-mix rollouts, {v['decisions']} decisions; the scripted expert's chunk from each state is the "
+        f"true chunk, the policy's candidates are ranked by their distance to it) beside {v['expert_windows']} "
+        "expert windows."
+    )
+
+
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """report.md with every table beside the paper's numbers and the plots next to it."""
     from cover.eval import report as rp
@@ -39,7 +50,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
             f"Preset `{cfg.preset}`, data source `{d.get('source', {}).get('kind', '?')}`: "
             f"{d.get('train_windows', '?')} training windows ({d.get('train_episodes', '?')} episodes), "
             f"{d.get('heldout_windows', '?')} held-out windows ({d.get('heldout_episodes', '?')} unseen-layout episodes). "
-            f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`).",
+            f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`)."
+            + _visited_training(m.get("verifier", {}).get("visited")),
         )
     )
     policies = m.get("policies", {})

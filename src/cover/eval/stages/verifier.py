@@ -86,6 +86,73 @@ def policy_samples_for(cfg: DemoConfig, state: DemoState, train: Any, hooks: Hoo
     )
 
 
+VISITED_JOB = 25  # training-mix rollouts per collection job
+
+
+def _collect_job(job: tuple[str, dict[str, list[str]], Any, int, int]) -> Any:
+    """One collection job in a worker process: rollouts first .. first + count - 1 (`collect_training_visited`)."""
+    import torch
+
+    from cover.eval.visited import collect_training_visited
+    from cover.policies.flow import FlowPolicy
+
+    torch.set_num_threads(1)
+    policy_dir, bank, vcfg, first, count = job
+    policy = FlowPolicy.from_pretrained(policy_dir)
+    return collect_training_visited(policy, bank, dataclasses.replace(vcfg, episodes=count), first=first)
+
+
+def collect_training_states(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> Any:
+    """The base policy's own states on the training mix (`cfg.verifier_visited` rollouts), in jobs of
+    VISITED_JOB rollouts over `policy_workers` processes; each rollout has its own seeds, so the records do not
+    depend on the worker count. Saved as verifier/train_visited.npz."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from cover.data.generate import in_order
+    from cover.eval.visited import concat_visited
+
+    vcfg = cfg.verifier_visited
+    assert vcfg is not None
+    policy_dir = state.manifest["policies"]["base"]["dir"]
+    jobs = [(policy_dir, state.bank, vcfg, first, min(VISITED_JOB, vcfg.episodes - first))
+            for first in range(0, vcfg.episodes, VISITED_JOB)]
+    advance = hooks.stage("policy states (training mix)", vcfg.episodes)
+    parts = []
+    workers = max(1, cfg.policy_workers)
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
+    try:
+        for part in (in_order(pool, _collect_job, jobs, 2 * workers) if pool else map(_collect_job, jobs)):
+            parts.append(part)
+            advance(len(set(part.episode.tolist())))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    visited = concat_visited(parts)
+    visited.save(state.out / "verifier" / "train_visited.npz")
+    return visited
+
+
+def with_visited(
+    cfg: DemoConfig, state: DemoState, train: Any, val: Any, samples: np.ndarray | None, hooks: Hooks
+) -> tuple[Any, np.ndarray | None, dict[str, Any]]:
+    """`train` (and its policy samples) followed by windows at the base policy's own training-mix states
+    (`cover.training.visited`), none of a validation template; unchanged when `cfg.verifier_visited` is None."""
+    if cfg.verifier_visited is None:
+        return train, samples, {}
+    from cover.training.visited import join_visited, visited_windows
+
+    visited = collect_training_states(cfg, state, hooks)
+    held_out = {val.instruction(i) for i in range(len(val))} if val is not None else set()
+    count = samples.shape[1] if samples is not None else 1  # no policy negatives: the samples are dropped
+    windows, policy = visited_windows(visited, train.histories.shape[1], train.chunks.shape[1], count, held_out)
+    joined, joined_samples = join_visited(train, samples, windows, policy)
+    rollouts = len(np.unique(visited.episode))
+    info = {"file": str(state.out / "verifier" / "train_visited.npz"), "rollouts": rollouts,
+            "decisions": len(visited), "windows": len(windows), "expert_windows": len(train)}
+    return joined, joined_samples, info
+
+
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """The CoVer verifier ensemble, trained with rephrase augmentation (paper §3.2, Alg. 1)."""
     from cover.training.trainer import train_verifier
@@ -100,6 +167,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     torch.set_num_threads(cfg.verifier_threads or threads)  # the only job running: fixed, recorded count
     try:
         samples = policy_samples_for(cfg, state, train, hooks)
+        train, samples, visited = with_visited(cfg, state, train, val, samples, hooks)
         folder = state.out / "verifier"
         advance = hooks.stage("verifier ensemble", tcfg.steps * tcfg.ensemble)
         result = train_verifier(
@@ -120,6 +188,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "tower": tcfg.verifier.backbone.image_weights,
         "split": cfg.verifier_split,
         "threads": cfg.verifier_threads or threads,
+        **({"visited": visited} if visited else {}),
     }
     save_manifest(state)
     top1 = "n/a" if result.val_top1 is None else f"{100 * result.val_top1:.1f}%"
