@@ -261,6 +261,43 @@ def test_same_scene_ranking_matches_loop_reference_and_drops_masked_slots():
         same_scene_ranking(ctx, act, extra, 7.0, dist, keep, 0.0)
 
 
+def _naive_slot_ranking(ctx, extra, scale, dist, keep, tau) -> float:
+    """Loops: row i's list is its kept extras only (no true chunk); rows with none leave the mean."""
+    losses = []
+    for i in range(len(ctx)):
+        kept = [n for n in range(len(extra[i])) if keep[i][n]]
+        if not kept:
+            continue
+        logits = [scale * float(ctx[i] @ extra[i][n]) for n in kept]
+        d = [float(dist[i][n]) for n in kept]
+        zl = math.log(sum(math.exp(v) for v in logits))
+        zq = sum(math.exp(-v / tau) for v in d)
+        losses.append(-sum(math.exp(-dv / tau) / zq * (lv - zl) for lv, dv in zip(logits, d)))
+    return sum(losses) / len(losses)
+
+
+def test_slot_ranking_without_the_true_chunk_matches_loop_reference():
+    from cover.loss import same_scene_ranking
+
+    ctx, act = _embeddings(b=4, d=5, seed=6)
+    g = torch.Generator().manual_seed(3)
+    extra = F.normalize(torch.randn(4, 3, 5, generator=g, dtype=torch.float64), dim=-1)
+    dist = 1.0 + torch.rand(4, 3, generator=g, dtype=torch.float64)  # far from the truth, as at visited states
+    keep = torch.tensor([[1, 1, 1], [1, 0, 1], [0, 0, 0], [1, 1, 0]], dtype=torch.bool)
+    got = same_scene_ranking(ctx, act, extra, 7.0, dist, keep, 0.2, include_true=False).item()
+    assert got == pytest.approx(_naive_slot_ranking(ctx, extra, 7.0, dist.tolist(), keep.tolist(), 0.2), rel=1e-10)
+    # the true chunk no longer matters; with it in the list, slots ~1 unit away carry almost no target weight
+    other = same_scene_ranking(ctx, -act, extra, 7.0, dist, keep, 0.2, include_true=False).item()
+    assert other == pytest.approx(got, rel=1e-12)
+    with_true = same_scene_ranking(ctx, act, extra, 7.0, dist, keep, 0.2)
+    assert with_true.item() == pytest.approx(
+        _naive_ranking(ctx, act, extra, 7.0, dist.tolist(), keep.tolist(), 0.2), rel=1e-10)
+    # no row with a slot: zero, with a gradient path
+    ctx.requires_grad_(True)
+    none = same_scene_ranking(ctx, act, extra, 7.0, dist, torch.zeros_like(keep), 0.2, include_true=False)
+    assert none.item() == 0.0 and none.requires_grad
+
+
 def test_same_scene_ranking_orders_two_wrong_chunks_where_info_nce_does_not():
     """Hand-made: two wrong chunks, one near the expert's (d = 0.1) and one far (d = 2). InfoNCE pushes both down
     alike; the ranking term's gradient raises the near one's score and lowers the far one's."""

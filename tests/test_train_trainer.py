@@ -333,9 +333,9 @@ def test_ranking_term_reaches_the_loss_with_the_rows_distances(tmp_path, tiny_sp
     seen = []
     real = trainer_module.same_scene_ranking
 
-    def spy(context, actions, extra, scale, distance, rankable, temperature):
-        seen.append((distance.clone(), rankable.clone(), temperature))
-        return real(context, actions, extra, scale, distance, rankable, temperature)
+    def spy(context, actions, extra, scale, distance, rankable, temperature, include_true=True):
+        seen.append((distance.clone(), rankable.clone(), temperature, include_true))
+        return real(context, actions, extra, scale, distance, rankable, temperature, include_true)
 
     monkeypatch.setattr(trainer_module, "same_scene_ranking", spy)
     offsets = np.array([0.5, 1.5])  # sample s sits at RMS distance offsets[s] in normalised units
@@ -343,9 +343,13 @@ def test_ranking_term_reaches_the_loss_with_the_rows_distances(tmp_path, tiny_sp
     cfg = _cfg(tmp_path, negatives=NegativesConfig(policy=2, rank_weight=0.5, rank_temperature=0.3))
     train_verifier(cfg, train, val, None, tmp_path / "out", policy_samples=policy)
     assert len(seen) == cfg.steps
-    for distance, rankable, temperature in seen:
+    for distance, rankable, temperature, include_true in seen:
         np.testing.assert_allclose(distance.numpy(), np.tile(offsets, (len(distance), 1)), rtol=1e-4)
-        assert rankable.all() and temperature == 0.3
+        assert rankable.all() and temperature == 0.3 and include_true
+    seen.clear()
+    slots = NegativesConfig(policy=2, rank_weight=0.5, rank_true=False)
+    train_verifier(_cfg(tmp_path, negatives=slots), train, val, None, tmp_path / "slots", policy_samples=policy)
+    assert seen and not any(include_true for *_, include_true in seen)  # the slots ranked among themselves
     seen.clear()
     train_verifier(_cfg(tmp_path, negatives=NegativesConfig(policy=2)), train, val, None, tmp_path / "out0", policy_samples=policy)
     assert not seen  # rank_weight 0: InfoNCE only

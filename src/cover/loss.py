@@ -222,6 +222,7 @@ def same_scene_ranking(
     distance: torch.Tensor,
     rankable: torch.Tensor,
     temperature: float,
+    include_true: bool = True,
 ) -> torch.Tensor:
     """Listwise ranking of one scene's chunks: mean over rows of CE(q_i, softmax(scale * cos(f_i, ·))).
 
@@ -230,6 +231,11 @@ def same_scene_ranking(
     temperature) prefers a chunk the closer it is to the expert's, so, unlike InfoNCE, two wrong chunks get an
     order: what selecting among a policy's own samples needs (§3.3), where the true chunk is never a candidate.
     Rows are local (a per-row loss needs no gather).
+
+    include_true=False ranks the extra chunks among themselves (the true chunk leaves the list; rows with no
+    rankable slot leave the mean). With it in the list, slots far from the expert's chunk (at the policy's own
+    states typically ~1.3 normalised units, against a temperature of 0.2) get almost no target weight, and the
+    term barely orders them.
     """
     _check(context, actions)
     extra = _check_extra(extra_actions, context)
@@ -240,10 +246,15 @@ def same_scene_ranking(
         )
     if temperature <= 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
-    keep = torch.cat([torch.ones_like(rankable[:, :1], dtype=torch.bool), rankable.to(torch.bool)], dim=1)  # (B, 1 + N)
-    pool = torch.cat([_wide(actions)[:, None], _wide(extra)], dim=1)  # (B, 1 + N, D)
-    logits = logit_scale * torch.einsum("bd,bnd->bn", _wide(context), pool)
-    dist = torch.cat([torch.zeros_like(distance[:, :1]), distance], dim=1).to(logits.dtype)
+    true_kept = torch.full_like(rankable[:, :1], include_true, dtype=torch.bool)
+    keep = torch.cat([true_kept, rankable.to(torch.bool)], dim=1)  # (B, 1 + N)
+    rows = keep.any(1)
+    if not rows.any():
+        return context.sum() * 0.0  # no row has a list: nothing to rank (keeps the graph)
+    keep = keep[rows]
+    pool = torch.cat([_wide(actions)[:, None], _wide(extra)], dim=1)[rows]  # (B', 1 + N, D)
+    logits = logit_scale * torch.einsum("bd,bnd->bn", _wide(context)[rows], pool)
+    dist = torch.cat([torch.zeros_like(distance[:, :1]), distance], dim=1)[rows].to(logits.dtype)
     target = torch.softmax((-dist / temperature).masked_fill(~keep, float("-inf")), dim=1)
     log_p = torch.log_softmax(logits.masked_fill(~keep, float("-inf")), dim=1)
     return -(target * log_p.masked_fill(~keep, 0.0)).sum(1).mean()

@@ -17,7 +17,9 @@ negative, and is masked out (`cover.loss.near_duplicates`), like a rephrase of t
 InfoNCE only asks that the true chunk beat every slot. At test time the true chunk is never a candidate: the
 verifier must order the policy's own samples (§3.3), and nothing in the contrastive loss orders two wrong chunks.
 With `rank_weight > 0` each row also gets a listwise ranking term over its slots and the true chunk
-(`cover.loss.same_scene_ranking`), whose target prefers a slot the closer it is to the expert's chunk; the
+(`cover.loss.same_scene_ranking`), whose target prefers a slot the closer it is to the expert's chunk
+(`rank_true=False`: among the slots alone, without the true chunk, which at the policy's own states would take
+nearly all the target weight); the
 policy slots are then the samples in the order they were drawn (a spread of distances, near-duplicates included
 for ranking), and `sample_policy_chunks(rephrases=...)` can draw some of them under rephrases of the window's
 instruction, the kind of candidates a rephrase the policy misreads produces.
@@ -49,6 +51,7 @@ class NegativesConfig:
     seed: int = 0  # which shifts are drawn
     rank_weight: float = 0.0  # weight of the listwise same-scene ranking term (0 = InfoNCE only)
     rank_temperature: float = 0.2  # target weight of a slot ∝ exp(-distance / rank_temperature)
+    rank_true: bool = True  # the true chunk is in the ranked list (False: the slots are ranked among themselves)
 
     def __post_init__(self) -> None:
         for name in ("counterfactual", "time_shift", "policy"):

@@ -374,7 +374,8 @@ class _Run:
             loss = info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra, extra_mask=extra_mask)
             if extra is not None and neg_cfg.rank_weight > 0:
                 loss = loss + neg_cfg.rank_weight * same_scene_ranking(
-                    context, actions, extra, scale, distance, rankable, neg_cfg.rank_temperature
+                    context, actions, extra, scale, distance, rankable, neg_cfg.rank_temperature,
+                    include_true=neg_cfg.rank_true,
                 )
             return loss
 
