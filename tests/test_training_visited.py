@@ -230,3 +230,18 @@ def test_cli_records_training_states_and_trains_a_verifier_on_them(tmp_path, cap
     with pytest.raises(SystemExit, match="no rephrase bank at"):
         main(["data", "visited", "--out", str(tmp_path / "v2.npz"), "--policy", str(tmp_path / "policy"),
               "--rephrase-bank", str(tmp_path / "missing.json")])
+
+
+def test_add_visited_drops_the_validation_templates_and_takes_trains_sizes():
+    from cover.training.visited import add_visited
+
+    expert = _expert()  # C = 2, T = 3, template "put a on b"
+    val = _expert().subset(np.arange(1))
+    val.tasks = ["put c in d"]  # the validation template
+    samples = np.zeros((3, 2, 3, 2), np.float32)
+    joined, js, added = add_visited(expert, val, samples, [_visited(), _visited()])
+    assert added == 4 and len(joined) == 7  # two files x the two decisions of "put a on b"
+    assert "put c in d" not in {joined.instruction(i) for i in range(len(joined))}
+    assert joined.histories.shape[1:] == (2, 2) and js.shape == (7, 2, 3, 2)
+    plain, none, added = add_visited(expert, None, None, [_visited()])
+    assert added == 4 and none is None and len(plain) == 7  # no validation: every decision stays

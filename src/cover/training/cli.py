@@ -71,22 +71,6 @@ def _config(args: TrainVerifierArgs):
     return cfg
 
 
-def _with_visited(args: TrainVerifierArgs, train, val, samples):
-    """train (and its policy samples) followed by the --visited files' windows, none of a validation template."""
-    import numpy as np
-
-    from cover.data.windows import concat_windows
-    from cover.eval.visited import VisitedStates
-    from cover.training.visited import join_visited, visited_windows
-
-    held_out = {val.instruction(i) for i in range(len(val))} if val is not None else set()
-    count = samples.shape[1] if samples is not None else 1  # no policy negatives: the samples are dropped
-    parts = [visited_windows(VisitedStates.load(p), train.histories.shape[1], train.chunks.shape[1], count, held_out)
-             for p in args.visited]
-    windows = concat_windows([w for w, _ in parts])
-    return join_visited(train, samples, windows, np.concatenate([s for _, s in parts]))
-
-
 def train_verifier(argv: list[str]) -> None:
     args = tyro.cli(TrainVerifierArgs, args=argv)
     from tqdm import tqdm
@@ -123,7 +107,10 @@ def train_verifier(argv: list[str]) -> None:
             rephrases=bank, rephrased=args.policy_rephrased,
         )
     if args.visited:
-        train, samples = _with_visited(args, train, val, samples)
+        from cover.eval.visited import VisitedStates
+        from cover.training.visited import add_visited
+
+        train, samples, _ = add_visited(train, val, samples, [VisitedStates.load(p) for p in args.visited])
     main_rank = int(os.environ.get("RANK", "0")) == 0
     with tqdm(total=cfg.steps * cfg.ensemble, desc="verifier", unit="step", disable=not main_rank) as bar:
 

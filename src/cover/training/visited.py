@@ -16,7 +16,7 @@ their normalised distance to the expert's chunk. `join_visited` appends them to 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -119,3 +119,17 @@ def join_visited(
         return joined, None
     s = min(expert_samples.shape[1], visited_samples.shape[1])
     return joined, np.concatenate([expert_samples[:, :s], visited_samples[:, :s]]).astype(np.float32)
+
+
+def add_visited(
+    train: WindowDataset, val: WindowDataset | None, samples: np.ndarray | None, visited: Sequence[VisitedStates]
+) -> tuple[WindowDataset, np.ndarray | None, int]:
+    """(train followed by the visited decisions' windows, their policy samples, the number of windows added): the
+    windows take train's history and chunk sizes and as many policy samples as train has; none is of a `val`
+    template (validation stays on templates never trained on)."""
+    held_out = {val.instruction(i) for i in range(len(val))} if val is not None else set()
+    count = samples.shape[1] if samples is not None else 1  # no policy negatives: the samples are dropped
+    parts = [visited_windows(v, train.histories.shape[1], train.chunks.shape[1], count, held_out) for v in visited]
+    windows = concat_windows([w for w, _ in parts])
+    joined, joined_samples = join_visited(train, samples, windows, np.concatenate([s for _, s in parts]))
+    return joined, joined_samples, len(windows)

@@ -140,16 +140,13 @@ def with_visited(
     (`cover.training.visited`), none of a validation template; unchanged when `cfg.verifier_visited` is None."""
     if cfg.verifier_visited is None:
         return train, samples, {}
-    from cover.training.visited import join_visited, visited_windows
+    from cover.training.visited import add_visited
 
     visited = collect_training_states(cfg, state, hooks)
-    held_out = {val.instruction(i) for i in range(len(val))} if val is not None else set()
-    count = samples.shape[1] if samples is not None else 1  # no policy negatives: the samples are dropped
-    windows, policy = visited_windows(visited, train.histories.shape[1], train.chunks.shape[1], count, held_out)
-    joined, joined_samples = join_visited(train, samples, windows, policy)
+    joined, joined_samples, added = add_visited(train, val, samples, [visited])
     rollouts = len(np.unique(visited.episode))
     info = {"file": str(state.out / "verifier" / "train_visited.npz"), "rollouts": rollouts,
-            "decisions": len(visited), "windows": len(windows), "expert_windows": len(train)}
+            "decisions": len(visited), "windows": added, "expert_windows": len(train)}
     return joined, joined_samples, info
 
 
