@@ -60,18 +60,21 @@ class VisitedArgs:
 
 
 def visited(argv: list[str]) -> None:
-    from pathlib import Path
-
     from tqdm import tqdm
 
+    from cover.data.augment import load_rephrase_bank
     from cover.eval.visited import VisitedConfig, collect_training_visited
     from cover.policies.flow import FlowPolicy
 
     args = tyro.cli(VisitedArgs, args=argv)
-    bank_path = Path(args.rephrase_bank)
-    if not bank_path.is_file():
-        raise SystemExit(f"no rephrase bank at {bank_path}: pass the training bank (e.g. artifacts/demo/data/rephrase_bank.json)")
-    bank = json.loads(bank_path.read_text())
+    try:
+        bank = load_rephrase_bank(args.rephrase_bank)
+    except FileNotFoundError:
+        raise SystemExit(
+            f"no rephrase bank at {args.rephrase_bank}: pass the training bank (e.g. artifacts/demo/data/rephrase_bank.json)"
+        ) from None
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     cfg = VisitedConfig(episodes=args.episodes, seed=args.seed, num_rephrases=args.num_rephrases,
                         num_samples=args.num_samples, max_chunks=args.max_chunks)
     wins = []

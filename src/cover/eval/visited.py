@@ -303,7 +303,7 @@ def collect_training_visited(
             if len(pool) < k - 1:
                 raise ValueError(
                     f"the bank holds {len(pool)} rephrases of the training template {task.instruction!r}; K = {k} "
-                    "needs K - 1: rephrase more (`cover data rephrase`) or lower num_rephrases"
+                    "needs K - 1: rephrase more (`cover data rephrase-bank`) or lower num_rephrases"
                 )
             phrasings = [task.instruction, *(pool[i] for i in rng.choice(len(pool), k - 1, replace=False))]
             texts = [p for p in phrasings for _ in range(m)]
