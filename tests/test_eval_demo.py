@@ -187,6 +187,34 @@ def test_demo_config_refuses_visited_training_with_fewer_candidates_than_policy_
         dataclasses.replace(QUICK, verifier_visited=VisitedConfig(num_rephrases=2, num_samples=2))
 
 
+def test_visited_rollouts_flag_turns_on_visited_training_and_slot_ranking():
+    from cover.eval.demo import DemoArgs, config_from_args
+    from cover.eval.demo_config import FULL, SMOKE
+
+    assert FULL.verifier_visited is None and FULL.negatives.rank_true  # the preset as it ships
+    on = config_from_args(DemoArgs(preset="full", visited_rollouts=800))
+    assert on.verifier_visited is not None and on.verifier_visited.episodes == 800
+    assert on.negatives.rank_true is False
+    # everything else of the preset's recipe is kept
+    assert on.negatives.policy == FULL.negatives.policy and on.negatives.rank_weight == FULL.negatives.rank_weight
+    assert on.verifier_visited.num_rephrases == 8 and on.verifier_visited.num_samples == 5
+    # the smoke preset's own sizes stay, only the count changes
+    smoke = config_from_args(DemoArgs(preset="smoke", visited_rollouts=3))
+    assert smoke.verifier_visited.episodes == 3 and smoke.verifier_visited.num_samples == SMOKE.verifier_visited.num_samples
+    off = config_from_args(DemoArgs(preset="smoke", visited_rollouts=0))
+    assert off.verifier_visited is None and off.negatives == SMOKE.negatives
+    assert config_from_args(DemoArgs(preset="smoke")).verifier_visited == SMOKE.verifier_visited
+
+
+def test_visited_rollouts_flag_errors_name_the_problem():
+    from cover.eval.demo import DemoArgs, config_from_args
+
+    with pytest.raises(SystemExit, match="--visited-rollouts must be >= 0"):
+        config_from_args(DemoArgs(preset="full", visited_rollouts=-2))
+    with pytest.raises(SystemExit, match="verifier_visited must be None"):
+        config_from_args(DemoArgs(preset="simpler", visited_rollouts=10))
+
+
 def test_grip_perturbation_reaches_the_training_demos_and_not_the_heldout_ones(tmp_path, monkeypatch):
     from cover.eval.demo_config import DemoConfig
     from cover.eval.progress import Hooks

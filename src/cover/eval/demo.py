@@ -9,13 +9,14 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal, TextIO
+from typing import Any, Literal, TextIO
 
 import tyro
 
-from cover.eval.demo_config import PRESETS
+from cover.eval.demo_config import PRESETS, DemoConfig
 from cover.eval.pipeline import run_demo
 from cover.eval.progress import Hooks
+from cover.eval.visited import VisitedConfig
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,10 @@ class DemoArgs:
     seed: int = -1  # -1 = the preset's
     torch_threads: int = -1  # torch threads per process (-1 = the preset's, 1; 0 = by the machine's load)
     closed_loop_episodes: int = 0  # rollouts per (row, task, seed) in the closed loop; 0 = the preset's
+    # the verifier also trains at the base policy's own states in this many training-mix rollouts, their
+    # candidates ranked among themselves (DemoConfig.verifier_visited, negatives.rank_true False; docs/results.md);
+    # -1 = the preset's, 0 = expert windows only
+    visited_rollouts: int = -1
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
 
@@ -106,11 +111,10 @@ class _LineHooks(Hooks):
         self.stream.flush()
 
 
-def main(argv: list[str]) -> None:
-    args = tyro.cli(DemoArgs, args=argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+def config_from_args(args: DemoArgs) -> DemoConfig:
+    """The preset `args.preset` with the command line's changes applied."""
     cfg = PRESETS[args.preset]
-    changes = {}
+    changes: dict[str, Any] = {}
     if args.out:
         changes["out"] = args.out
     if args.data_source:
@@ -121,11 +125,28 @@ def main(argv: list[str]) -> None:
         raise SystemExit(f"--closed-loop-episodes must be >= 0 (0 = the preset's), got {args.closed_loop_episodes}")
     if args.closed_loop_episodes:
         changes["closed_loop"] = dataclasses.replace(cfg.closed_loop, episodes=args.closed_loop_episodes)
+    if args.visited_rollouts < -1:
+        raise SystemExit(f"--visited-rollouts must be >= 0 (or -1 = the preset's), got {args.visited_rollouts}")
+    if args.visited_rollouts == 0:
+        changes["verifier_visited"] = None
+    elif args.visited_rollouts > 0:
+        base = cfg.verifier_visited or VisitedConfig()
+        changes["verifier_visited"] = dataclasses.replace(base, episodes=args.visited_rollouts)
+        changes["negatives"] = dataclasses.replace(cfg.negatives, rank_true=False)
     if args.seed >= 0:
         changes["seed"] = args.seed
     if args.torch_threads >= 0:
         changes["torch_threads"] = args.torch_threads
-    cfg = dataclasses.replace(cfg, resume=args.resume, from_stage=args.from_stage, **changes)
+    try:
+        return dataclasses.replace(cfg, resume=args.resume, from_stage=args.from_stage, **changes)
+    except ValueError as err:  # a preset that cannot take the change (e.g. visited states on SIMPLER)
+        raise SystemExit(f"cover demo --preset {args.preset}: {err}") from err
+
+
+def main(argv: list[str]) -> None:
+    args = tyro.cli(DemoArgs, args=argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    cfg = config_from_args(args)
     # bars on a terminal; on a pipe or a log (where bars only appear when they close) periodic lines
     hooks: _RichHooks | _LineHooks = _RichHooks() if sys.stdout.isatty() else _LineHooks()
     t0 = time.perf_counter()
