@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
+
+from cover.atomic import atomic_path
 
 
 @dataclass
@@ -169,18 +169,9 @@ class WindowDataset:
 
     def save(self, path: str | Path) -> None:
         """Write an .npz atomically (temp file, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = self._arrays()
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-        os.close(fd)
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, tasks_json=np.asarray(json.dumps(self.tasks)), **arrays)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, tasks_json=np.asarray(json.dumps(self.tasks)), **arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> WindowDataset:

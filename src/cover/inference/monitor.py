@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from cover.atomic import write_text_atomic
 
 
 @dataclass(frozen=True)
@@ -95,14 +95,4 @@ class ScoreMonitor:
 
     def save_json(self, path: str | Path) -> Path:
         """Write the trace as a JSON list of records (atomically)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump({"threshold": self.threshold, "steps": self.to_records()}, f, indent=1)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return write_text_atomic(path, json.dumps({"threshold": self.threshold, "steps": self.to_records()}, indent=1))

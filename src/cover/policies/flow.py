@@ -26,8 +26,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Protocol
@@ -37,6 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cover.atomic import atomic_path, write_text_atomic
 from cover.data.windows import ActionStats
 from cover.integrity import SHA256_KEY, check_finite, file_sha256, verify_sha256
 
@@ -716,11 +715,10 @@ class FlowPolicy:
             **(extra or {}),
         }
         # weights first, config last: a directory with a config.json always has matching weights
-        _atomic_write(
-            out / WEIGHTS_FILE, lambda p: save_file(weights, str(p), metadata={"format": CHECKPOINT_FORMAT})
-        )
+        with atomic_path(out / WEIGHTS_FILE) as tmp:
+            save_file(weights, str(tmp), metadata={"format": CHECKPOINT_FORMAT})
         meta[SHA256_KEY] = {WEIGHTS_FILE: file_sha256(out / WEIGHTS_FILE)}  # checked by from_pretrained
-        _atomic_write(out / CONFIG_FILE, lambda p: Path(p).write_text(json.dumps(meta, indent=2)))
+        write_text_atomic(out / CONFIG_FILE, json.dumps(meta, indent=2))
         return out
 
     @classmethod
@@ -803,15 +801,3 @@ class FlowPolicy:
         net.eval()
         policy = cls(config, action_stats, state_stats, text_encoder=text_encoder, net=net)
         return policy.to(device)
-
-
-def _atomic_write(path: Path, write: Any) -> None:
-    """write(tmp_path) then rename over `path`, so readers never see a half-written file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)

@@ -17,7 +17,6 @@ import logging
 import os
 import re
 import struct
-import tempfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from cover.atomic import write_text_atomic
 from cover.rephrase.boot import OfflineRephrases, compose_set
 from cover.rephrase.prompts import PROMPT_VERSION, SYSTEM_PROMPT, user_prompt
 
@@ -140,15 +140,7 @@ def cache_key(instruction: str, image: np.ndarray | None, model: str, k: int) ->
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(obj, f, indent=1, ensure_ascii=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, json.dumps(obj, indent=1, ensure_ascii=False))
 
 
 # --------------------------------------------------------------------------------------------- the client

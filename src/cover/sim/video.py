@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from cover.atomic import atomic_path
 
 
 def _as_frames(frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
@@ -23,15 +24,6 @@ def _as_frames(frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
     return arr
 
 
-def _temp_beside(path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the final file the usual permissions
-    return Path(tmp)
-
-
 def record_video(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLike[str], fps: float = 5.0) -> Path:
     """Write `frames` ((T, H, W, 3) uint8) as an H.264 mp4 at `fps` (Bridge control rate by default); returns the path."""
     import imageio.v2 as imageio
@@ -40,9 +32,7 @@ def record_video(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathL
     if fps <= 0:
         raise ValueError(f"fps must be > 0, got {fps}")
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_beside(out)
-    try:
+    with atomic_path(out) as tmp:
         writer = imageio.get_writer(
             str(tmp), format="FFMPEG", mode="I", fps=fps, codec="libx264", pixelformat="yuv420p", macro_block_size=1,
             ffmpeg_log_level="error",
@@ -52,10 +42,6 @@ def record_video(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathL
                 writer.append_data(frame)
         finally:
             writer.close()
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return out
 
 
@@ -93,12 +79,6 @@ def save_png(image: np.ndarray, path: str | os.PathLike[str]) -> Path:
     from PIL import Image
 
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_beside(out)
-    try:
+    with atomic_path(out) as tmp:
         Image.fromarray(np.asarray(image, np.uint8)).save(tmp, format="PNG", optimize=True)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return out

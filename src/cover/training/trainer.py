@@ -21,8 +21,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
-import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cover.atomic import write_text_atomic
 from cover.backbones import Backbone, build_backbone
 from cover.data.augment import RephrasePairs, rephrase_pairs, validate_bank
 from cover.data.features import TokenTable, feature_cache
@@ -270,11 +269,7 @@ class _Sinks:
 
 
 def _write_json(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(payload, fh, indent=2, default=str)
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(payload, indent=2, default=str))
 
 
 # -- the run -------------------------------------------------------------------------------------------------

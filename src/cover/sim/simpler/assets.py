@@ -33,12 +33,13 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from cover.atomic import write_bytes_atomic
 
 log = logging.getLogger(__name__)
 
@@ -137,14 +138,6 @@ def _load_stand_ins(root: Path) -> dict[str, StandIn]:
     return {d["path"]: StandIn(**d) for d in json.loads(path.read_text())}
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 class _Tree:
     """The output tree being laid out: links genuine files, never touches a file that is not a stand-in."""
 
@@ -183,13 +176,13 @@ class _Tree:
         if (dst.exists() or dst.is_symlink()) and not self.is_stand_in(rel):
             self.report.kept += 1
             return
-        _write_atomic(dst, data)
+        write_bytes_atomic(dst, data)
         self.stand_ins[str(rel)] = StandIn(str(rel), kind, differs)
 
     def save(self) -> None:
         self.report.stand_ins = sorted(self.stand_ins.values(), key=lambda s: s.path)
         data = json.dumps([asdict(s) for s in self.report.stand_ins], indent=2).encode()
-        _write_atomic(self.root / STAND_INS_FILE, data)
+        write_bytes_atomic(self.root / STAND_INS_FILE, data)
 
 
 def stand_in_table_glb() -> bytes:
