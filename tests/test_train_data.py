@@ -200,3 +200,17 @@ def test_concat_windows_merges_tasks_by_instruction_and_keeps_episodes_apart():
         concat_windows([labelled, b])  # keypoints in one part only
     with pytest.raises(ValueError, match="at least one"):
         concat_windows([])
+
+
+def test_fit_steps_cuts_and_pads_against_a_hand_made_case():
+    from cover.data.windows import fit_steps
+
+    chunks = np.arange(2 * 3 * 2, dtype=np.float64).reshape(2, 3, 2)  # (N=2, Ts=3, A=2)
+    cut, cut_mask = fit_steps(chunks, 2)
+    assert cut.dtype == np.float32 and cut.tolist() == [[[0, 1], [2, 3]], [[6, 7], [8, 9]]]
+    assert cut_mask.tolist() == [True, True]
+    padded, pad_mask = fit_steps(chunks[:1], 5)
+    assert padded.tolist() == [[[0, 1], [2, 3], [4, 5], [0, 0], [0, 0]]]
+    assert pad_mask.tolist() == [True, True, True, False, False]
+    # leading axes are kept: (L, NC, Ts, A)
+    assert fit_steps(np.ones((4, 2, 3, 7)), 6)[0].shape == (4, 2, 6, 7)

@@ -254,12 +254,17 @@ def driven_windows(
             f"expert_chunks must be (L, T, A) = ({length}, T, {executed.shape[1]}), got {expert_chunks.shape}"
         )
     hist, hmask, _, _ = build_windows(executed, history, chunk)
-    keep = min(chunk, expert_chunks.shape[1])
-    chunks = np.zeros((length, chunk, executed.shape[1]), np.float32)
-    chunks[:, :keep] = expert_chunks[:, :keep]
-    cmask = np.zeros((length, chunk), bool)
-    cmask[:, :keep] = True
-    return hist, hmask, chunks, cmask
+    chunks, steps = fit_steps(expert_chunks, chunk)
+    return hist, hmask, chunks, np.broadcast_to(steps, (length, chunk)).copy()
+
+
+def fit_steps(chunks: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """Chunks (..., Ts, A) -> (..., T, A) float32, cut to T steps or zero-padded, and the (T,) mask of real steps
+    (numpy; `cover.inference.verified.fit_chunks` is the same on torch tensors at deployment)."""
+    keep = min(t, chunks.shape[-2])
+    out = np.zeros((*chunks.shape[:-2], t, chunks.shape[-1]), np.float32)
+    out[..., :keep, :] = chunks[..., :keep, :]
+    return out, np.arange(t) < keep
 
 
 def fit_counterfactuals(
@@ -272,11 +277,8 @@ def fit_counterfactuals(
     the window's chunk has no real step beyond Ts. Steps where `chunk_mask` is False (past the episode's end)
     are zeroed, so one chunk_mask serves the true chunk and its counterfactuals alike.
     """
-    n, nc, stored, a = counterfactuals.shape
-    t = chunk_mask.shape[1]
-    out = np.zeros((n, nc, t, a), np.float32)
-    keep = min(t, stored)
-    out[:, :, :keep] = counterfactuals[:, :, :keep]
+    stored, t = counterfactuals.shape[2], chunk_mask.shape[1]
+    out, _ = fit_steps(counterfactuals, t)
     mask = np.asarray(mask, bool).copy()
     if t > stored:
         mask &= ~chunk_mask[:, stored:].any(axis=1, keepdims=True)

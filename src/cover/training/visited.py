@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from cover.data.windows import WindowDataset, concat_windows
+from cover.data.windows import WindowDataset, concat_windows, fit_steps
 
 if TYPE_CHECKING:
     from cover.eval.visited import VisitedStates
@@ -54,7 +54,7 @@ def visited_windows(
             "this visited-state file has no timesteps or proprio states (recorded before they were kept); collect "
             "it again with collect_training_visited"
         )
-    c_rec, t_rec = visited.histories.shape[1], visited.references.shape[1]
+    c_rec = visited.histories.shape[1]
     if history < 1 or history > c_rec:
         raise ValueError(f"history must be in [1, {c_rec}] (the recorded executed actions), got {history}")
     if chunk < 1:
@@ -66,15 +66,11 @@ def visited_windows(
     idx = np.flatnonzero(keep)
     tasks = list(dict.fromkeys(visited.instructions[i] for i in idx))
     task_index = np.asarray([tasks.index(visited.instructions[i]) for i in idx], np.int64)
-    n, a = len(idx), visited.references.shape[-1]
-    t = min(chunk, t_rec)
-    chunks = np.zeros((n, chunk, a), np.float32)
-    chunks[:, :t] = visited.references[idx, :t]
-    chunk_mask = np.zeros((n, chunk), bool)
-    chunk_mask[:, :t] = True
+    n = len(idx)
+    chunks, steps = fit_steps(visited.references[idx], chunk)
+    chunk_mask = np.broadcast_to(steps, (n, chunk)).copy()
     cols = candidate_columns(visited.num_rephrases, visited.num_samples, samples)
-    policy = np.zeros((n, samples, chunk, a), np.float32)
-    policy[:, :, :t] = visited.candidates[idx][:, cols, :t]
+    policy, _ = fit_steps(visited.candidates[idx][:, cols], chunk)
     windows = WindowDataset(
         images=visited.images[idx],
         states=np.asarray(visited.states[idx], np.float32),
