@@ -12,10 +12,12 @@ sampling time that scales with the number of candidates is arithmetic no batchin
     .venv/bin/python benchmarks/closed_loop_lockstep.py                  # rows base and base+cover, 10 episodes
     .venv/bin/python benchmarks/closed_loop_lockstep.py --episodes 5 --repeats 2
     .venv/bin/python benchmarks/closed_loop_lockstep.py --flow-steps 0 5 3  # also fewer Euler steps (0 = own)
+    .venv/bin/python benchmarks/closed_loop_lockstep.py --flow-steps 0 5 --precision fp32 bf16  # and bf16 sampling
 
-With several `--flow-steps` each row is also compared with the first setting's one-by-one rate (today's loop):
-fewer flow steps are cheaper samples, and `cover eval closed-loop --flow-steps N` measures what they cost in
-success.
+With several settings (`--flow-steps` x `--precision`) each row is also compared with the first setting's
+one-by-one rate (today's loop): fewer flow steps and bf16 are cheaper samples, and `cover eval closed-loop
+--flow-steps N --bf16` measures what they cost in success. Under bf16 a lockstep batch may round differently
+from one episode's, so "episodes differing" counts how often that changed an outcome.
 """
 
 from __future__ import annotations
@@ -154,6 +156,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--flow-steps", type=int, nargs="+", default=[0],
                     help="Euler steps the policy samples with, one pass per value (0 = the checkpoint's own)")
+    ap.add_argument("--precision", nargs="+", choices=["fp32", "bf16"], default=["fp32"],
+                    help="sampling precision, one pass per value and flow-step setting (bf16: FlowPolicy.sampling_bf16)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     policy, verifier, what = _models()
@@ -167,9 +171,12 @@ def main() -> None:
     own_steps = policy.config.num_steps
     baseline: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for steps in args.flow_steps:
+        settings = [(steps, precision) for precision in args.precision for steps in args.flow_steps]
+        for steps, precision in settings:
             policy.config = policy.config.replace(num_steps=steps or own_steps)
-            print(f"-- {policy.config.num_steps} flow steps" + (" (the checkpoint's own)" if not steps else ""))
+            policy.sampling_bf16 = precision == "bf16"
+            print(f"-- {policy.config.num_steps} flow steps" + (" (the checkpoint's own)" if not steps else "")
+                  + f", {precision} sampling")
             for row in args.rows:
                 rates: dict[bool, list[float]] = {False: [], True: []}
                 decisions: dict[bool, list[float]] = {False: [], True: []}
@@ -181,7 +188,7 @@ def main() -> None:
                         cfg = ClosedLoopConfig(rows=(row,), tasks=(args.task,), episodes=args.episodes, seeds=(0,),
                                                workers=0, videos_per_cell=0, max_chunks=args.max_chunks,
                                                lockstep=lockstep)
-                        out = Path(tmp) / f"{row}-{r}-{lockstep}-{steps}"
+                        out = Path(tmp) / f"{row}-{r}-{lockstep}-{steps}-{precision}"
                         envs.next = 0
                         sampling.reset()
                         t0 = time.perf_counter()
@@ -202,10 +209,11 @@ def main() -> None:
                 print(f"{'':>12}  policy sampling: {100 * statistics.median(policy_s[False]):4.1f} % of the wall time "
                       f"one by one, {100 * statistics.median(policy_s[True]):4.1f} % in lockstep")
                 baseline.setdefault(row, seq)
-                if len(args.flow_steps) > 1:
+                if len(settings) > 1:
                     print(f"{'':>12}  against the first setting one by one: one by one {seq / baseline[row]:5.2f}x, "
                           f"lockstep {lock / baseline[row]:5.2f}x")
     policy.config = policy.config.replace(num_steps=own_steps)
+    policy.sampling_bf16 = False
     rows = args.num_rephrases * args.num_samples
     gflop, sec_1, sec_n = _sampling_cost(policy, rows, args.episodes)
     print(f"one sampling call, {rows} candidates: {gflop:.2f} GFLOP, {1e3 * sec_1:.1f} ms "
