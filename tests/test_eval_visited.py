@@ -205,3 +205,12 @@ def test_collect_records_what_cover_sees_against_an_independent_replay(tmp_path)
                         VisitedConfig(episodes=1, num_rephrases=3, num_samples=1))
     with pytest.raises(FileNotFoundError, match="no visited-state file"):
         VisitedStates.load(tmp_path / "missing.npz")
+
+
+def test_alg2_picks_take_the_best_mean_rephrase_then_its_best_sample():
+    from cover.eval.visited import alg2_picks
+
+    # K = 2 rephrases x M = 3 samples; rephrase 1 has the higher mean although rephrase 0 holds the single best
+    scores = np.array([[0.9, 0.0, 0.0, 0.5, 0.6, 0.4],
+                       [0.1, 0.2, 0.3, 0.0, 0.0, 0.0]])
+    assert alg2_picks(scores, 2, 3).tolist() == [4, 2]

@@ -373,6 +373,12 @@ def _spearman(scores: np.ndarray, closeness: np.ndarray) -> np.ndarray:
         return np.where(den > 0, (a * b).sum(-1) / den, np.nan)
 
 
+def alg2_picks(scores: np.ndarray, k: int, m: int) -> np.ndarray:
+    """(D, K·M) scores -> (D,) flat index k·M + j of Alg. 2's pick at each decision (`select_hierarchical`)."""
+    picks = [select_hierarchical(torch.as_tensor(row).reshape(k, m)) for row in scores]
+    return np.asarray([kk * m + jj for kk, jj in picks], np.int64)
+
+
 def visited_metrics(
     scores: np.ndarray, visited: VisitedStates, boot: int = 1000, seed: int = 0
 ) -> dict[str, Any]:
@@ -384,14 +390,13 @@ def visited_metrics(
         raise ValueError(f"scores must be {visited.rmse.shape} (decisions, K·M), got {scores.shape}")
     d = len(visited)
     rmse = visited.rmse
-    sel, flat, k_sel = np.zeros(d), np.zeros(d), np.zeros(d)
+    picks = alg2_picks(scores, k, m)
+    sel = rmse[np.arange(d), picks]
+    k_sel = rmse.reshape(d, k, m)[np.arange(d), picks // m].mean(1)
+    flat = np.zeros(d)
     for i in range(d):
-        grid = torch.as_tensor(scores[i]).reshape(k, m)
-        kk, jj = select_hierarchical(grid)
-        sel[i] = rmse[i, kk * m + jj]
-        fk, fj = select_flat(grid)
+        fk, fj = select_flat(torch.as_tensor(scores[i]).reshape(k, m))
         flat[i] = rmse[i, fk * m + fj]
-        k_sel[i] = rmse[i].reshape(k, m)[kk].mean()
     per_k = rmse.reshape(d, k, m).mean(2)
     parts = {"r1": rmse.mean(1), "best": rmse.min(1), "sel": sel, "flat": flat,
              "k_r1": per_k.mean(1), "k_best": per_k.min(1), "k_sel": k_sel, "rho": _spearman(scores, -rmse)}
@@ -452,8 +457,7 @@ def gripper_phases(
     wrong = (cand != ref[:, None, :]).mean(-1)  # (D, N)
     phase = np.where(ref.all(1), 0, np.where((~ref).all(1), 2, np.where(ref[:, 0], 1, 3)))
     d = np.arange(len(visited))
-    picks = np.array([(lambda kj: kj[0] * m + kj[1])(select_hierarchical(torch.as_tensor(row).reshape(k, m)))
-                      for row in scores])
+    picks = alg2_picks(scores, k, m)
     scopes = {
         "all": (wrong, picks, visited.rmse.argmin(1)),
         "instruction": (wrong[:, :m], scores[:, :m].argmax(1), visited.rmse[:, :m].argmin(1)),
