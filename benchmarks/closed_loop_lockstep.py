@@ -169,20 +169,20 @@ def main() -> None:
     envs = _BuiltEnvs(args.task, args.episodes)
     seq_decision_s: dict[str, float] = {}
     own_steps = policy.config.num_steps
-    baseline: dict[str, float] = {}
+    settings = [(steps, precision) for precision in args.precision for steps in args.flow_steps]
+    # (row, setting index, lockstep) -> per-repeat rollouts/s, decisions/s, sampling share; outcomes per episode
+    rates: dict[tuple[str, int, bool], list[float]] = {}
+    decisions: dict[tuple[str, int, bool], list[float]] = {}
+    policy_s: dict[tuple[str, int, bool], list[float]] = {}
+    mismatched: dict[tuple[str, int], int] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        settings = [(steps, precision) for precision in args.precision for steps in args.flow_steps]
-        for steps, precision in settings:
-            policy.config = policy.config.replace(num_steps=steps or own_steps)
-            policy.sampling_bf16 = precision == "bf16"
-            print(f"-- {policy.config.num_steps} flow steps" + (" (the checkpoint's own)" if not steps else "")
-                  + f", {precision} sampling")
+        # settings interleaved inside each repeat, so a slower minute on a shared machine hits every setting
+        # alike and each repeat's ratios compare runs made minutes apart at most
+        for r in range(args.repeats):
             for row in args.rows:
-                rates: dict[bool, list[float]] = {False: [], True: []}
-                decisions: dict[bool, list[float]] = {False: [], True: []}
-                mismatched = 0
-                policy_s: dict[bool, list[float]] = {False: [], True: []}
-                for r in range(args.repeats):
+                for i, (steps, precision) in enumerate(settings):
+                    policy.config = policy.config.replace(num_steps=steps or own_steps)
+                    policy.sampling_bf16 = precision == "bf16"
                     seen = {}
                     for lockstep in (False, True):
                         cfg = ClosedLoopConfig(rows=(row,), tasks=(args.task,), episodes=args.episodes, seeds=(0,),
@@ -195,23 +195,33 @@ def main() -> None:
                         run_closed_loop(cfg, agents, instructions, out, env_factory=envs)
                         wall = time.perf_counter() - t0
                         eps = load_episodes(out / "episodes.jsonl")
-                        rates[lockstep].append(len(eps) / wall)
-                        policy_s[lockstep].append(sampling.seconds / wall)
-                        decisions[lockstep].append(sum(e.decisions for e in eps) / wall)
+                        key = (row, i, lockstep)
+                        rates.setdefault(key, []).append(len(eps) / wall)
+                        policy_s.setdefault(key, []).append(sampling.seconds / wall)
+                        decisions.setdefault(key, []).append(sum(e.decisions for e in eps) / wall)
                         seen[lockstep] = [(e.success, e.steps, e.decisions) for e in eps]
-                    mismatched += sum(a != b for a, b in zip(seen[False], seen[True]))
-                seq, lock = statistics.median(rates[False]), statistics.median(rates[True])
-                seq_decision_s.setdefault(row, 1.0 / statistics.median(decisions[False]))  # the first setting
-                print(f"{row:>12}: one by one {seq:6.3f} rollouts/s ({statistics.median(decisions[False]):6.2f} "
-                      f"decisions/s) | lockstep {lock:6.3f} rollouts/s ({statistics.median(decisions[True]):6.2f} "
-                      f"decisions/s) | ratio {lock / seq:5.2f}x | episodes differing {mismatched}/"
-                      f"{args.repeats * args.episodes}")
-                print(f"{'':>12}  policy sampling: {100 * statistics.median(policy_s[False]):4.1f} % of the wall time "
-                      f"one by one, {100 * statistics.median(policy_s[True]):4.1f} % in lockstep")
-                baseline.setdefault(row, seq)
-                if len(settings) > 1:
-                    print(f"{'':>12}  against the first setting one by one: one by one {seq / baseline[row]:5.2f}x, "
-                          f"lockstep {lock / baseline[row]:5.2f}x")
+                    mismatched[(row, i)] = mismatched.get((row, i), 0) + sum(
+                        a != b for a, b in zip(seen[False], seen[True])
+                    )
+    for i, (steps, precision) in enumerate(settings):
+        print(f"-- {steps or own_steps} flow steps" + (" (the checkpoint's own)" if not steps else "")
+              + f", {precision} sampling")
+        for row in args.rows:
+            seq, lock = statistics.median(rates[(row, i, False)]), statistics.median(rates[(row, i, True)])
+            if i == 0:
+                seq_decision_s[row] = 1.0 / statistics.median(decisions[(row, 0, False)])
+            print(f"{row:>12}: one by one {seq:6.3f} rollouts/s ({statistics.median(decisions[(row, i, False)]):6.2f} "
+                  f"decisions/s) | lockstep {lock:6.3f} rollouts/s ({statistics.median(decisions[(row, i, True)]):6.2f} "
+                  f"decisions/s) | ratio {lock / seq:5.2f}x | episodes differing {mismatched[(row, i)]}/"
+                  f"{args.repeats * args.episodes}")
+            print(f"{'':>12}  policy sampling: {100 * statistics.median(policy_s[(row, i, False)]):4.1f} % of the wall "
+                  f"time one by one, {100 * statistics.median(policy_s[(row, i, True)]):4.1f} % in lockstep")
+            if len(settings) > 1:
+                base = rates[(row, 0, False)]
+                one = statistics.median(a / b for a, b in zip(rates[(row, i, False)], base))
+                both = [a / b for a, b in zip(rates[(row, i, True)], base)]
+                print(f"{'':>12}  against the first setting one by one, median of per-repeat ratios: one by one "
+                      f"{one:5.2f}x, lockstep {statistics.median(both):5.2f}x (repeats {min(both):.2f}-{max(both):.2f}x)")
     policy.config = policy.config.replace(num_steps=own_steps)
     policy.sampling_bf16 = False
     rows = args.num_rephrases * args.num_samples
