@@ -145,6 +145,25 @@ def _sampling_cost(policy: Any, rows: int, episodes: int, repeats: int = 5) -> t
     return counter.get_total_flops() / 1e9, timings[1], timings[episodes]
 
 
+def _batch_rounding(policy: Any, rows: int, episodes: int) -> float:
+    """Largest |difference| between chunks sampled for `episodes` observations in one call (lockstep) and the
+    same rows sampled one observation per call (one by one): same inputs, same noise."""
+    env = SimEnvFactory().make("carrot_on_plate")
+    obs = [env.reset(seed=e)[0] for e in range(episodes)]
+    images = torch.stack([torch.as_tensor(o["image"]) for o in obs for _ in range(rows)])
+    states = torch.stack([torch.as_tensor(o["state"]) for o in obs for _ in range(rows)])
+    texts = [f"put the carrot on the plate, phrasing {k}" for k in range(rows)]
+    noise = torch.randn(rows * episodes, policy.config.chunk_size, policy.config.action_dim,
+                        generator=torch.Generator().manual_seed(0))
+    together = policy.sample_chunks(images, states, texts * episodes, noise=noise)
+    worst = 0.0
+    for e in range(episodes):
+        part = slice(rows * e, rows * (e + 1))
+        alone = policy.sample_chunks(images[part], states[part], texts, noise=noise[part])
+        worst = max(worst, float((alone - together[part]).abs().max()))
+    return worst
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rows", nargs="+", default=["base", "base+cover"])
@@ -230,6 +249,14 @@ def main() -> None:
           f"({gflop / sec_1:.1f} GFLOP/s); {args.episodes} episodes' {rows * args.episodes} candidates in one call: "
           f"{1e3 * sec_n:.1f} ms = {1e3 * sec_n / args.episodes:.1f} ms per episode "
           f"({sec_1 * args.episodes / sec_n:.2f}x)")
+    for steps, precision in settings:
+        policy.config = policy.config.replace(num_steps=steps or own_steps)
+        policy.sampling_bf16 = precision == "bf16"
+        print(f"lockstep vs one-by-one chunks, {steps or own_steps} flow steps, {precision}: max |difference| "
+              f"{_batch_rounding(policy, rows, args.episodes):.1e} (0 = bit-identical; a larger batch may take "
+              f"other BLAS kernels, and their rounding can flip an outcome: 'episodes differing')")
+    policy.config = policy.config.replace(num_steps=own_steps)
+    policy.sampling_bf16 = False
     for row, seconds in seq_decision_s.items():
         if ROW_SPECS[row][1] == "cover":  # rows that sample K x M candidates
             print(f"{row}: a decision one by one takes {1e3 * seconds:.1f} ms; if everything but the batched "
