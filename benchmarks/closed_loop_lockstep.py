@@ -145,14 +145,16 @@ def _sampling_cost(policy: Any, rows: int, episodes: int, repeats: int = 5) -> t
     return counter.get_total_flops() / 1e9, timings[1], timings[episodes]
 
 
-def _batch_rounding(policy: Any, rows: int, episodes: int) -> float:
+def _batch_rounding(policy: Any, k: int, m: int, episodes: int) -> float:
     """Largest |difference| between chunks sampled for `episodes` observations in one call (lockstep) and the
-    same rows sampled one observation per call (one by one): same inputs, same noise."""
+    same rows sampled one observation per call (one by one): same inputs, same noise, K phrasings x M samples
+    per observation as Alg. 2 lays them out (the policy shares each phrasing's context over its M rows)."""
+    rows = k * m
     env = SimEnvFactory().make("carrot_on_plate")
     obs = [env.reset(seed=e)[0] for e in range(episodes)]
     images = torch.stack([torch.as_tensor(o["image"]) for o in obs for _ in range(rows)])
     states = torch.stack([torch.as_tensor(o["state"]) for o in obs for _ in range(rows)])
-    texts = [f"put the carrot on the plate, phrasing {k}" for k in range(rows)]
+    texts = [f"put the carrot on the plate, phrasing {i}" for i in range(k) for _ in range(m)]
     noise = torch.randn(rows * episodes, policy.config.chunk_size, policy.config.action_dim,
                         generator=torch.Generator().manual_seed(0))
     together = policy.sample_chunks(images, states, texts * episodes, noise=noise)
@@ -253,7 +255,7 @@ def main() -> None:
         policy.config = policy.config.replace(num_steps=steps or own_steps)
         policy.sampling_bf16 = precision == "bf16"
         print(f"lockstep vs one-by-one chunks, {steps or own_steps} flow steps, {precision}: max |difference| "
-              f"{_batch_rounding(policy, rows, args.episodes):.1e} (0 = bit-identical; a larger batch may take "
+              f"{_batch_rounding(policy, args.num_rephrases, args.num_samples, args.episodes):.1e} (0 = bit-identical; a larger batch may take "
               f"other BLAS kernels, and their rounding can flip an outcome: 'episodes differing')")
     policy.config = policy.config.replace(num_steps=own_steps)
     policy.sampling_bf16 = False
