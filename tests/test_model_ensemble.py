@@ -154,3 +154,73 @@ def test_one_image_under_k_instructions_equals_k_separate_encodings(backbone: Ba
         together = ens.encode_context_texts(images, TASKS)
     assert together.shape == separate.shape == (3, ens.encode_context(images, TASKS[:1]).shape[1])
     torch.testing.assert_close(together, separate, atol=1e-5, rtol=0)
+
+
+def test_pooled_runs_score_as_the_mean_of_every_heads_own_cosine(tmp_path: Path) -> None:
+    import dataclasses
+    import shutil
+
+    from cover.backbones.convnet import PatchConvNet
+    from cover.backbones.tower import TowerConfig, save_tower
+    from cover.training.cli import pool_verifiers
+
+    # one pretrained tower, copied to a second path as a second training run would have it
+    size, width = CFG.backbone.image_size, CFG.backbone.image_width
+    torch.manual_seed(3)
+    save_tower(tmp_path / "t1", PatchConvNet(size, width), TowerConfig(image_size=size, width=width), {"frames": 0})
+    shutil.copytree(tmp_path / "t1", tmp_path / "t2")
+    cfgs = [dataclasses.replace(CFG, backbone=dataclasses.replace(CFG.backbone, image_weights=str(tmp_path / t)))
+            for t in ("t1", "t2")]
+    bb1, bb2 = build_backbone(cfgs[0].backbone), build_backbone(cfgs[1].backbone)
+    assert bb1.cache_key == bb2.cache_key  # the key follows the weights, not the path
+    made = []
+    for seed, cfg in ((0, cfgs[0]), (1, cfgs[0]), (2, cfgs[1])):
+        torch.manual_seed(seed)
+        made.append(VerifierHead(cfg, bb1.image_dim, bb1.text_dim).eval())
+    VerifierEnsemble(bb1, made[:2], cfgs[0], combine="scores").save_pretrained(tmp_path / "run1")
+    Verifier(cfgs[1], bb2, made[2]).save_pretrained(tmp_path / "run2")
+    pool_verifiers(["--verifiers", str(tmp_path / "run1"), str(tmp_path / "run2"), "--out", str(tmp_path / "pool")])
+    pooled = load_verifier(tmp_path / "pool").eval()
+    assert isinstance(pooled, VerifierEnsemble) and len(pooled) == 3 and pooled.combine == "scores"
+    images, h, cks = batch()
+    with torch.no_grad():
+        got = pooled.score(pooled.encode_context(images, TASKS), pooled.encode_actions(h, cks).reshape(3, 5, -1))
+        # naive reference: each head's own cosine, averaged
+        it, im = bb1.encode_images(images)
+        tt, tm = bb1.encode_texts(TASKS)
+        cos = []
+        for head in made:
+            f = F.normalize(head.fuse(it, im, tt, tm), dim=-1)
+            g = F.normalize(head.encode_actions(h, cks), dim=-1).reshape(3, 5, -1)
+            cos.append(torch.einsum("bd,bnd->bn", f, g))
+    torch.testing.assert_close(got, torch.stack(cos).mean(0), rtol=1e-5, atol=1e-5)
+
+
+def test_pool_refuses_other_towers_and_other_architectures(backbone: Backbone, tmp_path: Path) -> None:
+    import dataclasses
+
+    from cover.training.cli import pool_verifiers
+
+    (a,) = heads(backbone, 1)
+    Verifier(CFG, backbone, a).save_pretrained(tmp_path / "one")
+    wider = dataclasses.replace(CFG, embed_dim=CFG.embed_dim * 2)
+    torch.manual_seed(5)
+    other = Verifier(wider, backbone, VerifierHead(wider, backbone.image_dim, backbone.text_dim))
+    other.save_pretrained(tmp_path / "wide")
+    with pytest.raises(SystemExit, match="another head architecture than model 0: embed_dim"):
+        pool_verifiers(["--verifiers", str(tmp_path / "one"), str(tmp_path / "wide"), "--out", str(tmp_path / "p")])
+    with pytest.raises(SystemExit, match="pool-verifiers"):
+        pool_verifiers(["--verifiers", str(tmp_path / "missing"), "--out", str(tmp_path / "p")])
+    assert not (tmp_path / "p").exists()  # nothing half-written
+
+
+def test_pool_refuses_heads_over_other_towers(backbone: Backbone) -> None:
+    import dataclasses
+
+    (a,) = heads(backbone, 1)
+    seeded = dataclasses.replace(CFG, backbone=dataclasses.replace(CFG.backbone, seed=CFG.backbone.seed + 1))
+    other_backbone = build_backbone(seeded.backbone)
+    torch.manual_seed(3)
+    b = VerifierHead(seeded, other_backbone.image_dim, other_backbone.text_dim)
+    with pytest.raises(ValueError, match="reads other frozen towers than model 0"):
+        VerifierEnsemble.pool([Verifier(CFG, backbone, a), Verifier(seeded, other_backbone, b)])

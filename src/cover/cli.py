@@ -11,6 +11,7 @@ import sys
 
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("train", "verifier"): ("cover.training.cli:train_verifier", "train a CoVer verifier (or an ensemble)"),
+    ("train", "pool-verifiers"): ("cover.training.cli:pool_verifiers", "pool the heads of several trained verifiers into one ensemble"),
     ("train", "tower"): ("cover.backbones.cli:train_tower", "pretrain the embedded image tower on object labels"),
     ("train", "policy"): ("cover.policies.cli:train_policy", "train the embedded flow-matching base policy"),
     ("sim", "expert"): ("cover.sim.cli:expert", "run the scripted expert on a task and print its success rate"),

@@ -11,6 +11,7 @@ ONE backbone pass. Two rules combine them (`combine`):
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Literal
 
@@ -93,6 +94,35 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
         if any(v.backbone.image_trainable for v in verifiers[1:]):
             raise ValueError("members with end-to-end trained image towers cannot share one backbone pass")
         return cls(verifiers[0].backbone, [v.head for v in verifiers], verifiers[0].config, combine)
+
+    @classmethod
+    def pool(cls, models: list[Verifier | VerifierEnsemble], combine: Combine = "scores") -> VerifierEnsemble:
+        """Every head of `models` (single verifiers and ensembles, e.g. separate training runs of one recipe) in one
+        ensemble over the first model's backbone. The models must read the same frozen towers (same backbone
+        cache key: same weights and preprocessing, wherever the files sit) and have one head architecture. Each
+        head keeps its own action statistics. "scores" is the default: heads of separate runs share no
+        embedding space, so their averaged embeddings would mix unrelated coordinates (module docstring)."""
+        if not models:
+            raise ValueError("pool needs at least one verifier or ensemble")
+        first = models[0]
+        heads: list[VerifierHead] = []
+        for i, model in enumerate(models):
+            if model.backbone.cache_key != first.backbone.cache_key:
+                raise ValueError(
+                    f"model {i} reads other frozen towers than model 0 (backbone cache key "
+                    f"{model.backbone.cache_key} != {first.backbone.cache_key}); only heads over the same towers pool"
+                )
+            if model.backbone.image_trainable:
+                raise ValueError(f"model {i} trained its image tower end to end; its heads cannot share a backbone pass")
+            own = list(model.heads) if isinstance(model, VerifierEnsemble) else [model.head]
+            for head in own:
+                # the tower may sit at another path in another run; the cache key above says it is the same one
+                config = dataclasses.replace(head.config, backbone=first.config.backbone)
+                if config != first.config:
+                    raise ValueError(f"model {i} has another head architecture than model 0: {_config_diff(config, first.config)}")
+                head.config = config
+                heads.append(head)
+        return cls(first.backbone, heads, first.config, combine)
 
     def __len__(self) -> int:
         return len(self.heads)
@@ -191,6 +221,13 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
         model = cls(backbone, heads, config, rule).to(device)
         (model.heads if shared else model).eval()  # a shared backbone keeps its owner's mode
         return model
+
+
+def _config_diff(a: VerifierConfig, b: VerifierConfig) -> str:
+    """The top-level fields where two verifier configs differ, as 'name a != b'."""
+    diffs = [f"{f.name} {getattr(a, f.name)!r} != {getattr(b, f.name)!r}" for f in dataclasses.fields(a)
+             if getattr(a, f.name) != getattr(b, f.name)]
+    return "; ".join(diffs) or "(no field differs)"
 
 
 def read_error(directory: Path, message: str) -> CheckpointError:

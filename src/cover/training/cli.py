@@ -123,3 +123,30 @@ def train_verifier(argv: list[str]) -> None:
         result = run(cfg, train, val, bank, args.out, on_step=on_step, policy_samples=samples)
     if main_rank:
         print(json.dumps(result.to_dict(), indent=2))
+
+
+@dataclass(frozen=True)
+class PoolVerifiersArgs:
+    """Options of `cover train pool-verifiers`."""
+
+    verifiers: tuple[str, ...]  # verifier or ensemble folders, e.g. the <out>/verifier of several training runs
+    out: str  # folder for the pooled ensemble (config.json + model.safetensors)
+    combine: Literal["scores", "embeddings"] = "scores"  # heads of separate runs share no embedding space: scores
+
+
+def pool_verifiers(argv: list[str]) -> None:
+    """Every head of several trained verifiers (same frozen towers, one head architecture) in one ensemble."""
+    args = tyro.cli(PoolVerifiersArgs, args=argv)
+    from cover.ensemble import VerifierEnsemble, load_verifier
+    from cover.verifier import CheckpointError
+
+    if not args.verifiers:
+        raise SystemExit("--verifiers needs at least one verifier or ensemble folder")
+    try:
+        models = [load_verifier(v) for v in args.verifiers]
+        pooled = VerifierEnsemble.pool(models, args.combine)
+    except (CheckpointError, ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"cover train pool-verifiers: {err}") from err
+    pooled.save_pretrained(args.out)
+    sizes = ", ".join(f"{v}: {len(m) if isinstance(m, VerifierEnsemble) else 1}" for v, m in zip(args.verifiers, models))
+    print(f"pooled {len(pooled)} heads ({sizes}) into {args.out} (combine {args.combine})")
