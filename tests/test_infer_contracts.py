@@ -488,7 +488,8 @@ def test_save_json_renames_a_hidden_tmp_file_from_beside_the_target(tmp_path, os
     monitor.save_json(target)
     [(src, dst)] = moves
     assert dst == target and src.parent == target.parent and not src.exists()
-    assert src.name.startswith(".trace.json.") and src.name.endswith(".tmp") and len(src.name) > len(".trace.json..tmp")
+    # hidden, beside the target, the target's suffix kept last (cover.atomic: writers that sniff extensions)
+    assert src.name.startswith(".trace.") and src.name.endswith(".tmp.json") and len(src.name) > len(".trace..tmp.json")
     assert sorted(os.listdir(tmp_path)) == ["trace.json"]
 
 

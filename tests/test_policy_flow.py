@@ -264,7 +264,7 @@ def test_checkpoint_round_trip_gives_identical_outputs(tmp_path) -> None:
         rtol=0.0,
     )
     assert FlowPolicy.read_metadata(tmp_path / "ckpt")["training"] == {"steps": 3}
-    assert not list((tmp_path / "ckpt").glob("*.tmp")), "atomic writes leave no temp files"
+    assert not list((tmp_path / "ckpt").glob("*.tmp*")), "atomic writes leave no temp files"
 
 
 def test_missing_corrupt_and_mismatched_checkpoints_fail_clearly(tmp_path) -> None:
