@@ -105,7 +105,7 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
         if not models:
             raise ValueError("pool needs at least one verifier or ensemble")
         first = models[0]
-        heads: list[VerifierHead] = []
+        heads: list[tuple[VerifierHead, VerifierConfig]] = []
         for i, model in enumerate(models):
             if model.backbone.cache_key != first.backbone.cache_key:
                 raise ValueError(
@@ -120,9 +120,10 @@ class VerifierEnsemble(VerifierScoring, nn.Module):
                 config = dataclasses.replace(head.config, backbone=first.config.backbone)
                 if config != first.config:
                     raise ValueError(f"model {i} has another head architecture than model 0: {_config_diff(config, first.config)}")
-                head.config = config
-                heads.append(head)
-        return cls(first.backbone, heads, first.config, combine)
+                heads.append((head, config))
+        for head, config in heads:  # only once every model passed: a refused pool leaves its inputs as they were
+            head.config = config
+        return cls(first.backbone, [head for head, _ in heads], first.config, combine)
 
     def __len__(self) -> int:
         return len(self.heads)
