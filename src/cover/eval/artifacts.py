@@ -7,9 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from cover.atomic import write_bytes_atomic, write_text_atomic
-
-__all__ = ["write_bytes_atomic", "write_config", "write_json_atomic", "write_text_atomic"]
+from cover.atomic import write_text_atomic
 
 
 def _jsonable(obj: Any) -> Any:

@@ -30,7 +30,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from cover.eval.artifacts import write_json_atomic, write_text_atomic
+from cover.atomic import write_text_atomic
+from cover.eval.artifacts import write_json_atomic
 from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, task_split
 from cover.policies.base import ACTIONS_KEY, IMAGE_KEY, PROMPT_KEY, STATE_KEY, Agent
 

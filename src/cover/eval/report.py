@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from cover.eval.artifacts import write_bytes_atomic, write_text_atomic
+from cover.atomic import write_bytes_atomic, write_text_atomic
 
 ID_TASKS = ("carrot_on_plate", "eggplant_in_basket", "spoon_on_towel", "stack_green_on_yellow")
 OOD_TASKS = ("redbull_on_plate", "zucchini_on_towel", "tennis_in_basket")

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cover.eval.artifacts import write_bytes_atomic
+from cover.atomic import write_bytes_atomic
 from cover.inference.selection import reference_rmse, select_flat, select_hierarchical
 from cover.inference.verified import ACTION_HISTORIES, fit_chunks
 from cover.verifier import encode_context_at, reads_state
