@@ -208,9 +208,10 @@ def test_fit_steps_cuts_and_pads_against_a_hand_made_case():
     chunks = np.arange(2 * 3 * 2, dtype=np.float64).reshape(2, 3, 2)  # (N=2, Ts=3, A=2)
     cut, cut_mask = fit_steps(chunks, 2)
     assert cut.dtype == np.float32 and cut.tolist() == [[[0, 1], [2, 3]], [[6, 7], [8, 9]]]
-    assert cut_mask.tolist() == [True, True]
+    assert cut_mask.tolist() == [[True, True], [True, True]]
     padded, pad_mask = fit_steps(chunks[:1], 5)
     assert padded.tolist() == [[[0, 1], [2, 3], [4, 5], [0, 0], [0, 0]]]
-    assert pad_mask.tolist() == [True, True, True, False, False]
+    assert pad_mask.tolist() == [[True, True, True, False, False]]
     # leading axes are kept: (L, NC, Ts, A)
-    assert fit_steps(np.ones((4, 2, 3, 7)), 6)[0].shape == (4, 2, 6, 7)
+    out, mask = fit_steps(np.ones((4, 2, 3, 7)), 6)
+    assert out.shape == (4, 2, 6, 7) and mask.shape == (4, 2, 6) and mask[..., 3:].sum() == 0

@@ -254,17 +254,17 @@ def driven_windows(
             f"expert_chunks must be (L, T, A) = ({length}, T, {executed.shape[1]}), got {expert_chunks.shape}"
         )
     hist, hmask, _, _ = build_windows(executed, history, chunk)
-    chunks, steps = fit_steps(expert_chunks, chunk)
-    return hist, hmask, chunks, np.broadcast_to(steps, (length, chunk)).copy()
+    chunks, cmask = fit_steps(expert_chunks, chunk)
+    return hist, hmask, chunks, cmask
 
 
 def fit_steps(chunks: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
-    """Chunks (..., Ts, A) -> (..., T, A) float32, cut to T steps or zero-padded, and the (T,) mask of real steps
-    (numpy; `cover.inference.verified.fit_chunks` is the same on torch tensors at deployment)."""
+    """Chunks (..., Ts, A) -> (..., T, A) float32, cut to T steps or zero-padded, and the (..., T) mask of real
+    steps (numpy; `cover.inference.verified.fit_chunks` is the same on torch tensors at deployment)."""
     keep = min(t, chunks.shape[-2])
     out = np.zeros((*chunks.shape[:-2], t, chunks.shape[-1]), np.float32)
     out[..., :keep, :] = chunks[..., :keep, :]
-    return out, np.arange(t) < keep
+    return out, np.broadcast_to(np.arange(t) < keep, out.shape[:-1]).copy()
 
 
 def fit_counterfactuals(

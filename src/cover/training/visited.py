@@ -66,9 +66,7 @@ def visited_windows(
     idx = np.flatnonzero(keep)
     tasks = list(dict.fromkeys(visited.instructions[i] for i in idx))
     task_index = np.asarray([tasks.index(visited.instructions[i]) for i in idx], np.int64)
-    n = len(idx)
-    chunks, steps = fit_steps(visited.references[idx], chunk)
-    chunk_mask = np.broadcast_to(steps, (n, chunk)).copy()
+    chunks, chunk_mask = fit_steps(visited.references[idx], chunk)
     cols = candidate_columns(visited.num_rephrases, visited.num_samples, samples)
     policy, _ = fit_steps(visited.candidates[idx][:, cols], chunk)
     windows = WindowDataset(
