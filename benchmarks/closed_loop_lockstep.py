@@ -16,8 +16,9 @@ sampling time that scales with the number of candidates is arithmetic no batchin
 
 With several settings (`--flow-steps` x `--precision`) each row is also compared with the first setting's
 one-by-one rate (today's loop): fewer flow steps and bf16 are cheaper samples, and `cover eval closed-loop
---flow-steps N --bf16` measures what they cost in success. Under bf16 a lockstep batch may round differently
-from one episode's, so "episodes differing" counts how often that changed an outcome.
+--flow-steps N --bf16` measures what they cost in success. In fp32 a lockstep batch can round differently from
+one episode's (the last lines print by how much, per setting), so "episodes differing" counts how often that
+changed an outcome.
 """
 
 from __future__ import annotations
