@@ -366,3 +366,101 @@ def test_closed_loop_cli_defaults_to_the_tasks_the_demo_ran(tmp_path):
         json.dumps({"closed_loop": {"tasks": ["simpler/carrot_on_plate", "simpler/eggplant_on_plate"]}}))
     assert demo_tasks(tmp_path / "simpler") == ("simpler/carrot_on_plate", "simpler/eggplant_on_plate")
     assert demo_tasks(tmp_path / "nothing") == ID_TASKS + OOD_TASKS
+
+
+@pytest.mark.parametrize(
+    "success, target, closes, grasps, expected",
+    [
+        (True, "carrot", [], [], "success"),
+        (True, None, [], [], None),  # a success is an ending only where the env names the target
+        (False, None, ["carrot"], ["carrot"], None),  # the env does not say what the target is
+        (False, "carrot", ["carrot", "zucchini"], ["carrot", "zucchini"], "target_not_placed"),
+        (False, "carrot", ["zucchini", "carrot"], ["zucchini", "carrot"], "wrong_object_grasped"),
+        (False, "carrot", ["zucchini", "carrot"], ["carrot"], "target_not_placed"),  # the first grasp decides
+        (False, "carrot", ["carrot", "zucchini"], [], "target_missed"),
+        (False, "carrot", ["zucchini", "carrot"], [], "closed_near_other"),  # with no grasp, the first close
+        (False, "carrot", [], [], "never_closed"),
+    ],
+)
+def test_episode_ending_by_hand(success, target, closes, grasps, expected):
+    from cover.eval.closed_loop import episode_ending
+
+    assert episode_ending(success, target, closes, grasps) == expected
+
+
+def test_a_rollout_counts_each_new_grasp_once():
+    from cover.eval.closed_loop import Rollout
+
+    r = Rollout()
+    for info in [{"target": "carrot", "grasped": None, "closed_near": None},
+                 {"target": "carrot", "grasped": "zucchini", "closed_near": "zucchini"},
+                 {"target": "carrot", "grasped": "zucchini", "closed_near": None},
+                 {"target": "carrot", "grasped": None, "closed_near": None},
+                 {"target": "carrot", "grasped": "carrot", "closed_near": "carrot"},
+                 {"target": "carrot", "grasped": "carrot", "closed_near": None}]:
+        r.observe(info)
+    assert r.grasps == ["zucchini", "carrot"] and r.closes == ["zucchini", "carrot"]
+    assert r.ending == "wrong_object_grasped"
+    plain = Rollout()
+    plain.observe({"success": False})  # an env that reports none of it (SIMPLER, a user's)
+    assert plain.ending is None
+
+
+class _ScriptAgent:
+    """Test-only agent with a handle on its env: the scripted expert toward `task` (a TaskSpec), or a fixed
+    action every step."""
+
+    def __init__(self, env, task=None, action=None):
+        self.env, self.task, self.action = env, task, action
+
+    def infer(self, obs):
+        from cover.sim.expert import imagine_chunk
+
+        if self.task is not None:
+            return {"actions": imagine_chunk(self.env.unwrapped, self.task, 4)}
+        return {"actions": np.tile(self.action, (4, 1))}
+
+    def reset(self):
+        pass
+
+    @property
+    def metadata(self):
+        return {}
+
+
+def test_episode_endings_in_the_simulator_and_their_shares(tmp_path):
+    """The expert succeeds; the expert for the distractor grasps the wrong object; closing at home is judged by
+    the object nearest the gripper there (computed here from the grasp points); holding open never closes. The
+    row's "success" share equals its success average."""
+    import math
+
+    from cover.eval.closed_loop import EpisodeResult, aggregate, run_episodes
+    from cover.sim.env import EnvConfig, TabletopEnv
+    from cover.sim.tasks import TaskSpec, get_task
+
+    task = get_task("redbull_on_plate")
+    distractor = TaskSpec("coke_on_plate", "coke_can", "plate", "on")
+    envs = [TabletopEnv("redbull_on_plate", config=EnvConfig(render_observations=False)) for _ in range(4)]
+    close, hold = np.array([0, 0, 0, 0, 0, 0, 0.0], np.float32), np.array([0, 0, 0, 0, 0, 0, 1.0], np.float32)
+    agents = [_ScriptAgent(envs[0], task), _ScriptAgent(envs[1], distractor), _ScriptAgent(envs[2], action=close),
+              _ScriptAgent(envs[3], action=hold)]
+    try:
+        envs[2].reset(seed=5)
+        nearest = min(("redbull_can", "coke_can"), key=lambda n: math.hypot(
+            *(envs[2].scene.grasp_point(n)[:2] - envs[2].ee_pos[:2])))
+        out = run_episodes(agents, envs, "put the red bull on the plate", [5, 5, 5, 5], max_chunks=40)
+    finally:
+        for e in envs:
+            e.close()
+    expected_close = "target_missed" if nearest == "redbull_can" else "closed_near_other"
+    assert [r.ending for r in out] == ["success", "wrong_object_grasped", expected_close, "never_closed"]
+    assert out[1].grasps == ["coke_can"] and not out[1].success
+    results = [EpisodeResult("base", "redbull_on_plate", "i", 0, e, r.success, r.steps, r.decisions, 0.0,
+                             ending=r.ending) for e, r in enumerate(out)]
+    cfg = ClosedLoopConfig(rows=("base",), tasks=("redbull_on_plate",), episodes=4, seeds=(0,),
+                           bootstrap_resamples=100)
+    row = aggregate(results, cfg)["rows"]["base"]
+    shares = row["endings"]["ood"]
+    assert shares["success"] == pytest.approx(row["ood_avg"]) == 25.0
+    assert shares["wrong_object_grasped"] == shares["never_closed"] == 25.0 and sum(shares.values()) == 100.0
+    assert "id" not in row["endings"]

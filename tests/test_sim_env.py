@@ -291,3 +291,20 @@ def test_scene_objects_rows_match_the_keypoint_labels_and_the_rendered_objects()
     finally:
         seg.close()
         env.close()
+
+
+def test_closed_near_names_the_object_under_the_gripper_on_the_step_that_closes(env):
+    """Moved over the distractor and closed too high to grasp: that step's info names the distractor (not the
+    target); steps that do not close, and a close command to a gripper already closed, name nothing."""
+    env.reset(seed=1)
+    assert env.task.target == "redbull_can"
+    goal = env.scene.grasp_point("coke_can")
+    for _ in range(12):  # over the can at the TCP's own height (well above the 3 cm vertical grasp reach)
+        delta = np.clip(goal[:2] - env.ee_pos[:2], -0.05, 0.05)
+        _, _, _, _, info = env.step(np.array([*delta, 0, 0, 0, 0, 1.0], np.float32))
+        assert info["closed_near"] is None and info["target"] == "redbull_can"
+    assert np.hypot(*(goal[:2] - env.ee_pos[:2])) < 0.01 and env.ee_pos[2] - goal[2] > 0.05
+    _, _, _, _, info = env.step(np.array([0, 0, 0, 0, 0, 0, 0.0], np.float32))
+    assert info["closed_near"] == "coke_can" and info["grasped"] is None
+    _, _, _, _, info = env.step(np.array([0, 0, 0, 0, 0, 0, 0.0], np.float32))
+    assert info["closed_near"] is None

@@ -16,7 +16,14 @@ from cover.eval import scaling as sc
 from cover.eval import sweeps as sw
 from cover.eval.diagnostics import oracle_rephrase_markdown
 from cover.eval.manifest import DEFAULT_OUT, load_manifest
-from cover.eval.report import ID_TASKS, OOD_TASKS, ROWS, closed_loop_markdown, comparisons_markdown
+from cover.eval.report import (
+    ID_TASKS,
+    OOD_TASKS,
+    ROWS,
+    closed_loop_markdown,
+    comparisons_markdown,
+    endings_markdown,
+)
 from cover.eval.stages.closed_loop import closed_loop_from_manifest
 from cover.eval.stages.offline import offline_from_manifest, offline_summary
 from cover.eval.stages.scaling import scaling_from_manifest
@@ -122,6 +129,9 @@ def closed_loop(argv: list[str]) -> None:
     differences = comparisons_markdown(results)
     if differences:
         print("\npaired differences (the same layouts and seeds)\n" + differences)
+    endings = endings_markdown(results)
+    if endings:
+        print("\nhow the episodes ended (% of each split's episodes)\n" + endings)
     diagnostic = oracle_rephrase_markdown(results, cl.load_episodes(Path(args.out) / "episodes.jsonl"))
     if diagnostic:
         print("\n*diagnostic*: the base policy with each rephrase fixed\n" + diagnostic)

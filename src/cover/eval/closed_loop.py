@@ -136,6 +136,7 @@ class EpisodeResult:
     scores: list[float] = field(default_factory=list)  # verifier score of each executed chunk (if any)
     video: str | None = None
     rephrases: list[int] = field(default_factory=list)  # index k of the rephrase behind each executed chunk (if any)
+    ending: str | None = None  # how the episode ended (ENDINGS), where the env reports target, grasp and closes
 
 
 def layout_seed(seed: int, episode: int) -> int:
@@ -161,6 +162,56 @@ class Rollout:
     scores: list[float] = field(default_factory=list)
     frames: list[np.ndarray] = field(default_factory=list)
     rephrases: list[int] = field(default_factory=list)  # the output's "k" per decision, when it has one
+    target: str | None = None  # the env's info "target", when it reports one
+    closes: list[str] = field(default_factory=list)  # info "closed_near" of every step that closed the gripper
+    grasps: list[str] = field(default_factory=list)  # each object the gripper took hold of, in order
+    held: str | None = None  # what the gripper holds after the last step
+
+    def observe(self, info: dict[str, Any]) -> None:
+        """Take what `episode_ending` needs from one step's info (envs that do not report it leave it empty)."""
+        self.target = info.get("target", self.target)
+        if info.get("closed_near") is not None:
+            self.closes.append(str(info["closed_near"]))
+        held = info.get("grasped")
+        if held is not None and held != self.held:
+            self.grasps.append(str(held))
+        self.held = held
+
+    @property
+    def ending(self) -> str | None:
+        return episode_ending(self.success, self.target, self.closes, self.grasps)
+
+
+# How an episode ended (`episode_ending`): a success; a wrong object grasped, or the first close nearest another
+# object with nothing grasped (the policy went for the wrong thing: what the instruction decides); the target
+# closed at but missed, or grasped and not placed (the policy went for the right thing and fumbled it); or the
+# gripper never closed.
+ENDINGS = ("success", "wrong_object_grasped", "closed_near_other", "target_missed", "target_not_placed",
+           "never_closed")
+ENDING_LABELS = {
+    "success": "success",
+    "wrong_object_grasped": "grasped another object",
+    "closed_near_other": "closed nearest another object",
+    "target_missed": "closed at the target, missed",
+    "target_not_placed": "grasped the target, not placed",
+    "never_closed": "never closed",
+}
+WRONG_TARGET = ("wrong_object_grasped", "closed_near_other")  # what the instruction decides
+FUMBLED = ("target_missed", "target_not_placed")  # the right object, a motor failure
+
+
+def episode_ending(success: bool, target: str | None, closes: Sequence[str], grasps: Sequence[str]) -> str | None:
+    """One of ENDINGS, judged by the first grasp (or, with none, the first close); None, success or not, when
+    the env did not say which object is the target (SIMPLER, a user's env)."""
+    if target is None:
+        return None
+    if success:
+        return "success"
+    if grasps:
+        return "target_not_placed" if grasps[0] == target else "wrong_object_grasped"
+    if closes:
+        return "target_missed" if closes[0] == target else "closed_near_other"
+    return "never_closed"
 
 
 def _infer_all(agents: Sequence[Agent], observations: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -241,6 +292,7 @@ def run_episodes(
             for action in np.asarray(chunk[ACTIONS_KEY]):
                 obs[i], _, terminated, truncated, info = envs[i].step(action)
                 r.steps += 1
+                r.observe(info)
                 if record[i]:
                     r.frames.append(obs[i]["image"])
                 r.success = r.success or bool(info.get("success", False))
@@ -320,7 +372,7 @@ def _run_unit(unit: _Unit, max_chunks: int, lockstep: bool = True) -> list[Episo
             video = str(Path(_WORKER["video_dir"]) / name)
             record_video(r.frames, video, fps=_WORKER["fps"])
         results.append(EpisodeResult(unit.row, unit.task, unit.instruction, unit.seed, e, r.success, r.steps,
-                                     r.decisions, r.decision_time_s, r.scores, video, r.rephrases))
+                                     r.decisions, r.decision_time_s, r.scores, video, r.rephrases, r.ending))
     return results
 
 
@@ -380,8 +432,27 @@ def aggregate(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[
                 iv = bootstrap_interval([list(_outcomes(episodes, row, t).values()) for t in present],
                                         num_resamples=cfg.bootstrap_resamples, seed=cfg.bootstrap_seed)
                 entry[f"{split}_ci95"] = [100.0 * iv.low, 100.0 * iv.high]
+        endings = ending_shares(episodes, row, cfg.tasks)
+        if endings:
+            entry["endings"] = endings
         rows[row] = entry
     return {"rows": rows, "comparisons": compare_rows(episodes, cfg)}
+
+
+def ending_shares(episodes: Sequence[EpisodeResult], row: str, tasks: Sequence[str]) -> dict[str, dict[str, float]]:
+    """{"id" | "ood": {ending: percent}} of one row: each task's share of episodes per ending, averaged over the
+    split's tasks (as the success averages are, so "success" equals the row's average). Tasks whose episodes
+    carry no ending (SIMPLER) are left out; a split without any is absent."""
+    out: dict[str, dict[str, float]] = {}
+    for split in ("id", "ood"):
+        per_task = []
+        for task in (t for t in tasks if task_split(t) == split):
+            ends = [e.ending for e in episodes if e.row == row and e.task == task]
+            if ends and all(x is not None for x in ends):
+                per_task.append({k: 100.0 * ends.count(k) / len(ends) for k in ENDINGS})
+        if per_task:
+            out[split] = {k: float(np.mean([p[k] for p in per_task])) for k in ENDINGS}
+    return out
 
 
 def comparison_pairs(cfg: ClosedLoopConfig) -> list[tuple[str, str]]:

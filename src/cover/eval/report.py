@@ -152,6 +152,26 @@ def comparisons_markdown(results: dict[str, Any]) -> str:
     return markdown_table(["difference", "tasks", "points", "95 % interval (paired bootstrap)", "verdict"], rows)
 
 
+def endings_markdown(results: dict[str, Any]) -> str:
+    """How each row's episodes ended (`cover.eval.closed_loop.ENDINGS`), percent of the split's episodes with
+    tasks weighted equally, plus the two groups: the wrong object (what the instruction decides) and the right
+    object fumbled (a motor failure). "" when no row carries endings."""
+    from cover.eval.closed_loop import ENDING_LABELS, ENDINGS, FUMBLED, WRONG_TARGET
+
+    rows_in = results["rows"]
+    table = []
+    for name in [r for r in ROWS if r in rows_in] + [r for r in rows_in if r not in ROWS]:
+        for split, shares in rows_in[name].get("endings", {}).items():
+            wrong = sum(shares[k] for k in WRONG_TARGET)
+            fumbled = sum(shares[k] for k in FUMBLED)
+            table.append([ROW_LABELS.get(name, name), split.upper(), *(f"{shares[k]:.1f}" for k in ENDINGS),
+                          f"{wrong:.1f}", f"{fumbled:.1f}"])
+    if not table:
+        return ""
+    headers = ["row", "tasks", *(ENDING_LABELS[k] for k in ENDINGS), "wrong object (sum)", "right object, fumbled (sum)"]
+    return markdown_table(headers, table)
+
+
 def plot_success(results: dict[str, Any], path: str | Path) -> Path:
     """Per-row ID and OOD average success with 95 % error bars (bootstrap over episodes)."""
     import matplotlib

@@ -11,7 +11,9 @@ Out-of-range values are clipped (documented above); a wrong shape or a NaN/inf r
 Observation: {"image": (H, W, 3) uint8 from the fixed front camera (default 128×128),
               "state": (7,) float32 = TCP xyz (m), TCP roll/pitch/yaw (rad), gripper opening in [0, 1]}.
 Info: "success" (from physics, see `cover.sim.success`), "task" (id), "instruction" (template), "objects"
-(names in the scene), "grasped" (name held or None), "ood".
+(names in the scene), "target" (the object to move), "grasped" (name held or None), "ood", and "closed_near":
+on a step whose command closes the gripper, the free object whose grasp point was horizontally nearest the TCP
+then (grasped or not), else None; how episodes end is read from it (`cover.eval.closed_loop.episode_ending`).
 
 Simplified grasp: the fingers are drawn but do not collide. When the gripper closes (the opening crosses 0.5
 downwards) and an object's grasp point lies within `grasp_radius` horizontally and `grasp_height_tol`
@@ -183,6 +185,7 @@ class TabletopEnv(gym.Env):
         self.opening = 1.0
         self._steps = 0
         self._success = False
+        self._closed_near: str | None = None
 
     # ---- gymnasium API ----
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -217,6 +220,7 @@ class TabletopEnv(gym.Env):
         mujoco.mj_step(sc.model, sc.data, nstep=5)  # let contacts settle before the first frame
         self._steps = 0
         self._success = task_success(self.task, sc, None)
+        self._closed_near = None
         return self._observation(), self._info()
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
@@ -228,6 +232,7 @@ class TabletopEnv(gym.Env):
 
         # grasp events happen where the gripper is when the command arrives
         closing_now = opening < GRIPPER_CLOSED_BELOW <= self.opening
+        self._closed_near = self._nearest_free() if closing_now else None
         if self.grasped is None and closing_now:
             self.grasped = self._graspable()
             if self.grasped is not None:
@@ -380,6 +385,18 @@ class TabletopEnv(gym.Env):
         self.scene.active = snap.active
 
     # ---- internals ----
+    def _nearest_free(self) -> str | None:
+        """The free object whose grasp point is horizontally nearest the TCP, however far (None if there is none)."""
+        best, best_d = None, math.inf
+        for name in self.task.objects:
+            if OBJECTS[name].kind != "object":
+                continue
+            g = self.scene.grasp_point(name)
+            d = math.hypot(g[0] - self.ee_pos[0], g[1] - self.ee_pos[1])
+            if d < best_d:
+                best, best_d = name, d
+        return best
+
     def _graspable(self) -> str | None:
         best, best_d = None, math.inf
         for name in self.task.objects:
@@ -413,6 +430,8 @@ class TabletopEnv(gym.Env):
             "task": self.task.id,
             "instruction": self.task.instruction,
             "objects": self.task.objects,
+            "target": self.task.target,
             "grasped": self.grasped,
+            "closed_near": self._closed_near,
             "ood": self.task.ood,
         }

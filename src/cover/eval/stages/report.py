@@ -97,6 +97,17 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
                 comparisons,
                 "",
             ]
+        endings = rp.endings_markdown(closed)
+        if endings:
+            body += [
+                "How the episodes ended (percent of each split's episodes, tasks weighted equally), judged by the "
+                "first object grasped or, with none, the object nearest the gripper at its first close. \"Wrong "
+                "object\" is what the instruction decides; \"right object, fumbled\" is a motor failure that no "
+                "choice of phrasing names.",
+                "",
+                endings,
+                "",
+            ]
         if m["closed_loop"].get("success_plot"):
             body += [f"![closed-loop success]({_rel(m['closed_loop']['success_plot'], out)})", ""]
         body += [
