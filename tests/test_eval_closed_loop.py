@@ -464,3 +464,16 @@ def test_episode_endings_in_the_simulator_and_their_shares(tmp_path):
     assert shares["success"] == pytest.approx(row["ood_avg"]) == 25.0
     assert shares["wrong_object_grasped"] == shares["never_closed"] == 25.0 and sum(shares.values()) == 100.0
     assert "id" not in row["endings"]
+
+
+def test_endings_table_sums_the_wrong_object_and_the_fumbled_endings_by_hand():
+    from cover.eval.report import endings_markdown
+
+    shares = {"success": 30.0, "wrong_object_grasped": 5.0, "closed_near_other": 15.0, "target_missed": 40.0,
+              "target_not_placed": 2.5, "never_closed": 7.5}
+    table = endings_markdown({"rows": {"base": {"endings": {"ood": shares}}, "base+cover": {}}})
+    lines = table.splitlines()
+    assert len(lines) == 3 and "wrong object (sum)" in lines[0] and "right object, fumbled (sum)" in lines[0]
+    cells = [c.strip() for c in lines[2].strip("|").split("|")]
+    assert cells[1] == "OOD" and cells[2:] == ["30.0", "5.0", "15.0", "40.0", "2.5", "7.5", "20.0", "42.5"]
+    assert endings_markdown({"rows": {"base": {}}}) == ""
