@@ -48,6 +48,7 @@ CASES = [(m, {}) for m in ("base", "random_rephrase", "gaussian", "cover", "flat
     ("cover", {"rephrase_commit": True}),
     ("cover", {"rephrase_boot": True}),
     ("cover", {"rephrase_boot": True, "boot_samples": 6}),
+    ("cover", {"chunk_choice": "policy"}),
 ]
 
 

@@ -646,3 +646,21 @@ def test_rephrase_rules_are_validated():
         VerifyConfig(mode="flat", rephrase_boot=True)
     with pytest.raises(ValueError, match="boot_samples must be >= 0 and needs rephrase_boot"):
         VerifyConfig(boot_samples=10)
+
+
+def test_chunk_choice_policy_keeps_alg2s_phrasing_and_runs_its_first_sample_unranked():
+    agent, policy, _ = make(k=4, m=3, policy=FakePolicy(scale=4.0), chunk_choice="policy")
+    agent.reset()
+    not_best = 0
+    for step in range(6):
+        out = agent.infer(obs(seed=step))
+        grid = _expected_grid(policy, step, 4, 3)
+        k = int(np.argmax(grid.mean(axis=1)))  # naive reference: Alg. 2's k*
+        assert (out["k"], out["j"], out["rephrase"]) == (k, 0, REPHRASES[k])
+        assert np.array_equal(out["actions"], policy.calls[step]["out"][k * 3].numpy())  # k*'s first sample
+        not_best += int(np.argmax(grid[k])) != 0
+    assert not_best > 0  # the case tells the rule from Alg. 2's j* = argmax
+    with pytest.raises(ValueError, match="chunk_choice 'policy' is a rule of mode 'cover'"):
+        VerifyConfig(mode="flat", chunk_choice="policy")
+    with pytest.raises(ValueError, match="chunk_choice must be one of"):
+        VerifyConfig(chunk_choice="best")

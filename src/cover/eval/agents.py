@@ -10,6 +10,8 @@
   base+cover_margin     base+cover that leaves the instruction only for a rephrase z = 1.645 standard errors
                         better (`select_margin`)
   base+cover_samples    K = 1: the verifier chooses among the instruction's own M samples
+  base+cover_phrasing   Alg. 2's k* by S_k, then k*'s first sample as drawn: the verifier chooses the phrasing
+                        only (`VerifyConfig.chunk_choice = "policy"`)
 
 Diagnostic rows (issue 9, "Diagnostics that bound the problem"; privileged, never deployable modes):
   oracle                among exactly the K×M candidates base+cover sees, the one nearest (RMSE) to the scripted
@@ -53,6 +55,7 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "base+cover_boot": ("base", "cover"),  # verified at the first decision only; then the policy alone under k*
     "base+cover_boot_margin": ("base", "cover"),  # the same, k* by the margin rule
     "base+cover_boot_wide": ("base", "cover"),  # base+cover_boot with BOOT_SAMPLES per rephrase at that decision
+    "base+cover_phrasing": ("base", "cover"),  # k* by S_k (Alg. 2), then k*'s first sample, unranked
 }
 MARGIN_Z = 1.645  # one-sided 95 % normal quantile; fixed in advance, not tuned on any evaluation set
 BOOT_SAMPLES = 20  # M of base+cover_boot_wide's one verified decision (4 × the paper's M = 5); fixed in advance
@@ -69,6 +72,7 @@ ROW_OPTIONS: dict[str, dict[str, Any]] = {  # VerifyConfig fields
     "base+cover_boot": {"rephrase_boot": True},
     "base+cover_boot_margin": {"rephrase_boot": True, "rephrase_margin": MARGIN_Z},
     "base+cover_boot_wide": {"rephrase_boot": True, "boot_samples": BOOT_SAMPLES},
+    "base+cover_phrasing": {"chunk_choice": "policy"},
     "oracle_normalised": {"oracle_distance": "normalised"},
 }
 REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}

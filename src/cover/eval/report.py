@@ -46,6 +46,7 @@ ROW_LABELS = {
     "base+cover_boot": "base + CoVer at the first decision, then the policy alone under that rephrase",
     "base+cover_boot_margin": "the same, the rephrase only when clearly better (z = 1.645)",
     "base+cover_boot_wide": "the same, 20 samples per rephrase at that decision",
+    "base+cover_phrasing": "base + CoVer choosing the phrasing only (k*'s first sample, unranked)",
     "base_rephrase+cover": "base (rephrase) + CoVer",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
     "oracle_normalised": "*diagnostic* oracle, distance in normalised action units",

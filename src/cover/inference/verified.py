@@ -53,6 +53,7 @@ MODES: tuple[str, ...] = get_args(Mode)
 ScoreText = Literal["instruction", "rephrases"]
 ActionHistory = Literal["executed", "none"]
 OracleDistance = Literal["env", "normalised"]
+ChunkChoice = Literal["verified", "policy"]
 ACTION_HISTORIES: tuple[str, ...] = get_args(ActionHistory)
 VERIFIED_MODES = frozenset({"cover", "flat", "gated", "softmax", "gaussian"})  # modes that need a verifier
 NOISE_KEY = "noise"  # optional (T, A) flow noise in an observation, honoured by mode "base"
@@ -109,6 +110,11 @@ class VerifyConfig:
     # command, docs/results.md) or per dimension divided by the policy's action std ("normalised": every
     # dimension weighs alike, as in the verifier's ranking term)
     oracle_distance: OracleDistance = "env"
+    # mode "cover": which of k*'s M samples runs. "verified" = the best-scoring one (Alg. 2 step 4); "policy" =
+    # its first sample as drawn, unranked, so the verifier chooses only the phrasing. At the policy's own states
+    # the verifier's choice of phrasing halves the episodes that go for the wrong object, while its choice among
+    # one phrasing's samples adds missed grasps (docs/results.md, "How the episodes end")
+    chunk_choice: ChunkChoice = "verified"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -129,6 +135,10 @@ class VerifyConfig:
             raise ValueError(f"action_history must be one of {ACTION_HISTORIES}, got {self.action_history!r}")
         if self.oracle_distance not in get_args(OracleDistance):
             raise ValueError(f"oracle_distance must be one of {get_args(OracleDistance)}, got {self.oracle_distance!r}")
+        if self.chunk_choice not in get_args(ChunkChoice):
+            raise ValueError(f"chunk_choice must be one of {get_args(ChunkChoice)}, got {self.chunk_choice!r}")
+        if self.chunk_choice == "policy" and self.mode != "cover":
+            raise ValueError(f"chunk_choice 'policy' is a rule of mode 'cover' (k* by S_k), got mode {self.mode!r}")
         if not self.rephrase_margin >= 0:
             raise ValueError(f"rephrase_margin must be >= 0 (a z-score; 0 = Alg. 2), got {self.rephrase_margin!r}")
         if self.rephrase_memory and (self.rephrase_margin > 0 or self.rephrase_commit or self.rephrase_boot):
@@ -548,7 +558,12 @@ class VerifiedPolicy:
         return self._finish(chunks[k * m + j], self.rephrases[k], k, j, grid, timing)
 
     def _pick(self, grid: torch.Tensor) -> tuple[int, int]:
-        """(k*, j*) on a scored (K, M) grid under modes "cover" (Alg. 2 step 4), "flat" and "softmax"."""
+        """(k*, j*) on a scored (K, M) grid under modes "cover" (Alg. 2 step 4), "flat" and "softmax"; with
+        chunk_choice "policy", j* = 0 (k*'s first sample, unranked)."""
+        k, j = self._rule(grid)
+        return (k, 0) if self.config.chunk_choice == "policy" else (k, j)
+
+    def _rule(self, grid: torch.Tensor) -> tuple[int, int]:
         if self.config.mode == "flat":
             return select_flat(grid)
         if self.config.mode == "softmax":

@@ -6,7 +6,7 @@ import logging
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from cover.inference.verified import VERIFIED_MODES, ActionHistory, Mode, ScoreText, VerifyConfig
+from cover.inference.verified import VERIFIED_MODES, ActionHistory, ChunkChoice, Mode, ScoreText, VerifyConfig
 from cover.rephrase.vlm import VLMConfig, VLMRephraser
 from cover.serving.server import ServeConfig, serve
 from cover.serving.sessions import VerifiedSessions
@@ -34,6 +34,7 @@ class LaunchConfig:
     rephrase_commit: bool = False  # mode cover: k* chosen at the episode's first decision and kept
     rephrase_boot: bool = False  # mode cover: verify the first decision only, then the policy alone under k*
     rephrase_margin: float = 0.0  # mode cover: leave the instruction only for a rephrase z std. errors better
+    chunk_choice: ChunkChoice = "verified"  # mode cover: k*'s best-scoring sample, or "policy": its first, unranked
     score_text: ScoreText = "instruction"  # score against the instruction, or the mean of all K phrasings
     action_history: ActionHistory = "executed"  # the verifier's h_t: the executed actions, or "none" (masked)
     seed: int = 0  # candidate-noise seed
@@ -119,7 +120,7 @@ def build_agent(cfg: LaunchConfig) -> VerifiedSessions:
     verify = VerifyConfig(
         mode=cfg.mode, num_rephrases=cfg.num_rephrases, num_samples=cfg.num_samples, seed=cfg.seed,
         rephrase_memory=cfg.rephrase_memory, rephrase_margin=cfg.rephrase_margin, rephrase_commit=cfg.rephrase_commit,
-        rephrase_boot=cfg.rephrase_boot,
+        rephrase_boot=cfg.rephrase_boot, chunk_choice=cfg.chunk_choice,
         score_text=cfg.score_text, action_history=cfg.action_history,
     )
     return VerifiedSessions(policy, verifier, verify, VLMRephraser(vlm), boot_timeout_s=cfg.boot_timeout_s)
