@@ -116,3 +116,30 @@ def test_curate_sizes_and_distinct_members(bank):
             assert set(chosen) <= set(small[template])
     with pytest.raises(ValueError, match="only 128"):
         curate(small, sizes=(256,), embedder=bag_of_words)
+
+
+@pytest.mark.parametrize(
+    "instruction, scene, expected",
+    [
+        # one noun, two objects: the words before it decide (the tennis ball is fuzzy and yellow-green)
+        ("put the soft yellow ball in the yellow basket", ["tennis_ball", "pingpong_ball", "yellow_basket"],
+         ("tennis_ball", "yellow_basket")),
+        ("put the white ball in the yellow basket", ["tennis_ball", "pingpong_ball", "yellow_basket"],
+         ("pingpong_ball", "yellow_basket")),
+        ("move the slim blue-and-silver can onto the plate", ["redbull_can", "coke_can", "plate"],
+         ("redbull_can", "plate")),
+        ("move the red can onto the plate", ["redbull_can", "coke_can", "plate"], ("coke_can", "plate")),
+        # the brand's own name is read, though rephrases never write it ("red" misleads for a blue can)
+        ("the redbull should sit on the plate", None, ("redbull_can", "plate")),
+        ("Red Bull onto the plate, please", None, ("redbull_can", "plate")),
+    ],
+)
+def test_parse_reads_which_object_a_shared_noun_means(rephraser, instruction, scene, expected):
+    assert rephraser.parse(instruction, scene) == expected
+
+
+def test_rephrases_of_a_described_object_name_that_object(rephraser):
+    scene = ["tennis_ball", "yellow_basket", "pingpong_ball", "orange"]
+    out = rephraser.rephrase("drop the bright green ball into the yellow basket", 16, scene=scene)
+    assert len(out) == 16
+    assert not [r for r in out if re.search(r"ping-pong|table tennis|white|plastic ball|light ball", r.lower())]

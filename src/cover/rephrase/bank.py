@@ -200,6 +200,9 @@ class SceneRephraser:
         end = -1
         for hit in hits:
             if hit[0] >= end:
+                tied = [h for h in hits if h[:3] == hit[:3]]
+                if len(tied) > 1:  # one noun, several objects ("the fuzzy ... ball"): the words before it decide
+                    hit = self._by_description(tied, text[: hit[0]])
                 chosen.append(hit)
                 end = hit[0] - hit[1]
         names = [c[3] for c in chosen]
@@ -209,6 +212,19 @@ class SceneRephraser:
         if target is None or receptacle is None:
             raise ValueError(f"could not find an object and a receptacle in {instruction!r} (found {names})")
         return target, receptacle
+
+    def _descriptors(self, name: str) -> set[str]:
+        """Words that describe object `name` besides its nouns: colour words (hyphenated ones split), attributes."""
+        spec = self.objects[name]
+        phrases = [spec.color, *self.lexicon["colors"].get(spec.color, []), *spec.attributes]
+        return {w for p in phrases for w in _words(p)}
+
+    def _by_description(self, tied: list[tuple[int, int, int, str]], before: str) -> tuple[int, int, int, str]:
+        """Of several objects one noun names, the one the up to 3 words before that noun describe best (colours,
+        attributes: "slim silver-blue can" is the blue energy drink, not the red cola); the first on a tie."""
+        window = set(_words(before)[-3:])
+        scores = [len(window & self._descriptors(h[3])) for h in tied]
+        return tied[scores.index(max(scores))]
 
     # -- writing rephrases
     def _relation(self, receptacle: str) -> str:
