@@ -126,7 +126,7 @@ def test_every_row_is_compared_with_base_and_extra_pairs_by_hand(tmp_path):
     assert comparison_pairs(cfg) == [("oracle", "base+cover"), ("base+cover", "base"), ("oracle", "base")]
     assert comparison_pairs(ClosedLoopConfig(rows=("base+cover", "oracle"), comparisons=())) == []
     won = {"base": [1, 0, 0, 0], "base+cover": [1, 1, 0, 0], "oracle": [1, 1, 1, 0]}  # per layout, both tasks
-    episodes = [SimpleNamespace(row=r, task=t, instruction="i", seed=0, episode=e, success=bool(ok))
+    episodes = [SimpleNamespace(row=r, task=t, instruction="i", seed=0, episode=e, success=bool(ok), ending=None)
                 for r, outcome in won.items() for t in cfg.tasks for e, ok in enumerate(outcome)]
     out = compare_rows(episodes, cfg)
     assert list(out) == ["oracle - base+cover", "base+cover - base", "oracle - base"]
@@ -477,3 +477,25 @@ def test_endings_table_sums_the_wrong_object_and_the_fumbled_endings_by_hand():
     cells = [c.strip() for c in lines[2].strip("|").split("|")]
     assert cells[1] == "OOD" and cells[2:] == ["30.0", "5.0", "15.0", "40.0", "2.5", "7.5", "20.0", "42.5"]
     assert endings_markdown({"rows": {"base": {}}}) == ""
+
+
+def test_paired_differences_of_ending_shares_by_hand():
+    """Row A goes for the wrong object on 2 of 4 layouts where B did on 3; A fumbles 1 where B fumbled 0. The
+    paired estimates are the hand-computed share differences; rows without endings get none."""
+    from cover.eval.closed_loop import EpisodeResult, compare_rows
+    from cover.eval.report import ending_comparisons_markdown
+
+    ends = {"a": ["success", "closed_near_other", "wrong_object_grasped", "target_missed"],
+            "b": ["closed_near_other", "closed_near_other", "wrong_object_grasped", "success"]}
+    eps = [EpisodeResult(row, "tennis_in_basket", "i", 0, e, x == "success", 1, 1, 0.0, ending=x)
+           for row, xs in ends.items() for e, x in enumerate(xs)]
+    eps += [EpisodeResult("c", "tennis_in_basket", "i", 0, e, False, 1, 1, 0.0) for e in range(4)]
+    cfg = ClosedLoopConfig(rows=("a", "b", "c"), tasks=("tennis_in_basket",), episodes=4, seeds=(0,),
+                           comparisons=(("a", "b"), ("a", "c")), compare_to_base=False, bootstrap_resamples=200)
+    out = compare_rows(eps, cfg)
+    assert out["a - b"]["ood"]["estimate"] == pytest.approx(0.0)  # one success each
+    assert out["a - b"]["endings"]["wrong_object"]["ood"]["estimate"] == pytest.approx(100.0 * (2 - 3) / 4)
+    assert out["a - b"]["endings"]["fumbled"]["ood"]["estimate"] == pytest.approx(100.0 * (1 - 0) / 4)
+    assert "id" not in out["a - b"]["endings"]["fumbled"] and "endings" not in out["a - c"]
+    table = ending_comparisons_markdown({"comparisons": out})
+    assert "| a − b | wrong object | OOD | -25.0 |" in table and "right object, fumbled" in table

@@ -22,6 +22,7 @@ from cover.eval.report import (
     ROWS,
     closed_loop_markdown,
     comparisons_markdown,
+    ending_comparisons_markdown,
     endings_markdown,
 )
 from cover.eval.stages.closed_loop import closed_loop_from_manifest
@@ -132,6 +133,9 @@ def closed_loop(argv: list[str]) -> None:
     endings = endings_markdown(results)
     if endings:
         print("\nhow the episodes ended (% of each split's episodes)\n" + endings)
+    ending_differences = ending_comparisons_markdown(results)
+    if ending_differences:
+        print("\npaired differences of those shares\n" + ending_differences)
     diagnostic = oracle_rephrase_markdown(results, cl.load_episodes(Path(args.out) / "episodes.jsonl"))
     if diagnostic:
         print("\n*diagnostic*: the base policy with each rephrase fixed\n" + diagnostic)

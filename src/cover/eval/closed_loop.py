@@ -465,7 +465,8 @@ def comparison_pairs(cfg: ClosedLoopConfig) -> list[tuple[str, str]]:
 
 
 def compare_rows(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[str, Any]:
-    """Paired bootstrap intervals (percent) of row A's ID / OOD average minus row B's, for `comparison_pairs`."""
+    """Paired bootstrap intervals (percent) of row A's ID / OOD average minus row B's, for `comparison_pairs`;
+    where both rows' episodes carry endings, also of their wrong-object and fumbled shares (under "endings")."""
     from cover.eval.stats import bootstrap_interval
 
     out: dict[str, Any] = {}
@@ -484,9 +485,38 @@ def compare_rows(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> di
                 iv = bootstrap_interval([p[0] for p in pairs], [p[1] for p in pairs],
                                         num_resamples=cfg.bootstrap_resamples, seed=cfg.bootstrap_seed)
                 entry[split] = iv.scaled(100.0).to_dict()
+        groups = {}
+        for group, members in ENDING_GROUPS.items():
+            per_split = {}
+            for split in ("id", "ood"):
+                pairs = []
+                for task in (t for t in cfg.tasks if task_split(t) == split):
+                    xa, xb = _in_group(episodes, a, task, members), _in_group(episodes, b, task, members)
+                    keys = sorted(xa.keys() & xb.keys())
+                    if keys:
+                        pairs.append(([xa[k] for k in keys], [xb[k] for k in keys]))
+                if pairs:
+                    iv = bootstrap_interval([p[0] for p in pairs], [p[1] for p in pairs],
+                                            num_resamples=cfg.bootstrap_resamples, seed=cfg.bootstrap_seed)
+                    per_split[split] = iv.scaled(100.0).to_dict()
+            if per_split:
+                groups[group] = per_split
+        if groups:
+            entry["endings"] = groups
         if entry:
             out[f"{a} - {b}"] = entry
     return out
+
+
+ENDING_GROUPS = {"wrong_object": WRONG_TARGET, "fumbled": FUMBLED}  # the paired differences of ending shares
+
+
+def _in_group(episodes: Sequence[EpisodeResult], row: str, task: str, members: Sequence[str]) -> dict[Any, bool]:
+    """{(instruction, seed, episode): ending in `members`} of one cell; {} unless every episode has an ending."""
+    cell = [e for e in episodes if e.row == row and e.task == task]
+    if not cell or any(e.ending is None for e in cell):
+        return {}
+    return {(e.instruction, e.seed, e.episode): e.ending in members for e in cell}
 
 
 def decision_rates(episodes: Sequence[EpisodeResult]) -> dict[str, float]:

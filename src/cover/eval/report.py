@@ -173,6 +173,23 @@ def endings_markdown(results: dict[str, Any]) -> str:
     return markdown_table(headers, table)
 
 
+def ending_comparisons_markdown(results: dict[str, Any]) -> str:
+    """Paired differences of the wrong-object and fumbled shares (`compare_rows`' "endings"); "" if none."""
+    labels = {"wrong_object": "wrong object", "fumbled": "right object, fumbled"}
+    rows = []
+    for name, entry in results.get("comparisons", {}).items():
+        a, b = name.split(" - ")
+        for group, per_split in entry.get("endings", {}).items():
+            for split, iv in per_split.items():
+                verdict = "significant" if iv["significant"] else "not significant (interval includes 0)"
+                rows.append([f"{ROW_LABELS.get(a, a)} − {ROW_LABELS.get(b, b)}", labels.get(group, group),
+                             split.upper(), f"{iv['estimate']:+.1f}", f"[{iv['low']:+.1f}, {iv['high']:+.1f}]", verdict])
+    if not rows:
+        return ""
+    return markdown_table(["difference", "share of episodes", "tasks", "points", "95 % interval (paired bootstrap)",
+                           "verdict"], rows)
+
+
 def plot_success(results: dict[str, Any], path: str | Path) -> Path:
     """Per-row ID and OOD average success with 95 % error bars (bootstrap over episodes)."""
     import matplotlib

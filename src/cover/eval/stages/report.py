@@ -108,6 +108,10 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
                 endings,
                 "",
             ]
+            ending_differences = rp.ending_comparisons_markdown(closed)
+            if ending_differences:
+                body += ["Paired differences of those shares (points; bootstrap over the shared layouts).", "",
+                         ending_differences, ""]
         if m["closed_loop"].get("success_plot"):
             body += [f"![closed-loop success]({_rel(m['closed_loop']['success_plot'], out)})", ""]
         body += [
