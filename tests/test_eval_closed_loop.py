@@ -279,6 +279,12 @@ def test_diagnostic_rows_run_end_to_end_in_the_simulator(tmp_path, one_torch_thr
     samples, margin = (agents.build(r, "carrot_on_plate", ins, 0).config for r in ("base+cover_samples", "base+cover_margin"))
     assert (samples.mode, samples.num_rephrases, samples.num_samples, samples.rephrase_margin) == ("cover", 1, 2, 0.0)
     assert (margin.mode, margin.num_rephrases, margin.rephrase_margin) == ("cover", 3, 1.645)
+    template = agents.build("base+template", "carrot_on_plate", ins, 0)
+    assert (template.config.mode, template.config.num_rephrases, template.config.rephrase_index) == (
+        "random_rephrase", 2, 1)
+    assert template._source.rephrase_set("place the orange carrot onto the plate", 2)[1] == "put carrot on plate"
+    readings = agents.build("base+cover_template", "carrot_on_plate", ins, 0)
+    assert readings.config.mode == "cover" and readings._source.rephrase_set(ins, 3) == [ins, ins]  # no other reading
     closed = ClosedLoopConfig(rows=("oracle", "rephrase_2"), tasks=("carrot_on_plate",), episodes=2, seeds=(0,),
                               workers=0, videos_per_cell=0, max_chunks=2)
     results = run_closed_loop(closed, agents, {"carrot_on_plate": [ins]}, tmp_path / "out")

@@ -143,3 +143,21 @@ def test_rephrases_of_a_described_object_name_that_object(rephraser):
     out = rephraser.rephrase("drop the bright green ball into the yellow basket", 16, scene=scene)
     assert len(out) == 16
     assert not [r for r in out if re.search(r"ping-pong|table tennis|white|plastic ball|light ball", r.lower())]
+
+
+def test_template_rephrases_write_each_reading_in_the_policys_own_wording():
+    from cover.rephrase.boot import FixedRephrases, TemplateRephrases
+
+    ins = "carefully move the slim blue can over to the plate"
+    inner = FixedRephrases({ins: ["place the energy drink on the dish", "put the red can on the plate",
+                                  "set the metal can down somewhere", "bring the Red Bull to the plate"]})
+    # instruction; its own reading; the other readings in order of first appearance (the unreadable one dropped,
+    # the repeated one once)
+    assert TemplateRephrases(inner).rephrase_set(ins, 8) == [ins, "put redbull can on plate", "put coke can on plate"]
+    assert TemplateRephrases(inner).rephrase_set(ins, 2) == [ins, "put redbull can on plate"]
+    assert TemplateRephrases().rephrase_set(ins, 8) == [ins, "put redbull can on plate"]
+    # an instruction it cannot read keeps slot 1 as the instruction itself
+    odd = "make the table look tidy"
+    assert TemplateRephrases().rephrase_set(odd, 2) == [odd, odd]
+    with pytest.raises(ValueError, match="k >= 2"):
+        TemplateRephrases().rephrase_set(ins, 1)

@@ -12,6 +12,10 @@
   base+cover_samples    K = 1: the verifier chooses among the instruction's own M samples
   base+cover_phrasing   Alg. 2's k* by S_k, then k*'s first sample as drawn: the verifier chooses the phrasing
                         only (`VerifyConfig.chunk_choice = "policy"`)
+  base+template         the base policy prompted with the instruction's reading in its own training-template
+                        wording (`TemplateRephrases`: "put tennis ball into yellow basket"), no verifier
+  base+cover_template   Alg. 2 over [the instruction, the template wording of each distinct reading of it and of
+                        base+cover's rephrases]: the verifier chooses among readings the policy reads well
 
 Diagnostic rows (issue 9, "Diagnostics that bound the problem"; privileged, never deployable modes):
   oracle                among exactly the K×M candidates base+cover sees, the one nearest (RMSE) to the scripted
@@ -56,6 +60,8 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "base+cover_boot_margin": ("base", "cover"),  # the same, k* by the margin rule
     "base+cover_boot_wide": ("base", "cover"),  # base+cover_boot with BOOT_SAMPLES per rephrase at that decision
     "base+cover_phrasing": ("base", "cover"),  # k* by S_k (Alg. 2), then k*'s first sample, unranked
+    "base+template": ("base", "random_rephrase"),  # the instruction's reading in the policy's template wording
+    "base+cover_template": ("base", "cover"),  # Alg. 2 over the template wordings of the readings
 }
 MARGIN_Z = 1.645  # one-sided 95 % normal quantile; fixed in advance, not tuned on any evaluation set
 BOOT_SAMPLES = 20  # M of base+cover_boot_wide's one verified decision (4 × the paper's M = 5); fixed in advance
@@ -73,6 +79,7 @@ ROW_OPTIONS: dict[str, dict[str, Any]] = {  # VerifyConfig fields
     "base+cover_boot_margin": {"rephrase_boot": True, "rephrase_margin": MARGIN_Z},
     "base+cover_boot_wide": {"rephrase_boot": True, "boot_samples": BOOT_SAMPLES},
     "base+cover_phrasing": {"chunk_choice": "policy"},
+    "base+template": {"num_rephrases": 2},  # with rephrase_index 1: slot 1 of TemplateRephrases' set
     "oracle_normalised": {"oracle_distance": "normalised"},
 }
 REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}
@@ -139,6 +146,8 @@ class CoverAgents:
         from cover.rephrase.boot import FixedRephrases
 
         policy_name, mode, index = row_spec(row)
+        if row == "base+template":
+            index = 1  # TemplateRephrases' slot 1: the instruction in the policy's words
         if index >= self.num_rephrases:
             raise ValueError(f"row {row!r} needs rephrase {index}, but base+cover uses K = {self.num_rephrases}")
         policy = _load_policy(self.policies[policy_name], self.flow_steps, self.bf16)
@@ -150,6 +159,13 @@ class CoverAgents:
             source, k = FixedRephrases({instruction: [self.random_rephrase[instruction]]}), 2
         elif same_set_as_cover and instruction in self.fixed_rephrases:
             source = FixedRephrases({instruction: self.fixed_rephrases[instruction]})
+        if row in ("base+template", "base+cover_template"):
+            from cover.rephrase.boot import OfflineRephrases, TemplateRephrases
+
+            inner = None  # base+template: the instruction's own reading only
+            if row == "base+cover_template":  # the readings of base+cover's own set too
+                inner = source if source is not None else OfflineRephrases()
+            source = TemplateRephrases(inner=inner)
         options = {"num_rephrases": k, **ROW_OPTIONS.get(row, {})}
         cfg = VerifyConfig(mode=mode, num_samples=self.num_samples, seed=seed, context_threads=1,
                            rephrase_index=index, **options)

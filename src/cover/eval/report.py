@@ -47,6 +47,8 @@ ROW_LABELS = {
     "base+cover_boot_margin": "the same, the rephrase only when clearly better (z = 1.645)",
     "base+cover_boot_wide": "the same, 20 samples per rephrase at that decision",
     "base+cover_phrasing": "base + CoVer choosing the phrasing only (k*'s first sample, unranked)",
+    "base+template": "base prompted with the instruction's reading in its template wording",
+    "base+cover_template": "base + CoVer over the template wordings of the readings",
     "base_rephrase+cover": "base (rephrase) + CoVer",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
     "oracle_normalised": "*diagnostic* oracle, distance in normalised action units",

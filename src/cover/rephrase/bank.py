@@ -226,6 +226,13 @@ class SceneRephraser:
         scores = [len(window & self._descriptors(h[3])) for h in tied]
         return tied[scores.index(max(scores))]
 
+    def template(self, target: str, receptacle: str) -> str:
+        """The training-template wording of a pair, e.g. ("carrot", "plate") -> "put carrot on plate"."""
+        spec = self.objects[receptacle]
+        if not getattr(spec, "template", ""):
+            raise ValueError(f"{receptacle!r} is not a receiver (no template instruction)")
+        return spec.template.format(object=self.objects[target].phrase)
+
     # -- writing rephrases
     def _relation(self, receptacle: str) -> str:
         rel = self.objects[receptacle].relation

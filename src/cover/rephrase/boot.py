@@ -96,6 +96,40 @@ class OfflineRephrases:
         return compose_set(instruction, self.candidates(instruction, 2 * k), k)
 
 
+class TemplateRephrases:
+    """The policy's own wording of what an instruction asks for: each reading of the instruction and of
+    `inner`'s rephrases (`SceneRephraser.parse`: which object, which receiver) written as that pair's training
+    template ("put tennis ball into yellow basket"), distinct readings in order of first appearance.
+
+    The set is [instruction, template of the instruction's reading, templates of the other readings, ...] cut at
+    k. Where the instruction itself cannot be read, its template slot holds the instruction again, so slot 1 is
+    always "the instruction in the policy's words" (row `base+template` runs it alone)."""
+
+    def __init__(self, inner: RephraseSource | None = None, rephraser: Any | None = None) -> None:
+        if rephraser is None:
+            from cover.rephrase.bank import SceneRephraser  # offline, no extra needed; imported on first use
+
+            rephraser = SceneRephraser()
+        self._inner = inner
+        self._rephraser = rephraser
+
+    def _reading(self, text: str) -> str | None:
+        try:
+            return str(self._rephraser.template(*self._rephraser.parse(text)))
+        except ValueError:
+            return None
+
+    def rephrase_set(self, instruction: str, k: int, image: np.ndarray | None = None) -> list[str]:
+        if k < 2:
+            raise ValueError(f"a template set needs k >= 2 (the instruction and its template), got {k}")
+        others = self._inner.rephrase_set(instruction, k, image)[1:] if self._inner is not None else []
+        first = self._reading(instruction) or instruction
+        readings = [r for r in (self._reading(o) for o in others) if r is not None]
+        rest = compose_set(instruction, [first, *readings], k)
+        rest = [r for r in rest[1:] if normalise(r) != normalise(first)]
+        return [instruction, first, *rest][:k]
+
+
 @dataclass(frozen=True)
 class BootResult:
     """What boot time produced for one episode."""
