@@ -467,38 +467,14 @@ def comparison_pairs(cfg: ClosedLoopConfig) -> list[tuple[str, str]]:
 def compare_rows(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[str, Any]:
     """Paired bootstrap intervals (percent) of row A's ID / OOD average minus row B's, for `comparison_pairs`;
     where both rows' episodes carry endings, also of their wrong-object and fumbled shares (under "endings")."""
-    from cover.eval.stats import bootstrap_interval
-
     out: dict[str, Any] = {}
     for a, b in comparison_pairs(cfg):
         if a not in cfg.rows or b not in cfg.rows:
             continue
-        entry: dict[str, Any] = {}
-        for split in ("id", "ood"):
-            pairs = []
-            for task in (t for t in cfg.tasks if task_split(t) == split):
-                xa, xb = _outcomes(episodes, a, task), _outcomes(episodes, b, task)
-                keys = sorted(xa.keys() & xb.keys())  # the layouts both rows ran
-                if keys:
-                    pairs.append(([xa[k] for k in keys], [xb[k] for k in keys]))
-            if pairs:
-                iv = bootstrap_interval([p[0] for p in pairs], [p[1] for p in pairs],
-                                        num_resamples=cfg.bootstrap_resamples, seed=cfg.bootstrap_seed)
-                entry[split] = iv.scaled(100.0).to_dict()
+        entry: dict[str, Any] = _paired(episodes, cfg, a, b, _outcomes)
         groups = {}
         for group, members in ENDING_GROUPS.items():
-            per_split = {}
-            for split in ("id", "ood"):
-                pairs = []
-                for task in (t for t in cfg.tasks if task_split(t) == split):
-                    xa, xb = _in_group(episodes, a, task, members), _in_group(episodes, b, task, members)
-                    keys = sorted(xa.keys() & xb.keys())
-                    if keys:
-                        pairs.append(([xa[k] for k in keys], [xb[k] for k in keys]))
-                if pairs:
-                    iv = bootstrap_interval([p[0] for p in pairs], [p[1] for p in pairs],
-                                            num_resamples=cfg.bootstrap_resamples, seed=cfg.bootstrap_seed)
-                    per_split[split] = iv.scaled(100.0).to_dict()
+            per_split = _paired(episodes, cfg, a, b, lambda eps, row, task, m=members: _in_group(eps, row, task, m))
             if per_split:
                 groups[group] = per_split
         if groups:
@@ -509,6 +485,29 @@ def compare_rows(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> di
 
 
 ENDING_GROUPS = {"wrong_object": WRONG_TARGET, "fumbled": FUMBLED}  # the paired differences of ending shares
+
+
+def _paired(
+    episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig, a: str, b: str,
+    outcomes: Callable[[Sequence[EpisodeResult], str, str], dict[Any, bool]],
+) -> dict[str, Any]:
+    """{"id" | "ood": paired bootstrap interval (percent) of A's mean outcome minus B's} over the layouts both
+    rows ran, `outcomes(episodes, row, task)` giving {layout key: bool}; a split with no shared layout is absent."""
+    from cover.eval.stats import bootstrap_interval
+
+    out: dict[str, Any] = {}
+    for split in ("id", "ood"):
+        pairs = []
+        for task in (t for t in cfg.tasks if task_split(t) == split):
+            xa, xb = outcomes(episodes, a, task), outcomes(episodes, b, task)
+            keys = sorted(xa.keys() & xb.keys())  # the layouts both rows ran
+            if keys:
+                pairs.append(([xa[k] for k in keys], [xb[k] for k in keys]))
+        if pairs:
+            iv = bootstrap_interval([p[0] for p in pairs], [p[1] for p in pairs],
+                                    num_resamples=cfg.bootstrap_resamples, seed=cfg.bootstrap_seed)
+            out[split] = iv.scaled(100.0).to_dict()
+    return out
 
 
 def _in_group(episodes: Sequence[EpisodeResult], row: str, task: str, members: Sequence[str]) -> dict[Any, bool]:

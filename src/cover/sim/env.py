@@ -385,29 +385,25 @@ class TabletopEnv(gym.Env):
         self.scene.active = snap.active
 
     # ---- internals ----
+    def _free_objects(self) -> list[tuple[float, float, str]]:
+        """(horizontal, vertical distance of its grasp point from the TCP, name) of each free object, in scene order."""
+        out = []
+        for name in self.task.objects:
+            if OBJECTS[name].kind == "object":
+                g = self.scene.grasp_point(name)
+                out.append((math.hypot(g[0] - self.ee_pos[0], g[1] - self.ee_pos[1]), abs(g[2] - self.ee_pos[2]), name))
+        return out
+
     def _nearest_free(self) -> str | None:
         """The free object whose grasp point is horizontally nearest the TCP, however far (None if there is none)."""
-        best, best_d = None, math.inf
-        for name in self.task.objects:
-            if OBJECTS[name].kind != "object":
-                continue
-            g = self.scene.grasp_point(name)
-            d = math.hypot(g[0] - self.ee_pos[0], g[1] - self.ee_pos[1])
-            if d < best_d:
-                best, best_d = name, d
-        return best
+        near = min(self._free_objects(), key=lambda o: o[0], default=None)
+        return None if near is None else near[2]
 
     def _graspable(self) -> str | None:
-        best, best_d = None, math.inf
-        for name in self.task.objects:
-            if OBJECTS[name].kind != "object":
-                continue
-            g = self.scene.grasp_point(name)
-            horizontal = math.hypot(g[0] - self.ee_pos[0], g[1] - self.ee_pos[1])
-            vertical = abs(g[2] - self.ee_pos[2])
-            if horizontal <= self.config.grasp_radius and vertical <= self.config.grasp_height_tol and horizontal < best_d:
-                best, best_d = name, horizontal
-        return best
+        """The horizontally nearest free object within the grasp reach (first in scene order on a tie), or None."""
+        cfg = self.config
+        reach = [o for o in self._free_objects() if o[0] <= cfg.grasp_radius and o[1] <= cfg.grasp_height_tol]
+        return min(reach, key=lambda o: o[0])[2] if reach else None
 
     def _render_image(self) -> np.ndarray:
         s = self.config.image_size
