@@ -79,7 +79,7 @@ ROW_OPTIONS: dict[str, dict[str, Any]] = {  # VerifyConfig fields
     "base+cover_boot_margin": {"rephrase_boot": True, "rephrase_margin": MARGIN_Z},
     "base+cover_boot_wide": {"rephrase_boot": True, "boot_samples": BOOT_SAMPLES},
     "base+cover_phrasing": {"chunk_choice": "policy"},
-    "base+template": {"num_rephrases": 2},  # with rephrase_index 1: slot 1 of TemplateRephrases' set
+    "base+template": {"num_rephrases": 2, "rephrase_index": 1},  # slot 1 of TemplateRephrases' set
     "oracle_normalised": {"oracle_distance": "normalised"},
 }
 REPHRASE_ROW = re.compile(r"rephrase_(\d+)")  # diagnostic rows rephrase_0 .. rephrase_{K-1}
@@ -146,8 +146,6 @@ class CoverAgents:
         from cover.rephrase.boot import FixedRephrases
 
         policy_name, mode, index = row_spec(row)
-        if row == "base+template":
-            index = 1  # TemplateRephrases' slot 1: the instruction in the policy's words
         if index >= self.num_rephrases:
             raise ValueError(f"row {row!r} needs rephrase {index}, but base+cover uses K = {self.num_rephrases}")
         policy = _load_policy(self.policies[policy_name], self.flow_steps, self.bf16)
@@ -166,9 +164,8 @@ class CoverAgents:
             if row == "base+cover_template":  # the readings of base+cover's own set too
                 inner = source if source is not None else OfflineRephrases()
             source = TemplateRephrases(inner=inner)
-        options = {"num_rephrases": k, **ROW_OPTIONS.get(row, {})}
-        cfg = VerifyConfig(mode=mode, num_samples=self.num_samples, seed=seed, context_threads=1,
-                           rephrase_index=index, **options)
+        options = {"num_rephrases": k, "rephrase_index": index, **ROW_OPTIONS.get(row, {})}
+        cfg = VerifyConfig(mode=mode, num_samples=self.num_samples, seed=seed, context_threads=1, **options)
         return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
 
 

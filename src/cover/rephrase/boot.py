@@ -125,9 +125,7 @@ class TemplateRephrases:
         others = self._inner.rephrase_set(instruction, k, image)[1:] if self._inner is not None else []
         first = self._reading(instruction) or instruction
         readings = [r for r in (self._reading(o) for o in others) if r is not None]
-        rest = compose_set(instruction, [first, *readings], k)
-        rest = [r for r in rest[1:] if normalise(r) != normalise(first)]
-        return [instruction, first, *rest][:k]
+        return [instruction, *compose_set(first, readings, k - 1)]
 
 
 @dataclass(frozen=True)
