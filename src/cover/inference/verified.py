@@ -111,9 +111,9 @@ class VerifyConfig:
     # dimension weighs alike, as in the verifier's ranking term)
     oracle_distance: OracleDistance = "env"
     # mode "cover": which of k*'s M samples runs. "verified" = the best-scoring one (Alg. 2 step 4); "policy" =
-    # its first sample as drawn, unranked, so the verifier chooses only the phrasing. At the policy's own states
-    # the verifier's choice of phrasing halves the episodes that go for the wrong object, while its choice among
-    # one phrasing's samples adds missed grasps (docs/results.md, "How the episodes end")
+    # its first sample as drawn, unranked, so the verifier chooses only the phrasing. Measured: it keeps Alg. 2's
+    # fewer wrong-object episodes and most of its added missed grasps, which come from executing under rephrases,
+    # not from the choice among one phrasing's samples (docs/results.md, "How the episodes end")
     chunk_choice: ChunkChoice = "verified"
 
     def __post_init__(self) -> None:
