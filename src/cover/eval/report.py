@@ -95,6 +95,18 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str
     return "\n".join(lines)
 
 
+def _row_order(rows_in: dict[str, Any]) -> list[str]:
+    """The rows of a results dict in the paper's table order, then any other row in the order it ran."""
+    return [r for r in ROWS if r in rows_in] + [r for r in rows_in if r not in ROWS]
+
+
+def _difference(a: str, b: str, iv: dict[str, Any]) -> list[str]:
+    """Table cells of a paired difference A − B: label, estimate, interval, verdict."""
+    verdict = "significant" if iv["significant"] else "not significant (interval includes 0)"
+    return [f"{ROW_LABELS.get(a, a)} − {ROW_LABELS.get(b, b)}", f"{iv['estimate']:+.1f}",
+            f"[{iv['low']:+.1f}, {iv['high']:+.1f}]", verdict]
+
+
 def closed_loop_markdown(results: dict[str, Any]) -> str:
     """Closed-loop success per task (all rollouts pooled, Wilson 95 % interval), the ID / OOD averages with their
     bootstrap 95 % half-widths, and the paper's averages."""
@@ -105,7 +117,7 @@ def closed_loop_markdown(results: dict[str, Any]) -> str:
     tasks += sorted(extra, key=lambda t: {"id": 0, "ood": 1}.get(task_split(t) or "", 2))
     headers = ["row", *tasks, "ID avg", "OOD avg", "paper ID", "paper OOD"]
     table_rows = []
-    for name in [r for r in ROWS if r in rows_in] + [r for r in rows_in if r not in ROWS]:
+    for name in _row_order(rows_in):
         r = rows_in[name]
         cells = []
         for t in tasks:
@@ -143,13 +155,12 @@ def comparisons_markdown(results: dict[str, Any]) -> str:
     rows = []
     for name, entry in results.get("comparisons", {}).items():
         a, b = name.split(" - ")
-        label = f"{ROW_LABELS.get(a, a)} − {ROW_LABELS.get(b, b)}"
         for split in ("id", "ood"):
             iv = entry.get(split)
             if iv is None:
                 continue
-            verdict = "significant" if iv["significant"] else "not significant (interval includes 0)"
-            rows.append([label, split.upper(), f"{iv['estimate']:+.1f}", f"[{iv['low']:+.1f}, {iv['high']:+.1f}]", verdict])
+            label, *cells = _difference(a, b, iv)
+            rows.append([label, split.upper(), *cells])
     if not rows:
         return ""
     return markdown_table(["difference", "tasks", "points", "95 % interval (paired bootstrap)", "verdict"], rows)
@@ -163,7 +174,7 @@ def endings_markdown(results: dict[str, Any]) -> str:
 
     rows_in = results["rows"]
     table = []
-    for name in [r for r in ROWS if r in rows_in] + [r for r in rows_in if r not in ROWS]:
+    for name in _row_order(rows_in):
         for split, shares in rows_in[name].get("endings", {}).items():
             wrong = sum(shares[k] for k in WRONG_TARGET)
             fumbled = sum(shares[k] for k in FUMBLED)
@@ -183,9 +194,8 @@ def ending_comparisons_markdown(results: dict[str, Any]) -> str:
         a, b = name.split(" - ")
         for group, per_split in entry.get("endings", {}).items():
             for split, iv in per_split.items():
-                verdict = "significant" if iv["significant"] else "not significant (interval includes 0)"
-                rows.append([f"{ROW_LABELS.get(a, a)} − {ROW_LABELS.get(b, b)}", labels.get(group, group),
-                             split.upper(), f"{iv['estimate']:+.1f}", f"[{iv['low']:+.1f}, {iv['high']:+.1f}]", verdict])
+                label, *cells = _difference(a, b, iv)
+                rows.append([label, labels.get(group, group), split.upper(), *cells])
     if not rows:
         return ""
     return markdown_table(["difference", "share of episodes", "tasks", "points", "95 % interval (paired bootstrap)",
@@ -200,7 +210,7 @@ def plot_success(results: dict[str, Any], path: str | Path) -> Path:
     import matplotlib.pyplot as plt
 
     rows_in = results["rows"]
-    names = [r for r in ROWS if r in rows_in] + [r for r in rows_in if r not in ROWS]
+    names = _row_order(rows_in)
     x = np.arange(len(names))
     fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(names)), 4.0))
     for offset, split, color in ((-0.2, "id", "tab:blue"), (0.2, "ood", "tab:orange")):
