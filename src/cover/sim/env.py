@@ -232,9 +232,10 @@ class TabletopEnv(gym.Env):
 
         # grasp events happen where the gripper is when the command arrives
         closing_now = opening < GRIPPER_CLOSED_BELOW <= self.opening
-        self._closed_near = self._nearest_free() if closing_now else None
+        free = self._free_objects() if closing_now else []
+        self._closed_near = self._nearest(free)
         if self.grasped is None and closing_now:
-            self.grasped = self._graspable()
+            self.grasped = self._graspable(free)
             if self.grasped is not None:
                 sc.attach(self.grasped)
         elif self.grasped is not None and opening >= GRIPPER_CLOSED_BELOW:
@@ -394,16 +395,16 @@ class TabletopEnv(gym.Env):
                 out.append((math.hypot(g[0] - self.ee_pos[0], g[1] - self.ee_pos[1]), abs(g[2] - self.ee_pos[2]), name))
         return out
 
-    def _nearest_free(self) -> str | None:
-        """The free object whose grasp point is horizontally nearest the TCP, however far (None if there is none)."""
-        near = min(self._free_objects(), key=lambda o: o[0], default=None)
+    @staticmethod
+    def _nearest(free: list[tuple[float, float, str]]) -> str | None:
+        """Of `_free_objects()`, the one horizontally nearest the TCP, however far (first on a tie; None if none)."""
+        near = min(free, key=lambda o: o[0], default=None)
         return None if near is None else near[2]
 
-    def _graspable(self) -> str | None:
-        """The horizontally nearest free object within the grasp reach (first in scene order on a tie), or None."""
+    def _graspable(self, free: list[tuple[float, float, str]]) -> str | None:
+        """Of `_free_objects()`, the horizontally nearest within the grasp reach (first on a tie), or None."""
         cfg = self.config
-        reach = [o for o in self._free_objects() if o[0] <= cfg.grasp_radius and o[1] <= cfg.grasp_height_tol]
-        return min(reach, key=lambda o: o[0])[2] if reach else None
+        return self._nearest([o for o in free if o[0] <= cfg.grasp_radius and o[1] <= cfg.grasp_height_tol])
 
     def _render_image(self) -> np.ndarray:
         s = self.config.image_size
