@@ -176,3 +176,51 @@ def test_imagined_expert_chunk_leaves_the_rollout_untouched_and_heads_for_the_re
     moves = chunk[:, :2].sum(0)
     assert np.all(chunk[:, 6] == 0.0), "the imagined carry opened the gripper"
     assert moves @ to_plate / np.linalg.norm(moves) > 0.9, f"the chunk moves along {moves}, the plate is along {to_plate}"
+
+
+def test_info_says_how_an_episode_ends_the_expert_succeeds_a_close_over_the_distractor_is_the_wrong_object(asset_root):
+    """The keys `episode_ending` reads, on the OOD scene whose distractor shares the target's noun: the expert's
+    first close is at the yellow block and its first grasp is it; a hand moved open above the green block and
+    closed there closes nearest the green block (the wrong object), and only the step that closes says so."""
+    from cover.eval.closed_loop import Rollout
+    from cover.sim.simpler.env import SimplerEnv
+    from cover.sim.simpler.expert import SimplerExpert
+
+    yellow, green = "baked_yellow_cube_3cm", "baked_green_cube_3cm"
+    env = SimplerEnv("simpler/yellow_block_on_plate", assets=str(asset_root), image_size=64, camera_width=160,
+                     camera_height=120)
+    try:
+        assert env.movable == (yellow, green)  # the plate is a receiver
+        _, info = env.reset(seed=1)
+        assert (info["target"], info["grasped"], info["closed_near"]) == (yellow, None, None)
+        run, expert = Rollout(), SimplerExpert()
+        while not env.success and env.elapsed_steps < env.max_episode_steps:
+            *_, info = env.step(expert.act(env))
+            run.observe(info)
+        run.success = env.success
+        assert run.success and run.closes[:1] == [yellow] and run.grasps[:1] == [yellow]
+        assert run.ending == "success"
+
+        _, info = env.reset(seed=1)
+        run = Rollout()
+        run.observe(info)
+        above = env.to_base(env.object_pose(green)[0][None])[0] + np.array([0.0, 0.0, 0.08])
+        for _ in range(40):
+            step = np.clip(above - env.ee_target(), -0.05, 0.05)
+            if np.abs(step).max() < 1e-3:
+                break
+            *_, info = env.step([*step, 0, 0, 0, 1])
+            run.observe(info)
+            assert info["closed_near"] is None, "an open command reported a close"
+        hand = env.ee_pose()[0]
+        gaps = {m: np.linalg.norm(env.to_base(env.object_pose(m)[0][None])[0][:2] - hand[:2]) for m in (yellow, green)}
+        assert gaps[green] < 0.03 < gaps[yellow], f"the hand did not reach the green block: {gaps}"
+        *_, info = env.step([0, 0, 0, 0, 0, 0, 0])
+        run.observe(info)
+        assert info["closed_near"] == green and info["grasped"] is None  # closed 8 cm above it: nothing held
+        *_, info = env.step([0, 0, 0, 0, 0, 0, 0])
+        run.observe(info)
+        assert info["closed_near"] is None, "a gripper that stays closed reported a second close"
+        assert run.closes == [green] and run.grasps == [] and run.ending == "closed_near_other"
+    finally:
+        env.close()

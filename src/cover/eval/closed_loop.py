@@ -202,7 +202,7 @@ FUMBLED = ("target_missed", "target_not_placed")  # the right object, a motor fa
 
 def episode_ending(success: bool, target: str | None, closes: Sequence[str], grasps: Sequence[str]) -> str | None:
     """One of ENDINGS, judged by the first grasp (or, with none, the first close); None, success or not, when
-    the env did not say which object is the target (SIMPLER, a user's env)."""
+    the env did not say which object is the target (a user's env)."""
     if target is None:
         return None
     if success:
@@ -442,7 +442,7 @@ def aggregate(episodes: Sequence[EpisodeResult], cfg: ClosedLoopConfig) -> dict[
 def ending_shares(episodes: Sequence[EpisodeResult], row: str, tasks: Sequence[str]) -> dict[str, dict[str, float]]:
     """{"id" | "ood": {ending: percent}} of one row: each task's share of episodes per ending, averaged over the
     split's tasks (as the success averages are, so "success" equals the row's average). Tasks whose episodes
-    carry no ending (SIMPLER) are left out; a split without any is absent."""
+    carry no ending (an env that names no target) are left out; a split without any is absent."""
     out: dict[str, dict[str, float]] = {}
     for split in ("id", "ood"):
         per_task = []

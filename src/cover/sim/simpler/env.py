@@ -1,7 +1,10 @@
 """`SimplerEnv`: a SIMPLER Bridge task (ManiSkill 3) behind the same gymnasium contract as `cover.sim.env`.
 
 Observation {"image": (H, W, 3) uint8, "state": (7,) float32}; info "success" (SIMPLER's own check), "task",
-"instruction", "objects", "grasped", "ood"; 7-D Bridge action at 5 Hz (paper §4.3: the visual-matching setup, the
+"instruction", "objects", "target" (the object to move: the task's source model), "grasped" (the movable object
+the fingers hold, by ManiSkill's contact test, or None), "closed_near" (on a step whose command closes the gripper,
+the movable object horizontally nearest the end effector then, else None), "ood"; the last three are what
+`cover.eval.closed_loop.episode_ending` reads, as in the embedded suite. 7-D Bridge action at 5 Hz (paper §4.3: the visual-matching setup, the
 real background overlay green-screened behind the simulated robot and objects):
 
   [0:3] Δx, Δy, Δz   end-effector target translation (m per step) in the robot base frame, each clipped to
@@ -41,6 +44,8 @@ from cover.sim.simpler.tasks import SimplerTask, get_simpler_task, model_json
 CONTROL_MODE = "arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos"
 CAMERA = "3rd_view_camera"
 GRIPPER_CLOSED_Q, GRIPPER_OPEN_Q = 0.015, 0.037  # finger joint positions (m) of SIMPLER's gripper controller
+GRIPPER_OPEN_FROM = 0.5  # a commanded opening at or above this is SIMPLER's "open"
+FIXED_CATEGORIES = ("receiver", "fixture")  # `tasks.MODELS` categories no episode ending counts as grasped
 STATE_DIM = 7
 # SIMPLER's Bridge camera (a Logitech C920 at 640 × 480); other resolutions scale it, so the view stays the same
 BRIDGE_INTRINSIC = np.array([[623.588, 0, 319.501], [0, 623.588, 239.545], [0, 0, 1]])
@@ -186,6 +191,8 @@ class SimplerEnv(gym.Env):
         self._steps = 0
         self._success = False
         self._frame: np.ndarray | None = None
+        self._commanded_open = True  # the last gripper command (episodes start open)
+        self._closed_near: str | None = None
         self.episode_id = 0
 
     @staticmethod
@@ -230,11 +237,17 @@ class SimplerEnv(gym.Env):
             obs, info = self.ms.reset(seed=seed, options=ms_options)
         self._steps = 0
         self._success = bool(_np(info.get("success", False)).reshape(-1)[0]) if "success" in info else False
+        self._commanded_open, self._closed_near = True, None
         return self._observation(obs), self._info(info)
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         cfg = self.config
-        obs, _, _, _, info = self.ms.step(self._ms_action(action))
+        ms_action = self._ms_action(action)
+        # like the embedded suite, a close is judged where the gripper is when the command arrives
+        opening = ms_action[6] > 0
+        self._closed_near = self.nearest_movable() if self._commanded_open and not opening else None
+        self._commanded_open = bool(opening)
+        obs, _, _, _, info = self.ms.step(ms_action)
         self._steps += 1
         self._success = bool(_np(info["success"]).reshape(-1)[0])
         terminated = self._success and cfg.terminate_on_success
@@ -259,7 +272,7 @@ class SimplerEnv(gym.Env):
             "elapsed": copy.deepcopy(b._elapsed_steps),
             "consecutive_grasp": copy.deepcopy(getattr(b, "consecutive_grasp", None)),
             "episode_stats": copy.deepcopy(getattr(b, "episode_stats", None)),
-            "wrapper": copy.deepcopy((self._steps, self._success, self._frame)),
+            "wrapper": copy.deepcopy((self._steps, self._success, self._frame, self._commanded_open, self._closed_near)),
         }
 
     def restore(self, snap: dict[str, Any]) -> None:
@@ -280,7 +293,7 @@ class SimplerEnv(gym.Env):
             b.consecutive_grasp = copy.deepcopy(snap["consecutive_grasp"])
         if snap["episode_stats"] is not None:
             b.episode_stats = copy.deepcopy(snap["episode_stats"])
-        self._steps, self._success, self._frame = copy.deepcopy(snap["wrapper"])
+        self._steps, self._success, self._frame, self._commanded_open, self._closed_near = copy.deepcopy(snap["wrapper"])
 
     def step_unobserved(self, action: Any) -> None:
         """Advance the physics by one action without rendering, evaluating success or counting the step: the
@@ -419,6 +432,27 @@ class SimplerEnv(gym.Env):
     def is_grasped(self, model: str) -> bool:
         return bool(_np(self.base.agent.is_grasping(self.base.objs[model])).reshape(-1)[0])
 
+    @property
+    def movable(self) -> tuple[str, ...]:
+        """The scene's objects a gripper could take (the source and distractors that are not receivers or fixtures)."""
+        from cover.sim.simpler.tasks import MODELS
+
+        return tuple(m for m in self.task.objects if MODELS[m][1] not in FIXED_CATEGORIES and m in self.base.objs)
+
+    def nearest_movable(self) -> str | None:
+        """Of `movable`, the object whose centre is horizontally nearest the end effector, however far (base frame;
+        first on a tie; None if the scene has none)."""
+        names = self.movable
+        if not names:
+            return None
+        ee = self.ee_pose()[0][:2]
+        centres = self.to_base(np.stack([self.object_pose(m)[0] for m in names]))[:, :2]
+        return names[int(np.argmin(np.linalg.norm(centres - ee, axis=1)))]
+
+    def grasped_movable(self) -> str | None:
+        """The movable object the fingers hold (ManiSkill's contact test; the source first), or None."""
+        return next((m for m in self.movable if self.is_grasped(m)), None)
+
     # ---- internals ----
     def _ms_action(self, action: Any) -> np.ndarray:
         """Our 7-D Bridge action -> the (Δxyz, axis-angle, ±1 gripper) action SIMPLER's controller takes."""
@@ -426,7 +460,7 @@ class SimplerEnv(gym.Env):
         cfg = self.config
         dpos = np.clip(a[0:3], -cfg.max_delta_pos, cfg.max_delta_pos)
         drot = np.clip(a[3:6], -cfg.max_delta_rot, cfg.max_delta_rot)
-        gripper = 1.0 if a[6] >= 0.5 else -1.0
+        gripper = 1.0 if a[6] >= GRIPPER_OPEN_FROM else -1.0
         return np.concatenate([dpos, _rpy_to_axangle(drot), [gripper]]).astype(np.float32)
 
     def _observation(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -444,13 +478,15 @@ class SimplerEnv(gym.Env):
         return {"image": image, "state": state}
 
     def _info(self, info: dict[str, Any]) -> dict[str, Any]:
-        grasped = "is_src_obj_grasped" in info and self.is_grasped(self.task.source)
         return {
             "success": self._success,
             "task": self.task.id,
             "instruction": self.task.instruction,
             "objects": self.task.objects,
-            "grasped": self.task.source if grasped else None,
+            "target": self.task.source,
+            # SIMPLER's evaluation runs only after a step: at reset nothing is held
+            "grasped": self.grasped_movable() if "is_src_obj_grasped" in info else None,
+            "closed_near": self._closed_near,
             "ood": self.task.ood,
             "episode_id": self.episode_id,
         }
