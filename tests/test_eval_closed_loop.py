@@ -295,6 +295,40 @@ def test_diagnostic_rows_run_end_to_end_in_the_simulator(tmp_path, one_torch_thr
     assert all(len(e.rephrases) == 2 and set(e.rephrases) <= {0, 1, 2} for e in episodes if e.row == "oracle")
 
 
+def test_warm_caches_every_rephrase_the_rows_boot_so_booting_computes_no_text(tmp_path, one_torch_thread):
+    """After `CoverAgents.warm`, booting any row computes no text feature: the offline rephraser's set of an
+    instruction without paper rephrases, the template readings and the paper set are all in both caches already
+    (were they computed at boot instead, their features would depend on which cell a worker ran first)."""
+    import torch
+
+    from cover.data.windows import ActionStats
+    from cover.eval.agents import ROW_SPECS, CoverAgents, _load_policy, _load_verifier
+    from cover.policies.flow import POLICY_PRESETS, FlowPolicy
+    from cover.verifier import Verifier, VerifierConfig
+
+    torch.manual_seed(0)
+    cfg = POLICY_PRESETS["tiny"].replace(state_dim=7)
+    stats = ActionStats(np.zeros(7, np.float32), np.full(7, 0.02, np.float32))
+    FlowPolicy(cfg, stats, ActionStats(np.zeros(7, np.float32), np.ones(7, np.float32))).save_pretrained(tmp_path / "p")
+    Verifier(VerifierConfig.preset("debug")).save_pretrained(tmp_path / "v")
+    paper, untuned = "put carrot on plate", "the fuzzy yellow ball goes in the basket"
+    agents = CoverAgents({"base": str(tmp_path / "p"), "inst_aug": str(tmp_path / "p")}, str(tmp_path / "v"),
+                         num_rephrases=4, num_samples=2,
+                         fixed_rephrases={paper: ["place the carrot on the plate", "move the carrot onto the dish"]})
+    agents.warm([paper, untuned])
+    policy_cache, verifier_cache = _load_policy(str(tmp_path / "p")).text._cache, _load_verifier(str(tmp_path / "v")).text_cache
+    warmed = (len(policy_cache), len(verifier_cache))
+    booted = set()
+    for row in ROW_SPECS:
+        for ins in (paper, untuned):
+            agent = agents.build(row, "tennis_ball_in_basket", ins, 0)
+            agent._boot(ins, None)
+            booted.update(agent.rephrases)
+    assert {paper, untuned, "place the carrot on the plate"} <= booted and len(booted) > 8  # offline sets, templates
+    assert all(t in policy_cache and t in verifier_cache for t in booted)
+    assert (len(policy_cache), len(verifier_cache)) == warmed, "a boot computed text features warm() had not"
+
+
 def test_flow_steps_replace_the_policys_sampling_steps_and_only_them(tmp_path):
     """CoverAgents(flow_steps=n) samples with n Euler steps: the same chunk as the checkpoint's own policy
     integrated with n steps by hand, another than with its own steps; the cached default policy is untouched."""

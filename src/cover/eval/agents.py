@@ -143,13 +143,22 @@ class CoverAgents:
 
     def build(self, row: str, task: str, instruction: str, seed: int = 0) -> Any:
         from cover.inference.verified import VerifiedPolicy, VerifyConfig
-        from cover.rephrase.boot import FixedRephrases
 
         policy_name, mode, index = row_spec(row)
         if index >= self.num_rephrases:
             raise ValueError(f"row {row!r} needs rephrase {index}, but base+cover uses K = {self.num_rephrases}")
         policy = _load_policy(self.policies[policy_name], self.flow_steps, self.bf16)
         verifier = _load_verifier(self.verifier) if mode in ("cover", "gaussian") else None
+        source, k = self._source(row, instruction)
+        options = {"num_rephrases": k, "rephrase_index": index, **ROW_OPTIONS.get(row, {})}
+        cfg = VerifyConfig(mode=mode, num_samples=self.num_samples, seed=seed, context_threads=1, **options)
+        return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
+
+    def _source(self, row: str, instruction: str) -> tuple[Any | None, int]:
+        """(rephrase source, K) of `row` for `instruction`; None: VerifiedPolicy boots the offline rephraser."""
+        from cover.rephrase.boot import FixedRephrases
+
+        _, mode, index = row_spec(row)
         source = None
         k = self.num_rephrases
         same_set_as_cover = mode in ("cover", "oracle") or index >= 0  # the diagnostic rows use cover's rephrases
@@ -164,24 +173,40 @@ class CoverAgents:
             if row == "base+cover_template":  # the readings of base+cover's own set too
                 inner = source if source is not None else OfflineRephrases()
             source = TemplateRephrases(inner=inner)
-        options = {"num_rephrases": k, "rephrase_index": index, **ROW_OPTIONS.get(row, {})}
-        cfg = VerifyConfig(mode=mode, num_samples=self.num_samples, seed=seed, context_threads=1, **options)
-        return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
+        return source, k
 
+    def _generated_texts(self, instructions: list[str]) -> set[str]:
+        """Every rephrase set the rows boot from these instructions (`VerifiedPolicy._boot` asks its source for K
+        of them; none depends on the image or the episode), the instructions included."""
+        from cover.rephrase.boot import OfflineRephrases
+
+        texts: set[str] = set()
+        for ins in instructions:
+            for row in ROW_SPECS:
+                source, k = self._source(row, ins)
+                k = ROW_OPTIONS.get(row, {}).get("num_rephrases", k)
+                if row_spec(row)[1] in ("base", "gaussian") or k <= 1:
+                    continue  # boots no rephrases
+                texts.update((source or OfflineRephrases()).rephrase_set(ins, k))
+        return texts
 
     def warm(self, instructions: list[str]) -> None:
-        """Load the checkpoints and fill their text-feature caches with every instruction and paper rephrase the
-        rows may use, in one fixed order: features then never depend on which cells a worker happened to run
-        first (the frozen towers' output moves in the last bits with the batch it is computed in)."""
+        """Load the checkpoints and fill their text-feature caches with every instruction and rephrase the rows
+        may use, in one fixed order: features then never depend on which cells a worker happened to run first
+        (the frozen towers' output moves in the last bits with the batch it is computed in). First the
+        instructions with their paper and random rephrases, then, in a second batch, what the offline rephraser
+        and the template readings generate from them (so the first batch, and every row it serves, is the same
+        whatever generated rephrases the run adds)."""
         texts = set(instructions)
         for ins in instructions:
             texts.update(self.fixed_rephrases.get(ins, []))
             if ins in self.random_rephrase:
                 texts.add(self.random_rephrase[ins])
-        ordered = sorted(texts)
-        for path in self.policies.values():
-            _load_policy(path).text.features(ordered)
-        _load_verifier(self.verifier).cache_texts(ordered)
+        batches = [sorted(texts), sorted(self._generated_texts(instructions) - texts)]
+        for ordered in (b for b in batches if b):
+            for path in self.policies.values():
+                _load_policy(path).text.features(ordered)
+            _load_verifier(self.verifier).cache_texts(ordered)
 
 
 # Per-process caches: a worker builds many agents over the same two policies and one verifier.
