@@ -408,6 +408,20 @@ def test_closed_loop_cli_defaults_to_the_tasks_the_demo_ran(tmp_path):
     assert demo_tasks(tmp_path / "nothing") == ID_TASKS + OOD_TASKS
 
 
+def test_closed_loop_cli_finds_the_simpler_assets_the_demo_ran_with(tmp_path):
+    """--simpler-assets, else $MS_ASSET_DIR, else the demo's own root: `cover eval closed-loop --artifacts DIR`
+    on a SIMPLER demo needs no environment variable."""
+    import json
+
+    from cover.eval.cli import simpler_asset_root
+
+    (tmp_path / "demo_config.json").write_text(json.dumps({"simpler_assets": "/data/demo_root"}))
+    assert simpler_asset_root("", tmp_path, {}) == "/data/demo_root"
+    assert simpler_asset_root("", tmp_path, {"MS_ASSET_DIR": "/data/env_root"}) == "/data/env_root"
+    assert simpler_asset_root("/data/flag", tmp_path, {"MS_ASSET_DIR": "/data/env_root"}) == "/data/flag"
+    assert simpler_asset_root("", tmp_path / "no_demo", {}) is None
+
+
 @pytest.mark.parametrize(
     "success, target, closes, grasps, expected",
     [

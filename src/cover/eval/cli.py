@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,6 +57,8 @@ class ClosedLoopArgs:
     policy: str = ""  # a base-policy folder to deploy instead of the manifest's (same verifier, layouts and seeds)
     flow_steps: int = 0  # Euler steps every policy samples with (0 = each checkpoint's own; fewer = faster)
     bf16: bool = False  # every policy samples under bf16 autocast (faster at large batches; see benchmarks/policy_precision.py)
+    # ManiSkill asset root for simpler/ tasks; "" = $MS_ASSET_DIR if set, else the root the demo ran with
+    simpler_assets: str = ""
     # paired differences to report beside every row minus base: "A:B" = row A minus row B, e.g. base+cover_boot:base+cover
     compare: tuple[str, ...] = ()
 
@@ -73,15 +77,22 @@ def parse_comparisons(specs: tuple[str, ...], rows: tuple[str, ...]) -> tuple[tu
     return tuple(out)
 
 
+def _demo_config(artifacts: str | Path) -> dict:
+    path = Path(artifacts) / "demo_config.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
 def demo_tasks(artifacts: str | Path) -> tuple[str, ...]:
     """The closed-loop tasks the demo in `artifacts` was run on (a SIMPLER demo's are `simpler/...`), or the
     embedded suite's seven when its demo_config.json names none."""
-    path = Path(artifacts) / "demo_config.json"
-    if path.is_file():
-        tasks = json.loads(path.read_text()).get("closed_loop", {}).get("tasks")
-        if tasks:
-            return tuple(str(t) for t in tasks)
-    return ID_TASKS + OOD_TASKS
+    tasks = _demo_config(artifacts).get("closed_loop", {}).get("tasks")
+    return tuple(str(t) for t in tasks) if tasks else ID_TASKS + OOD_TASKS
+
+
+def simpler_asset_root(flag: str, artifacts: str | Path, environ: Mapping[str, str]) -> str | None:
+    """Where SIMPLER tasks read their assets: `--simpler-assets`, else $MS_ASSET_DIR, else the root the demo in
+    `artifacts` ran with (its demo_config.json); None when none is known (ManiSkill's default then)."""
+    return flag or environ.get("MS_ASSET_DIR") or _demo_config(artifacts).get("simpler_assets") or None
 
 
 def closed_loop(argv: list[str]) -> None:
@@ -100,6 +111,10 @@ def closed_loop(argv: list[str]) -> None:
 
         total *= max(len(v) for v in load_instruction_file(args.instructions).values())
     manifest = load_manifest(args.artifacts)
+    if any(t.startswith("simpler/") for t in cfg.tasks):
+        from cover.sim.simpler.env import use_asset_root
+
+        use_asset_root(simpler_asset_root(args.simpler_assets, args.artifacts, os.environ))  # before the workers start
     if args.verifier:
         from cover.verifier import CheckpointError, read_checkpoint_meta
 
