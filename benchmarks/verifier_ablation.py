@@ -101,6 +101,9 @@ def main() -> None:
     ap.add_argument("--extra-data", nargs="*", default=[], metavar="LEROBOT_ROOT",
                     help="more training-mix datasets (e.g. policy-driven, expert-labelled: cover data generate "
                          "--driver) added to the demo's training windows before the split")
+    ap.add_argument("--batch-size", type=int, default=0,
+                    help="every row: pairs per step instead of the row's own (the paper's batch axis, e.g. 1024 for "
+                         "the tower row on --extra-data); 0 = the row's")
     ap.add_argument("--history-dropout", type=float, default=0.0,
                     help="every row: share of training pairs whose action history is masked (TrainConfig.history_dropout)")
     ap.add_argument("--proprio", action="store_true",
@@ -150,6 +153,8 @@ def main() -> None:
             raise SystemExit(f"row {name} needs the demo's pretrained tower; {args.demo} has none (tower_preset '')")
         if args.rephrased is not None:
             settings["rephrased"] = args.rephrased
+        if args.batch_size:
+            settings["batch_size"] = args.batch_size
         settings["history_dropout"] = args.history_dropout
         settings["proprio"] = args.proprio
         if args.set_negatives and settings["negatives"].total:
