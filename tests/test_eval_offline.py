@@ -115,3 +115,61 @@ def test_perfect_verifier_closes_the_gap_and_wins_same_scene_pools():
     assert abs(bad["candidates"]["gap_closure"][16]) < 0.35
     # a random verifier beats 5 same-scene negatives about 1 time in 6
     assert bad["same_scene"]["top1"] < 0.4
+
+
+class _DirectionVerifier:
+    """Actions embed as the direction of their summed Δ (2-D); the context is the direction the instruction names
+    ("a" → +x, "b" → +y), or always +x when `reads` is False (a verifier blind to the instruction). Records the
+    history masks it was given."""
+
+    def __init__(self, reads: bool):
+        self.reads, self.history_masks = reads, []
+
+    def encode_context(self, images, instructions):
+        if not self.reads:
+            return torch.tensor([[1.0, 0.0]]).repeat(len(instructions), 1)
+        return torch.tensor([[1.0, 0.0] if "a" in s.split() else [0.0, 1.0] for s in instructions])
+
+    def encode_actions(self, hist, chunks, hmask, cmask):
+        self.history_masks.append(hmask.clone())
+        return F.normalize(chunks.sum(1), dim=-1)
+
+    def score(self, context, actions):
+        return (context[:, None, :] * actions).sum(-1)
+
+
+def test_instruction_following_is_one_for_a_verifier_that_reads_the_instruction_and_one_half_for_a_blind_one():
+    """Hand case: true chunks head +x (object a), counterfactual 0 heads +y (object b), except window 3, whose
+    counterfactual is missing; named = "put a on plate", swapped = "put b on plate"."""
+    from cover.eval.offline import instruction_following
+
+    n, t = 4, 3
+    chunks = np.zeros((n, t, 2), np.float32)
+    chunks[..., 0] = 0.01
+    cf = np.zeros((n, 2, t, 2), np.float32)
+    cf[:, 0, :, 1] = 0.01
+    cf[:, 1, :, 0] = -0.01
+    data = WindowDataset(
+        images=np.zeros((n, 4, 4, 3), np.uint8), states=np.zeros((n, 3), np.float32),
+        histories=np.ones((n, 2, 2), np.float32), history_mask=np.ones((n, 2), bool),
+        chunks=chunks, chunk_mask=np.ones((n, t), bool), task_index=np.zeros(n, np.int64),
+        episode=np.arange(n), timestep=np.zeros(n, np.int64), tasks=["put a on plate"],
+        counterfactuals=cf, counterfactual_mask=np.array([[1, 1], [1, 1], [1, 1], [0, 1]], bool),
+    )  # fmt: skip
+    named, swapped = ["put a on plate"] * n, ["put b on plate"] * n
+    reader = _DirectionVerifier(reads=True)
+    assert instruction_following(reader, data, named, swapped) == {"windows": 3, "named": 1.0, "swapped": 1.0,
+                                                                   "following": 1.0}
+    blind = _DirectionVerifier(reads=False)
+    assert instruction_following(blind, data, named, swapped) == {"windows": 3, "named": 1.0, "swapped": 0.0,
+                                                                  "following": 0.5}
+    assert all(m.all() for m in blind.history_masks)
+    blind.history_masks.clear()
+    instruction_following(blind, data, named, swapped, history=False)
+    assert blind.history_masks and not any(m.any() for m in blind.history_masks)
+    # counterfactual 1 heads -x: under "a" the true chunk wins, under "b" neither direction is named (a tie: a miss)
+    assert instruction_following(reader, data, named, swapped, counterfactual=1)["swapped"] == 0.0
+    with pytest.raises(ValueError, match="one instruction per window"):
+        instruction_following(reader, data, named[:2], swapped)
+    with pytest.raises(ValueError, match="scene-labels"):
+        instruction_following(reader, _data(2, 2), ["x"] * 4, ["y"] * 4)

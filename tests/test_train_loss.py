@@ -209,6 +209,39 @@ def test_info_nce_extra_negatives_shape_errors_name_the_problem():
         info_nce(ctx, act, 5.0, extra_actions=torch.zeros(4, 2, 5, dtype=torch.float64), extra_mask=torch.ones(4, 3, dtype=torch.bool))
 
 
+def _naive_info_nce_context_extra(ctx, act, scale, extra_ctx, keep, same) -> float:
+    """Loops: row i's a->f denominator holds the batch's contexts and the kept extra contexts of row i only."""
+    b = len(ctx)
+    total = 0.0
+    for i in range(b):
+        s_ii = scale * float(ctx[i] @ act[i])
+        den_fa = sum(math.exp(scale * float(ctx[i] @ act[j])) for j in range(b) if j == i or not same[i][j])
+        den_af = sum(math.exp(scale * float(ctx[j] @ act[i])) for j in range(b) if j == i or not same[j][i])
+        den_af += sum(math.exp(scale * float(extra_ctx[i][n] @ act[i])) for n in range(len(extra_ctx[i])) if keep[i][n])
+        total += -(s_ii - math.log(den_fa)) - (s_ii - math.log(den_af))
+    return total / (2 * b)
+
+
+def test_info_nce_extra_contexts_match_the_enlarged_action_to_context_denominator():
+    """Context negatives (the row's image under an instruction naming another object) join only the a->f
+    denominator of their own row; masked slots leave it; the error names the argument."""
+    ctx, act = _embeddings(b=5, d=4, seed=4)
+    g = torch.Generator().manual_seed(11)
+    extra = F.normalize(torch.randn(5, 2, 4, generator=g, dtype=torch.float64), dim=-1)
+    keep = torch.tensor([[1, 1], [0, 1], [1, 0], [0, 0], [1, 1]], dtype=torch.bool)
+    window_ids = torch.tensor([0, 1, 1, 2, 3])
+    same = (window_ids[:, None] == window_ids[None, :]).tolist()
+    got = info_nce(ctx, act, 6.0, window_ids=window_ids, extra_contexts=extra, extra_context_mask=keep).item()
+    assert got == pytest.approx(_naive_info_nce_context_extra(ctx, act, 6.0, extra, keep.tolist(), same), rel=1e-10)
+    none = info_nce(ctx, act, 6.0, window_ids=window_ids, extra_contexts=extra,
+                    extra_context_mask=torch.zeros(5, 2, dtype=torch.bool))
+    assert none.item() == pytest.approx(info_nce(ctx, act, 6.0, window_ids=window_ids).item(), rel=1e-12)
+    with pytest.raises(ValueError, match="extra_contexts must be"):
+        info_nce(ctx, act, 5.0, extra_contexts=torch.zeros(3, 2, 4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="extra_context_mask must be"):
+        info_nce(ctx, act, 5.0, extra_contexts=extra, extra_context_mask=torch.ones(5, 3, dtype=torch.bool))
+
+
 def test_near_duplicates_flags_exactly_the_close_chunks():
     from cover.loss import near_duplicates
 

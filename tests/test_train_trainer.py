@@ -353,3 +353,68 @@ def test_ranking_term_reaches_the_loss_with_the_rows_distances(tmp_path, tiny_sp
     seen.clear()
     train_verifier(_cfg(tmp_path, negatives=NegativesConfig(policy=2)), train, val, None, tmp_path / "out0", policy_samples=policy)
     assert not seen  # rank_weight 0: InfoNCE only
+
+
+def _with_scenes(data, scenes: list[tuple[str, ...]], templates: list[str]):
+    """A copy of `data` whose templates are `templates` and whose window i holds the objects scenes[i % len]."""
+    from cover.sim.objects import OBJECTS
+
+    names = list(OBJECTS)
+    out = data.subset(np.arange(len(data)))
+    out.tasks = list(templates)
+    out.task_index = np.arange(len(out)) % len(templates)
+    objects = np.zeros((len(out), len(names) + 1, 6), np.float32)
+    for i in range(len(out)):
+        for name in scenes[i % len(scenes)]:
+            objects[i, names.index(name), 0] = 1.0
+    out.objects = objects
+    return out
+
+
+def test_swapped_instructions_name_another_graspable_object_of_the_scene():
+    """Hand cases: the other graspable object with the same receiver; none when the scene holds no other
+    graspable object (the plate and towel are receivers) or the template names no pair."""
+    from cover.data.synthetic import make_synthetic, preset
+    from cover.training.negatives import swapped_instructions
+
+    base = make_synthetic(preset("tiny")).subset(np.arange(3))
+    data = _with_scenes(base, [("carrot", "zucchini", "plate"), ("carrot", "plate", "towel"), ("carrot", "plate")],
+                        ["put carrot on plate", "put carrot on plate", "move to the red block"])
+    assert swapped_instructions(data) == ["put zucchini on plate", None, None]
+    three = _with_scenes(base, [("eggplant", "carrot", "coke_can", "yellow_basket")], ["put eggplant into yellow basket"])
+    picks = {s for seed in range(20) for s in swapped_instructions(three, seed)}
+    assert picks == {"put carrot into yellow basket", "put coke can into yellow basket"}
+    base.objects = None
+    with pytest.raises(ValueError, match="scene-labels"):
+        swapped_instructions(base)
+
+
+def test_swapped_instruction_contexts_reach_the_action_to_context_denominator(tmp_path, tiny_split, monkeypatch):
+    """NegativesConfig(instruction=1): every InfoNCE call gets one extra context per row, masked exactly where the
+    row's scene holds no other graspable object, as one pass and through GradCache micro-batches."""
+    from cover.training import trainer as trainer_module
+    from cover.training.negatives import NegativesConfig
+
+    train, val = tiny_split
+    templates = ["put carrot on plate", "put eggplant on plate", "put spoon on towel"]
+    scenes = [("carrot", "zucchini", "plate"), ("eggplant", "plate"), ("spoon", "carrot", "towel")]
+    train, val = _with_scenes(train, scenes, templates), _with_scenes(val, scenes, templates)
+    seen = []
+    real = trainer_module.info_nce
+
+    def spy(context, actions, scale, **kw):
+        seen.append((context, kw.get("window_ids"), kw.get("extra_contexts"), kw.get("extra_context_mask")))
+        return real(context, actions, scale, **kw)
+
+    monkeypatch.setattr(trainer_module, "info_nce", spy)
+    has_other = np.array([True, False, True])[np.arange(len(train)) % 3]
+    for name, micro in (("one_pass", 0), ("gradcache", 4)):
+        seen.clear()
+        cfg = _cfg(tmp_path, negatives=NegativesConfig(instruction=1), micro_batch_size=micro)
+        train_verifier(cfg, train, val, None, tmp_path / name)
+        assert seen, name
+        for context, ids, extra, mask in seen:
+            assert extra.shape == (context.shape[0], 1, context.shape[1])
+            assert mask[:, 0].tolist() == has_other[ids.numpy()].tolist()
+            # another object named: another context than the row's own
+            assert (extra[:, 0] - context).abs().amax(1)[mask[:, 0]].min() > 1e-4

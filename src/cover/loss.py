@@ -101,10 +101,10 @@ def _check(context: torch.Tensor, actions: torch.Tensor) -> None:
         )
 
 
-def _check_extra(extra: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+def _check_extra(extra: torch.Tensor, context: torch.Tensor, name: str = "extra_actions") -> torch.Tensor:
     if extra.ndim != 3 or extra.shape[0] != context.shape[0] or extra.shape[2] != context.shape[1]:
         raise ValueError(
-            f"extra_actions must be (B, N, D) = ({context.shape[0]}, N, {context.shape[1]}), got {tuple(extra.shape)}"
+            f"{name} must be (B, N, D) = ({context.shape[0]}, N, {context.shape[1]}), got {tuple(extra.shape)}"
         )
     return extra
 
@@ -141,6 +141,8 @@ def info_nce(
     window_ids: torch.Tensor | None = None,
     extra_actions: torch.Tensor | None = None,
     extra_mask: torch.Tensor | None = None,
+    extra_contexts: torch.Tensor | None = None,
+    extra_context_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Bidirectional InfoNCE of paper Alg. 1 (lines 11-14): mean over rows of (L^{f->a} + L^{a->f}) / 2.
 
@@ -155,7 +157,13 @@ def info_nce(
     f->a denominator beside the in-batch columns; extra_mask: (B, N) bool, False for slots that are not negatives
     (padding, or near-duplicates of the true chunk, `near_duplicates`). In-batch negatives come from other scenes,
     so the paper's loss never has to separate the right chunk from a plausible wrong one in the same scene; these
-    do. The a->f direction is unchanged (an extra chunk has no context of its own).
+    do. The a->f direction is unchanged by them (an extra chunk has no context of its own).
+
+    extra_contexts: (B, N', D) row-specific context negatives — row i's own image under an instruction naming
+    another object of its scene (`cover.training.negatives.swapped_instructions`) — appended to row i's a->f
+    denominator; extra_context_mask: (B, N') bool, False for slots that are not negatives. In-batch contexts
+    differ in image and instruction at once, so the a->f loss can be met from the image alone; these differ only
+    in the object the instruction names, so the text has to decide.
     """
     _check(context, actions)
     rank, _ = _world()
@@ -177,6 +185,15 @@ def info_nce(
                 raise ValueError(f"extra_mask must be (B, N) = {tuple(extra.shape)}, got {tuple(extra_mask.shape)}")
             extra = extra.masked_fill(~extra_mask.to(device=extra.device, dtype=torch.bool), float("-inf"))
         logits_fa = torch.cat([logits_fa, extra], dim=1)  # (B, G + N); the target column index is unchanged
+    if extra_contexts is not None:
+        extra = logit_scale * torch.einsum("bd,bnd->bn", _wide(actions), _wide(_check_extra(extra_contexts, actions, "extra_contexts")))
+        if extra_context_mask is not None:
+            if extra_context_mask.shape != extra.shape:
+                raise ValueError(
+                    f"extra_context_mask must be (B, N) = {tuple(extra.shape)}, got {tuple(extra_context_mask.shape)}"
+                )
+            extra = extra.masked_fill(~extra_context_mask.to(device=extra.device, dtype=torch.bool), float("-inf"))
+        logits_af = torch.cat([logits_af, extra], dim=1)  # (B, G + N')
     targets = torch.arange(batch, device=context.device) + offset
     return (F.cross_entropy(logits_fa, targets) + F.cross_entropy(logits_af, targets)) / 2
 

@@ -9,6 +9,9 @@ held-out phrasings where given), computes:
                    oracle (best of n) beside it, and the gap closure G = (RMSE_1 - RMSE_sel) / (RMSE_1 - RMSE_oracle);
   same-scene top-1 the true chunk against wrong chunks of the SAME scene (counterfactual, time-shifted, policy
                    samples): what test-time selection among one scene's candidates needs (§3.3).
+  instruction following (`instruction_following`) whether the choice between the true chunk and the expert's
+                   chunk toward another object follows the instruction: the swap test behind CoVer's rephrase
+                   choice (§3.3 picks the rephrase whose candidates score best against the user's instruction).
 """
 
 from __future__ import annotations
@@ -190,6 +193,57 @@ def same_scene_retrieval(
         cols = bank.kind == k
         v = valid[:, cols]
         out["pairwise"][KINDS[int(k)]] = float((~beaten[:, cols])[v].mean()) if v.any() else float("nan")
+    return out
+
+
+@torch.no_grad()
+def instruction_following(
+    verifier: VerifierLike,
+    data: WindowDataset,
+    named: Sequence[str],
+    swapped: Sequence[str],
+    counterfactual: int = 0,
+    history: bool = True,
+    batch_size: int = 64,
+) -> dict[str, Any]:
+    """Does the verifier's choice between a window's true chunk and its counterfactual chunk `counterfactual` (the
+    expert's chunk from the same state toward another object) follow the instruction?
+
+    Over the windows where that counterfactual exists: "named", the share where the true chunk scores above it
+    under `named[i]` (the instruction naming the window's own target); "swapped", the share where the
+    counterfactual scores above the true chunk under `swapped[i]` (the instruction naming the counterfactual's
+    object); "following", their mean: 1.0 for a verifier that goes where the instruction says, 0.5 for one that
+    ignores it (whatever it prefers). Both chunks are scored with the window's own history, or with it masked
+    (`history=False`: the first decision of an episode has none). Ties count as misses."""
+    if data.counterfactuals is None or data.counterfactual_mask is None:
+        raise ValueError("instruction_following needs windows with counterfactual chunks (scene labels); this "
+                         "dataset has none: generate it with `cover data generate --scene-labels`")
+    if not 0 <= counterfactual < data.counterfactuals.shape[1]:
+        raise ValueError(f"counterfactual must be in [0, {data.counterfactuals.shape[1]}), got {counterfactual}")
+    if len(named) != len(data) or len(swapped) != len(data):
+        raise ValueError(f"named and swapped need one instruction per window ({len(data)}), got {len(named)} and "
+                         f"{len(swapped)}")
+    keep = np.flatnonzero(data.counterfactual_mask[:, counterfactual])
+    wins = {"named": [], "swapped": []}
+    for sl in _batches(len(keep), batch_size):
+        idx = keep[sl]
+        images = torch.from_numpy(data.images[idx])
+        hist = torch.from_numpy(data.histories[idx])
+        hmask = torch.from_numpy(data.history_mask[idx])
+        if not history:
+            hmask = torch.zeros_like(hmask)
+        cmask = torch.from_numpy(data.chunk_mask[idx])
+        true = verifier.encode_actions(hist, torch.from_numpy(data.chunks[idx]), hmask, cmask)
+        other = verifier.encode_actions(hist, torch.from_numpy(data.counterfactuals[idx, counterfactual]), hmask, cmask)
+        for key, texts, want_true in (("named", named, True), ("swapped", swapped, False)):
+            ctx = encode_context_at(verifier, images, [texts[i] for i in idx], data.states[idx])
+            s_true = verifier.score(ctx, true[:, None]).squeeze(1).numpy()
+            s_other = verifier.score(ctx, other[:, None]).squeeze(1).numpy()
+            wins[key].append(s_true > s_other if want_true else s_other > s_true)
+    out: dict[str, Any] = {"windows": int(len(keep))}
+    for key, parts in wins.items():
+        out[key] = float(np.concatenate(parts).mean()) if len(keep) else float("nan")
+    out["following"] = (out["named"] + out["swapped"]) / 2
     return out
 
 

@@ -52,11 +52,16 @@ class NegativesConfig:
     rank_weight: float = 0.0  # weight of the listwise same-scene ranking term (0 = InfoNCE only)
     rank_temperature: float = 0.2  # target weight of a slot ∝ exp(-distance / rank_temperature)
     rank_true: bool = True  # the true chunk is in the ranked list (False: the slots are ranked among themselves)
+    # 1: a context negative per row — its own image under the template naming another graspable object of its
+    # scene (`swapped_instructions`), in the a->f denominator, so the instruction and not the image decides
+    instruction: int = 0
 
     def __post_init__(self) -> None:
         for name in ("counterfactual", "time_shift", "policy"):
             if getattr(self, name) < 0:
                 raise ValueError(f"NegativesConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.instruction not in (0, 1):
+            raise ValueError(f"NegativesConfig.instruction is 0 or 1 (one swapped-instruction context), got {self.instruction}")
         if self.min_shift < 1 or self.duplicate_threshold < 0:
             raise ValueError("NegativesConfig needs min_shift >= 1 and duplicate_threshold >= 0")
         if self.rank_weight < 0 or self.rank_temperature <= 0:
@@ -225,3 +230,39 @@ def sample_policy_chunks(
         if progress is not None:
             progress(len(rows))
     return out
+
+
+def swapped_instructions(data: WindowDataset, seed: int = 0) -> list[str | None]:
+    """Per window, the training template naming another graspable object of its scene with the same receiver
+    ("put carrot on plate" in a scene that also holds the zucchini -> "put zucchini on plate"): a seeded choice
+    among the scene's graspable objects other than the template's target (from the privileged scene label,
+    `WindowDataset.objects`). None where the template names no known pair or the scene holds no other graspable
+    object. `NegativesConfig.instruction`'s context negatives: the same image, another object named."""
+    if data.objects is None:
+        raise ValueError("swapped instructions read which objects each scene holds from the scene labels; this "
+                         "dataset has none: generate it with `cover data generate --scene-labels`")
+    from cover.rephrase.bank import SceneRephraser
+    from cover.sim.objects import OBJECTS
+    from cover.sim.tasks import instruction_for
+
+    names = list(OBJECTS)
+    if data.objects.shape[1] != len(names) + 1:
+        raise ValueError(f"scene labels have {data.objects.shape[1]} rows, the catalogue {len(names)} objects + the "
+                         "gripper: the dataset was made with another object catalogue")
+    graspable = np.array([OBJECTS[n].kind == "object" for n in names])
+    rephraser = SceneRephraser()
+    pairs: dict[int, tuple[str, str] | None] = {}
+    for t, text in enumerate(data.tasks):
+        try:
+            pairs[t] = rephraser.parse(text)
+        except ValueError:
+            pairs[t] = None
+    rng = np.random.default_rng(seed)
+    out: list[str | None] = []
+    present = (data.objects[:, : len(names), 0] > 0.5) & graspable
+    for i, t in enumerate(data.task_index):
+        pair = pairs[int(t)]
+        others = [] if pair is None else [names[j] for j in np.flatnonzero(present[i]) if names[j] not in pair]
+        out.append(None if not others else instruction_for(others[int(rng.integers(len(others)))], pair[1]))
+    return out
+

@@ -41,7 +41,7 @@ from cover.training import distributed
 from cover.training.config import TrainConfig
 from cover.training.gradcache import grad_cache_step
 from cover.training.inputs import ActionTensors, ContextSource
-from cover.training.negatives import NegativeBank, build_negative_bank
+from cover.training.negatives import NegativeBank, build_negative_bank, swapped_instructions
 from cover.training.validate import heldout_top1
 from cover.types import ActionSpec
 from cover.verifier import Verifier, VerifierHead, checkpoint_meta, checkpoint_tensors, write_checkpoint
@@ -312,6 +312,10 @@ class _Run:
     negatives: NegativeTensors | None = None
     image_dim: int = 0  # the head's image-token width: the backbone's, or the privileged tokens'
     privileged: bool = False  # image tokens are object labels (a diagnostic head, never checkpointed for resume)
+    # NegativesConfig.instruction: per training window, the instruction naming another object of its scene (its
+    # own template where there is none) and whether it is a negative (`swapped_instructions`)
+    swapped: list[str] | None = None
+    swapped_valid: torch.Tensor | None = None
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
         cfg = self.cfg
@@ -321,8 +325,17 @@ class _Run:
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
     def embed(self, head: VerifierHead, pair_index: np.ndarray) -> tuple[torch.Tensor, ...]:
-        """Pairs (b,) -> (context (b, D), actions (b, D)[, extra negatives (b, Q, D)]) float32; grad follows the
-        ambient grad mode."""
+        """Pairs (b,) -> (context (b, D), actions (b, D)[, extra negatives (b, Q, D)][, swapped-instruction
+        contexts (b, 1, D)]) float32; grad follows the ambient grad mode."""
+        parts = self._embed(head, pair_index)
+        if self.swapped is None:
+            return parts
+        windows = self.pairs.window[pair_index]
+        with self.autocast():
+            swapped = head.fuse(*self.train_source.context(windows, [self.swapped[w] for w in windows]))
+        return (*parts, swapped.float()[:, None])
+
+    def _embed(self, head: VerifierHead, pair_index: np.ndarray) -> tuple[torch.Tensor, ...]:
         windows = self.pairs.window[pair_index]
         texts = [self.pairs.texts[t] for t in self.pairs.text[pair_index]]
         rows = torch.from_numpy(windows).to(self.device)
@@ -356,17 +369,22 @@ class _Run:
         size = cfg.micro_batch_size if 0 < cfg.micro_batch_size < len(local) else len(local)
         micro = [local[i : i + size] for i in range(0, len(local), size)]
 
-        extra_mask = distance = rankable = None
+        extra_mask = distance = rankable = context_mask = None
         neg_cfg = cfg.negatives
         if self.negatives is not None:
             extra_mask = self.negatives.valid[window_ids]
             distance, rankable = self.negatives.distance[window_ids], self.negatives.rankable[window_ids]
+        if self.swapped_valid is not None:
+            context_mask = self.swapped_valid[window_ids][:, None]
 
-        def loss_fn(context: torch.Tensor, actions: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        def loss_fn(context: torch.Tensor, actions: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
+            extra = rest[0] if self.negatives is not None else None
+            swapped = rest[-1] if self.swapped is not None else None
             scale = member.head.logit_scale()
             if member.logit_bias is not None:
                 return sigmoid_loss(context, actions, scale, member.logit_bias, window_ids=window_ids)
-            loss = info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra, extra_mask=extra_mask)
+            loss = info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra, extra_mask=extra_mask,
+                            extra_contexts=swapped, extra_context_mask=context_mask)
             if extra is not None and neg_cfg.rank_weight > 0:
                 loss = loss + neg_cfg.rank_weight * same_scene_ranking(
                     context, actions, extra, scale, distance, rankable, neg_cfg.rank_temperature,
@@ -571,6 +589,15 @@ def train_verifier(
         pairs = rephrase_pairs(train, bank, cfg.max_rephrases)
         val_texts = [] if val is None else [val.instruction(i) for i in range(len(val))]
         texts = list(dict.fromkeys(pairs.texts + val_texts))
+        swapped = swapped_valid = None
+        if cfg.negatives.instruction:
+            if cfg.loss != "info_nce":
+                raise ValueError(f"NegativesConfig.instruction adds contexts to InfoNCE's denominator; loss {cfg.loss!r} has none")
+            named = swapped_instructions(train, cfg.negatives.seed)
+            swapped = [s if s is not None else train.instruction(i) for i, s in enumerate(named)]
+            swapped_valid = torch.tensor([s is not None for s in named], device=device)
+            texts = list(dict.fromkeys(texts + [s for s in named if s is not None]))
+            log.info("swapped-instruction contexts: %d of %d windows", int(swapped_valid.sum()), len(named))
         train_cache = val_cache = None
         if image_tokens is not None and cfg.mode != "cached":
             raise ValueError(f"privileged image tokens replace cached features; use mode='cached', not {cfg.mode!r}")
@@ -598,6 +625,8 @@ def train_verifier(
             None if negatives is None else NegativeTensors.of(negatives, device),
             backbone.image_dim if image_tokens is None else int(image_tokens[0].tokens.shape[-1]),
             image_tokens is not None,
+            swapped,
+            swapped_valid,
         )  # fmt: skip
         log.info(
             "training on %d pairs (%d windows x rephrases), %d process(es)",
