@@ -154,8 +154,9 @@ class CoverAgents:
         cfg = VerifyConfig(mode=mode, num_samples=self.num_samples, seed=seed, context_threads=1, **options)
         return VerifiedPolicy(policy, verifier, cfg, rephrase_source=source)
 
-    def _source(self, row: str, instruction: str) -> tuple[Any | None, int]:
-        """(rephrase source, K) of `row` for `instruction`; None: VerifiedPolicy boots the offline rephraser."""
+    def _source(self, row: str, instruction: str, offline: Any | None = None) -> tuple[Any | None, int]:
+        """(rephrase source, K) of `row` for `instruction`; None: VerifiedPolicy boots the offline rephraser.
+        `offline`: the offline source the template readings wrap (default: a new `OfflineRephrases`)."""
         from cover.rephrase.boot import FixedRephrases
 
         _, mode, index = row_spec(row)
@@ -171,7 +172,7 @@ class CoverAgents:
 
             inner = None  # base+template: the instruction's own reading only
             if row == "base+cover_template":  # the readings of base+cover's own set too
-                inner = source if source is not None else OfflineRephrases()
+                inner = source if source is not None else offline or OfflineRephrases()
             source = TemplateRephrases(inner=inner)
         return source, k
 
@@ -180,14 +181,15 @@ class CoverAgents:
         of them; none depends on the image or the episode), the instructions included."""
         from cover.rephrase.boot import OfflineRephrases
 
+        offline = _OnceEach(OfflineRephrases())  # the rows share one offline set per (instruction, K)
         texts: set[str] = set()
         for ins in instructions:
             for row in ROW_SPECS:
-                source, k = self._source(row, ins)
+                source, k = self._source(row, ins, offline)
                 k = ROW_OPTIONS.get(row, {}).get("num_rephrases", k)
                 if row_spec(row)[1] in ("base", "gaussian") or k <= 1:
                     continue  # boots no rephrases
-                texts.update((source or OfflineRephrases()).rephrase_set(ins, k))
+                texts.update((source or offline).rephrase_set(ins, k))
         return texts
 
     def warm(self, instructions: list[str]) -> None:
@@ -207,6 +209,18 @@ class CoverAgents:
             for path in self.policies.values():
                 _load_policy(path).text.features(ordered)
             _load_verifier(self.verifier).cache_texts(ordered)
+
+
+class _OnceEach:
+    """A rephrase source whose set for each (instruction, k) is computed once (its sets ignore the image)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner, self.sets = inner, {}
+
+    def rephrase_set(self, instruction: str, k: int, image: Any = None) -> list[str]:
+        if (instruction, k) not in self.sets:
+            self.sets[instruction, k] = self.inner.rephrase_set(instruction, k, image)
+        return self.sets[instruction, k]
 
 
 # Per-process caches: a worker builds many agents over the same two policies and one verifier.
