@@ -101,6 +101,13 @@ def main() -> None:
     ap.add_argument("--extra-data", nargs="*", default=[], metavar="LEROBOT_ROOT",
                     help="more training-mix datasets (e.g. policy-driven, expert-labelled: cover data generate "
                          "--driver) added to the demo's training windows before the split")
+    ap.add_argument("--train-data", default="", metavar="LEROBOT_ROOT",
+                    help="read the demo's training windows again from this dataset: the same episodes regenerated "
+                         "(cover data generate with the demo's seed and perturbation) with labels the demo's copy "
+                         "lacks, e.g. which task each counterfactual chunk is for (--mirror); checked to match")
+    ap.add_argument("--mirror", type=float, default=0.0,
+                    help="every row: share of each batch's rows whose mirrored pair joins it (NegativesConfig.mirror: "
+                         "the counterfactual chunk as the positive under the instruction naming its task)")
     ap.add_argument("--batch-size", type=int, default=0,
                     help="every row: pairs per step instead of the row's own (the paper's batch axis, e.g. 1024 for "
                          "the tower row on --extra-data); 0 = the row's")
@@ -131,6 +138,8 @@ def main() -> None:
     demo_cfg = json.loads((Path(args.demo) / "demo_config.json").read_text())
     split_cfg = DemoConfig(verifier_split=demo_cfg.get("verifier_split", "template"), seed=args.seed)
     windows = state.train
+    if args.train_data:
+        windows = same_windows(state.train, args.train_data)
     if args.extra_data:
         from cover.data.lerobot import load_windows
         from cover.data.windows import concat_windows
@@ -143,7 +152,7 @@ def main() -> None:
             known = np.isin(np.asarray(part.tasks)[part.task_index], state.train.tasks)
             print(f"{root}: {len(part)} windows, {int(known.sum())} of templates the demo's bank rephrases")
             extra.append(part.subset(np.flatnonzero(known)))
-        windows = concat_windows([state.train, *extra])
+        windows = concat_windows([windows, *extra])
     train, val = split_for_verifier(split_cfg, windows)  # the demo's own split rule
     policy = load_policy(manifest, "base")
     visited = visited_states(policy, out, args) if args.visited_episodes else None
@@ -159,6 +168,8 @@ def main() -> None:
         settings["proprio"] = args.proprio
         if args.set_negatives and settings["negatives"].total:
             settings["negatives"] = override(settings["negatives"], args.set_negatives)
+        if args.mirror:
+            settings["negatives"] = dataclasses.replace(settings["negatives"], mirror=args.mirror)
         samples = None
         if settings["negatives"].policy:
             samples = policy_samples(policy, train, state.bank, args, settings["rephrased"], out)
@@ -204,6 +215,21 @@ def main() -> None:
         (out / "ablation.json").write_text(json.dumps(results, indent=2))
         print_row(row)
     print_table(results)
+
+
+def same_windows(demo: Any, root: str) -> Any:
+    """The demo's training windows as read from `root`, which must hold the same episodes (same windows, chunks,
+    frames and templates): a regenerated copy that carries more labels."""
+    from cover.data.lerobot import load_windows
+    from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
+
+    again = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
+    same = (len(again) == len(demo) and again.tasks == demo.tasks and np.array_equal(again.chunks, demo.chunks)
+            and np.array_equal(again.task_index, demo.task_index) and np.array_equal(again.images, demo.images))
+    if not same:
+        raise SystemExit(f"--train-data {root} does not hold the demo's training episodes ({len(again)} windows "
+                         f"against {len(demo)}): regenerate it with the demo's seed, episode count and perturbation")
+    return again
 
 
 def visited_states(policy: Any, out: Path, args: argparse.Namespace) -> Any:

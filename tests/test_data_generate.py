@@ -132,6 +132,8 @@ def test_scene_labels_leave_the_rollout_unchanged_and_hold_imagined_chunks():
     assert labelled.counterfactuals.shape == (length, 2, 4, 7)
     assert labelled.counterfactual_mask.tolist() == [[True, False]] * length  # coke can: yes; other receiver: none
     assert np.all(labelled.counterfactuals[:, 1] == 0)
+    names = list(OBJECTS)  # c = 0 is for the coke can onto the plate; c = 1 does not exist
+    assert labelled.counterfactual_objects.tolist() == [[[names.index("coke_can"), names.index("plate")], [-1, -1]]] * length
     # replay the executed actions (recorded states are the ground truth) and imagine independently per frame
     env = TabletopEnv("redbull_on_plate", render_observations=False)
     env.reset(seed=5)
@@ -160,6 +162,26 @@ def test_generated_scene_labels_round_trip_through_lerobot(tmp_path):
     np.testing.assert_array_equal(w.objects[:, -1, 3:6], w.states[:, :3])  # the gripper row is the TCP
     names = list(OBJECTS)
     np.testing.assert_allclose(w.objects[w.episode == 0, names.index("carrot"), 1:3], w.keypoints[w.episode == 0, :2], atol=1e-6)
+    assert w.counterfactual_objects.shape == (len(w), 2, 2) and (w.counterfactual_objects == -1).all()
+    # the training mix: each counterfactual's task is recorded, its target is in the scene, and c = 0 keeps the
+    # receiver the window's own template names
+    from cover.data.lerobot import COUNTERFACTUAL_OBJECTS_KEY
+    from cover.rephrase.bank import SceneRephraser
+    from cover.sim.tasks import instruction_for
+    from cover.training.negatives import counterfactual_instructions
+
+    mix = generate_dataset(tmp_path / "mix", episodes=3, seed=7000, image_size=32)
+    assert read_meta(mix.root).features[COUNTERFACTUAL_OBJECTS_KEY]["dtype"] == "int64"
+    m = load_windows(mix.root, history=6, chunk=4)
+    cf = m.counterfactual_objects
+    assert cf.dtype == np.int64 and (cf[:, 0, 0] >= 0).any()
+    for i in np.flatnonzero(cf[:, 0, 0] >= 0):
+        assert m.objects[i, cf[i, 0, 0], 0] == 1.0 and m.objects[i, cf[i, 0, 1], 0] == 1.0  # present in the scene
+        target, receiver = SceneRephraser().parse(m.instruction(i))
+        assert names[cf[i, 0, 1]] == receiver and names[cf[i, 0, 0]] != target
+    named = counterfactual_instructions(m)
+    i = int(np.flatnonzero(m.counterfactual_mask[:, 0])[0])
+    assert named[i][0] == instruction_for(names[cf[i, 0, 0]], names[cf[i, 0, 1]]) != m.instruction(i)
     without = generate_dataset(tmp_path / "plain", episodes=1, seed=2, image_size=32, split="eval", scene_labels=False)
     assert OBJECTS_KEY not in read_meta(without.root).features
     plain = load_windows(without.root)

@@ -234,7 +234,12 @@ def test_not_a_folder(tmp_path):
 
 def _labelled_episodes(stored_t=3):
     """Episodes with the scene labels: objects (2 objects + gripper) and NC = 2 counterfactuals of `stored_t`."""
-    from cover.data.lerobot import COUNTERFACTUAL_KEY, COUNTERFACTUAL_MASK_KEY, OBJECTS_KEY
+    from cover.data.lerobot import (
+        COUNTERFACTUAL_KEY,
+        COUNTERFACTUAL_MASK_KEY,
+        COUNTERFACTUAL_OBJECTS_KEY,
+        OBJECTS_KEY,
+    )
 
     rng = np.random.default_rng(1)
     eps = _episodes(n=2)
@@ -246,6 +251,9 @@ def _labelled_episodes(stored_t=3):
         cf[:, ~mask] = 0.0
         ep[COUNTERFACTUAL_KEY] = cf.reshape(length, -1)
         ep[COUNTERFACTUAL_MASK_KEY] = np.broadcast_to(mask, (length, 2)).copy()
+        # c = 0: the plate onto the carrot (rows 1, 0); c = 1 (episode 1 only): the carrot onto the plate
+        objs = np.array([1, 0, 0, 1] if i == 1 else [1, 0, -1, -1], np.int64)
+        ep[COUNTERFACTUAL_OBJECTS_KEY] = np.broadcast_to(objs, (length, 4)).copy()
     features = default_features(16, 5, object_names=["carrot", "plate", "gripper"], counterfactual_chunk=stored_t)
     return eps, features
 
@@ -290,8 +298,10 @@ def test_window_dataset_keeps_scene_labels_through_subset_and_save(tmp_path):
         np.testing.assert_array_equal(getattr(sub, name), getattr(w, name)[idx])
     sub.save(tmp_path / "w.npz")
     back = WindowDataset.load(tmp_path / "w.npz")
-    for name in ("objects", "counterfactuals", "counterfactual_mask", "chunks"):
+    for name in ("objects", "counterfactuals", "counterfactual_mask", "counterfactual_objects", "chunks"):
         np.testing.assert_array_equal(getattr(back, name), getattr(sub, name))
+    assert back.counterfactual_objects.dtype == np.int64
+
     assert back.counterfactual_mask.dtype == np.bool_
     # bad shapes are named
     with pytest.raises(ValueError, match="objects must be"):
@@ -302,6 +312,29 @@ def test_window_dataset_keeps_scene_labels_through_subset_and_save(tmp_path):
         WindowDataset(**{**sub._arrays(), "counterfactual_mask": None}, tasks=sub.tasks)
     with pytest.raises(ValueError, match="bool"):
         WindowDataset(**{**sub._arrays(), "counterfactual_mask": sub.counterfactual_mask.astype(np.float32)}, tasks=sub.tasks)
+
+
+def test_counterfactual_objects_read_back_and_older_data_without_them(tmp_path):
+    """Which task each counterfactual is for reads back as (N, NC, 2) int64 rows of the scene label; a dataset
+    written before that feature existed still loads (the field is None); a row outside the scene label is an error."""
+    from cover.data.lerobot import COUNTERFACTUAL_OBJECTS_KEY
+    from cover.data.windows import WindowDataset
+
+    eps, features = _labelled_episodes()
+    w = load_windows(write_dataset(tmp_path / "ds", eps, fps=5, features=features), history=2, chunk=3)
+    first = w.episode == w.episode.min()
+    assert w.counterfactual_objects.shape == (len(w), 2, 2) and w.counterfactual_objects.dtype == np.int64
+    assert (w.counterfactual_objects[first] == [[1, 0], [-1, -1]]).all()
+    assert (w.counterfactual_objects[~first] == [[1, 0], [0, 1]]).all()
+    older = {k: v for k, v in features.items() if k != COUNTERFACTUAL_OBJECTS_KEY}
+    for ep in eps:
+        del ep[COUNTERFACTUAL_OBJECTS_KEY]
+    old = load_windows(write_dataset(tmp_path / "old", eps, fps=5, features=older), history=2, chunk=3)
+    assert old.counterfactuals is not None and old.counterfactual_objects is None
+    bad = w.subset(np.arange(len(w)))
+    bad.counterfactual_objects = np.full_like(w.counterfactual_objects, 2)  # the scene label has rows 0 and 1
+    with pytest.raises(ValueError, match="object row"):
+        WindowDataset(**bad._arrays(), tasks=bad.tasks)
 
 
 def test_a_dataset_with_half_the_counterfactual_features_is_refused(tmp_path):

@@ -418,3 +418,107 @@ def test_swapped_instruction_contexts_reach_the_action_to_context_denominator(tm
             assert mask[:, 0].tolist() == has_other[ids.numpy()].tolist()
             # another object named: another context than the row's own
             assert (extra[:, 0] - context).abs().amax(1)[mask[:, 0]].min() > 1e-4
+
+
+def _with_counterfactuals(data, seed: int = 0):
+    """A copy of `data` in scenes of carrot / zucchini / plate / towel, each window with two counterfactual chunks
+    (random, distinct from its own) for recorded tasks: c = 0 the zucchini onto plate where it exists, c = 1 the
+    carrot onto the towel on every other window only."""
+    from cover.sim.objects import OBJECTS
+
+    names = list(OBJECTS)
+    out = _with_scenes(data, [("carrot", "zucchini", "plate", "towel")], ["put carrot on plate"])
+    rng = np.random.default_rng(seed)
+    n, t, a = out.chunks.shape
+    out.counterfactuals = (rng.normal(size=(n, 2, t, a)) * out.chunk_mask[:, None, :, None]).astype(np.float32)
+    out.counterfactual_mask = np.ones((n, 2), bool)
+    out.counterfactual_mask[1::2, 1] = False
+    objs = np.full((n, 2, 2), -1, np.int64)
+    objs[:, 0] = [names.index("zucchini"), names.index("plate")]
+    objs[0::2, 1] = [names.index("carrot"), names.index("towel")]
+    out.counterfactual_objects = objs
+    out.validate()
+    return out
+
+
+def test_mirror_pairs_name_the_counterfactual_task_and_decode_their_ids():
+    from cover.data.synthetic import make_synthetic, preset
+    from cover.training.negatives import MirrorPairs, counterfactual_instructions
+
+    data = _with_counterfactuals(make_synthetic(preset("tiny")).subset(np.arange(6)))
+    named = counterfactual_instructions(data)
+    assert named[0] == ["put zucchini on plate", "put the carrot on the towel"]
+    assert named[1] == ["put zucchini on plate", None]
+    bank = {"put zucchini on plate": ["place the zucchini onto the plate"], "put carrot on plate": ["unrelated"]}
+    mirror = MirrorPairs.of(data, bank)
+    assert sorted(mirror.texts()) == ["place the zucchini onto the plate", "put the carrot on the towel", "put zucchini on plate"]
+    rng = np.random.default_rng(0)
+    ids = mirror.draw(np.array([1, 3]), 40, rng)  # rows whose window has only c = 0
+    w, c, texts = mirror.decode(ids)
+    assert set(w.tolist()) == {1, 3} and set(c.tolist()) == {0}
+    assert set(texts) == {"put zucchini on plate", "place the zucchini onto the plate"}
+    w, c, texts = mirror.decode(mirror.draw(np.array([0]), 40, rng))
+    assert set(c.tolist()) == {0, 1} and all((ci == 1) == (tx == "put the carrot on the towel") for ci, tx in zip(c, texts))
+    data.counterfactual_mask[:] = False  # nothing covers the chunks any more
+    with pytest.raises(ValueError, match="nothing to mirror"):
+        MirrorPairs.of(data, bank)
+    data.counterfactual_objects = None
+    with pytest.raises(ValueError, match="regenerate"):
+        counterfactual_instructions(data)
+
+
+def test_mirrored_pairs_join_the_batch_with_the_counterfactual_chunk_and_their_own_ids(tmp_path, tiny_split, monkeypatch):
+    """NegativesConfig(mirror=0.5): each InfoNCE call gets half a batch more rows; each extra row scores its
+    window's counterfactual chunk under the window's history with an id of its own (not masked against its
+    window: they are each other's negative), its context differs from its window's (another instruction), and
+    its extra negatives are masked out; the same as one pass and through GradCache micro-batches."""
+    from cover.training import trainer as trainer_module
+    from cover.training.negatives import NegativesConfig
+    from cover.verifier import VerifierHead
+
+    train, val = tiny_split
+    train, val = _with_counterfactuals(train), _with_counterfactuals(val, seed=1)
+    seen, chunks_seen = [], []
+    real_nce, real_encode = trainer_module.info_nce, VerifierHead.encode_actions
+
+    def spy_nce(context, actions, scale, **kw):
+        seen.append((context.detach(), kw["window_ids"].clone(), kw.get("extra_mask")))
+        return real_nce(context, actions, scale, **kw)
+
+    def spy_encode(self, histories, chunks, history_mask=None, chunk_mask=None):
+        chunks_seen.append((histories.detach().clone(), chunks.detach().clone()))
+        return real_encode(self, histories, chunks, history_mask, chunk_mask)
+
+    monkeypatch.setattr(trainer_module, "info_nce", spy_nce)
+    monkeypatch.setattr(VerifierHead, "encode_actions", spy_encode)
+    n = len(train)
+    for name, micro in (("one_pass", 0), ("gradcache", 4)):
+        seen.clear()
+        chunks_seen.clear()
+        cfg = _cfg(tmp_path, negatives=NegativesConfig(mirror=0.5, time_shift=1), micro_batch_size=micro)
+        train_verifier(cfg, train, val, None, tmp_path / name)
+        assert seen, name
+        for context, ids, extra_mask in seen:
+            assert context.shape[0] == 16 + 8
+            own, mirrored = ids[:16], ids[16:]
+            assert (own < n).all() and (mirrored >= n).all()
+            w, c = (mirrored - n) // 2, (mirrored - n) % 2
+            assert torch.isin(w, own).all()  # drawn from the batch's own windows
+            assert train.counterfactual_mask[w.numpy(), c.numpy()].all()
+            assert not extra_mask[16:].any()
+            at = [int(np.flatnonzero(own.numpy() == wi)[0]) for wi in w.tolist()]
+            assert (context[16:] - context[at]).abs().amax(1).min() > 1e-4  # another instruction
+        # every chunk batch the head encoded holds, for the mirrored rows, exactly the counterfactual chunks
+        # under their window's own history
+        cf = torch.from_numpy(train.counterfactuals).reshape(-1, *train.chunks.shape[1:])
+        hist = torch.from_numpy(train.histories)
+        rows = [(h, ch) for h, ch in chunks_seen if ch.shape[0] in (24, 4)]
+        matched = 0
+        for h, ch in rows:
+            for k in range(ch.shape[0]):
+                hit = (cf - ch[k]).abs().amax((1, 2)) < 1e-6
+                if hit.any():
+                    window = int(torch.nonzero(hit)[0, 0]) // 2
+                    assert torch.equal(h[k], hist[window])
+                    matched += 1
+        assert matched >= 8 * len(seen) // 2, matched

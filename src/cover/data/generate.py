@@ -30,6 +30,7 @@ from cover.data.lerobot import (
     COUNTERFACTUAL_KEY,
     COUNTERFACTUAL_MASK_KEY,
     COUNTERFACTUAL_NAMES,
+    COUNTERFACTUAL_OBJECTS_KEY,
     EXECUTED_KEY,
     EXPERT_CHUNK_KEY,
     IMAGE_KEY,
@@ -61,6 +62,7 @@ class Rollout:
     objects: np.ndarray | None = None  # (L, O + 1, 6) float32 `TabletopEnv.scene_objects` (with scene labels)
     counterfactuals: np.ndarray | None = None  # (L, NC, T, 7) float32 imagined chunks of `counterfactual_tasks`
     counterfactual_mask: np.ndarray | None = None  # (L, NC) bool, False where the scene offers no alternative
+    counterfactual_objects: np.ndarray | None = None  # (L, NC, 2) int64 `counterfactual_objects` per frame
     executed: np.ndarray | None = None  # (L, 7) float32 driven episodes: the action that ran
     expert_chunks: np.ndarray | None = None  # (L, T, 7) float32 driven episodes: the expert's chunk from each frame
 
@@ -154,6 +156,19 @@ def counterfactual_tasks(task: Any, rng: np.random.Generator) -> list[Any]:
         out.append(None if second is None else TaskSpec(f"{task.id}/target={second}", second, task.receptacle, task.relation))
     assert len(out) == len(COUNTERFACTUAL_NAMES)
     return out
+
+
+def counterfactual_objects(alternatives: list[Any]) -> np.ndarray:
+    """(NC, 2) int64: each alternative task's target and receiver as rows of the scene label (the object
+    catalogue's order, `TabletopEnv.scene_objects`), -1 where the scene offers none. With them a counterfactual
+    chunk has a known instruction (`cover.sim.tasks.instruction_for`): the pair the verifier must tell apart by
+    the words alone (`cover.training.negatives.counterfactual_instructions`)."""
+    from cover.sim.objects import OBJECTS
+
+    rows = {name: i for i, name in enumerate(OBJECTS)}
+    return np.array(
+        [[-1, -1] if t is None else [rows[t.target], rows[t.receptacle]] for t in alternatives], np.int64
+    ).reshape(len(alternatives), 2)
 
 
 def rollout(job: Job) -> Rollout | None:
@@ -255,6 +270,9 @@ def rollout(job: Job) -> Rollout | None:
             "objects": np.stack(objects),
             "counterfactuals": np.asarray(counterfactuals, np.float32),
             "counterfactual_mask": np.broadcast_to(mask, (len(actions), len(mask))).copy(),
+            "counterfactual_objects": np.broadcast_to(
+                counterfactual_objects(alternatives), (len(actions), len(alternatives), 2)
+            ).copy(),
         }
     if driver is not None:
         labels.update(executed=np.stack(ran), expert_chunks=np.stack(expert_chunks))
@@ -394,10 +412,12 @@ def generate_dataset(
                     KEYPOINTS_KEY: result.keypoints[t],
                     POSITIONS_KEY: result.positions[t],
                 }
-                if result.objects is not None and result.counterfactuals is not None:
+                if (result.objects is not None and result.counterfactuals is not None
+                        and result.counterfactual_objects is not None):
                     frame[OBJECTS_KEY] = result.objects[t].reshape(-1)
                     frame[COUNTERFACTUAL_KEY] = result.counterfactuals[t].reshape(-1)
                     frame[COUNTERFACTUAL_MASK_KEY] = result.counterfactual_mask[t]
+                    frame[COUNTERFACTUAL_OBJECTS_KEY] = result.counterfactual_objects[t].reshape(-1)
                 if result.executed is not None and result.expert_chunks is not None:
                     frame[EXECUTED_KEY] = result.executed[t]
                     frame[EXPERT_CHUNK_KEY] = result.expert_chunks[t].reshape(-1)

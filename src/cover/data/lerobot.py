@@ -91,6 +91,10 @@ OBJECT_FIELDS = ("present", "image_x", "image_y", "x", "y", "z")
 COUNTERFACTUAL_KEY = "action.counterfactual"
 COUNTERFACTUAL_MASK_KEY = "action.counterfactual_mask"
 COUNTERFACTUAL_NAMES = ("other_target", "other_receiver")  # c = 0, 1
+# which task each counterfactual chunk is for: per c, the row of its target and of its receiver in the scene
+# label (`OBJECTS_KEY`, the object catalogue's order), -1 where c does not exist; (2·NC,) int64
+COUNTERFACTUAL_OBJECTS_KEY = "action.counterfactual_objects"
+COUNTERFACTUAL_ROLES = ("target", "receiver")
 # driven (DAgger-style) episodes: the action that actually ran at each frame (the driver's or the expert's), and
 # the expert's own T-step chunk from the frame's state (`imagine_chunk`). Verifier windows of such episodes take
 # their history h_t from what ran and their future from that coherent expert chunk, so the head sees the history
@@ -152,7 +156,8 @@ def default_features(
     (`keypoints`) the target's and receiver's image positions under `KEYPOINTS_KEY` and their world positions
     under `POSITIONS_KEY`; (`object_names`, the rows of the scene label: catalogue objects then "gripper") the
     scene label under `OBJECTS_KEY`; (`counterfactual_chunk` = T > 0) len(COUNTERFACTUAL_NAMES) counterfactual
-    chunks of T actions under `COUNTERFACTUAL_KEY` and their mask under `COUNTERFACTUAL_MASK_KEY`; (`driven_chunk` =
+    chunks of T actions under `COUNTERFACTUAL_KEY`, their mask under `COUNTERFACTUAL_MASK_KEY` and the scene-label
+    rows of their tasks' target and receiver under `COUNTERFACTUAL_OBJECTS_KEY`; (`driven_chunk` =
     T > 0, driven data) the executed action under `EXECUTED_KEY` and the expert's T-step chunk under
     `EXPERT_CHUNK_KEY`."""
     action_names = BRIDGE_ACTION_NAMES if action_dim == len(BRIDGE_ACTION_NAMES) else None
@@ -172,6 +177,8 @@ def default_features(
         names = [f"{c}_t{t}_{d}" for c in COUNTERFACTUAL_NAMES for t in range(counterfactual_chunk) for d in dim_names]
         features[COUNTERFACTUAL_KEY] = vector_feature(len(names), names)
         features[COUNTERFACTUAL_MASK_KEY] = vector_feature(len(COUNTERFACTUAL_NAMES), COUNTERFACTUAL_NAMES, dtype="bool")
+        roles = [f"{c}_{r}" for c in COUNTERFACTUAL_NAMES for r in COUNTERFACTUAL_ROLES]
+        features[COUNTERFACTUAL_OBJECTS_KEY] = vector_feature(len(roles), roles, dtype="int64")
     if driven_chunk > 0:
         dim_names = action_names or [f"a{i}" for i in range(action_dim)]
         features[EXECUTED_KEY] = vector_feature(action_dim, action_names)
@@ -662,6 +669,8 @@ class FeatureKeys:
     objects: str | None = OBJECTS_KEY  # privileged scene label ((O + 1)·6,), likewise
     counterfactual: str | None = COUNTERFACTUAL_KEY  # imagined counterfactual chunks (NC·T·A,), likewise
     counterfactual_mask: str | None = COUNTERFACTUAL_MASK_KEY  # their (NC,) bool mask, read with them
+    # their tasks' (target, receiver) scene-label rows (2·NC,), read when present (older data lacks them)
+    counterfactual_objects: str | None = COUNTERFACTUAL_OBJECTS_KEY
     executed: str | None = EXECUTED_KEY  # driven data: the action that ran, read when the dataset has it
     expert_chunk: str | None = EXPERT_CHUNK_KEY  # driven data: the expert's (T·A,) chunk, read with it
 
@@ -840,6 +849,7 @@ class EpisodeFrames:
     objects: np.ndarray | None = None  # (L, O + 1, 6) float32 when the dataset has `FeatureKeys.objects`
     counterfactuals: np.ndarray | None = None  # (L, NC, T, A) float32, T as stored, with the mask feature
     counterfactual_mask: np.ndarray | None = None  # (L, NC) bool
+    counterfactual_objects: np.ndarray | None = None  # (L, NC, 2) int64 (target, receiver) rows, -1 = none
     executed: np.ndarray | None = None  # (L, A) float32 driven data: the action that ran
     expert_chunks: np.ndarray | None = None  # (L, T, A) float32 driven data: the expert's chunk from each frame
 
@@ -924,7 +934,8 @@ def read_episodes(
 
 
 def _scene_label_keys(feats: Mapping[str, Any], keys: FeatureKeys, info_path: Path) -> dict[str, str]:
-    """{"objects" | "counterfactual" | "counterfactual_mask": column} of the scene labels the dataset has."""
+    """{"objects" | "counterfactual" | "counterfactual_mask" | "counterfactual_objects": column} of the scene
+    labels the dataset has."""
     out = {}
     if keys.objects in feats:
         if int(feats[keys.objects]["shape"][0]) % len(OBJECT_FIELDS):
@@ -939,6 +950,13 @@ def _scene_label_keys(feats: Mapping[str, Any], keys: FeatureKeys, info_path: Pa
     if all(has):
         assert keys.counterfactual is not None and keys.counterfactual_mask is not None
         out["counterfactual"], out["counterfactual_mask"] = keys.counterfactual, keys.counterfactual_mask
+        if keys.counterfactual_objects is not None and keys.counterfactual_objects in feats:
+            out["counterfactual_objects"] = keys.counterfactual_objects
+    elif keys.counterfactual_objects is not None and keys.counterfactual_objects in feats:
+        raise _fail(
+            f"{info_path} has `{keys.counterfactual_objects}` but no counterfactual chunks (`{keys.counterfactual}`); "
+            "they come together: regenerate the dataset"
+        )
     return out
 
 
@@ -986,6 +1004,12 @@ def _scene_labels(
             raise _fail(f"{path}: `{key}` holds {dim} values, not NC·T·A with NC = {nc} and A = {action_dim}")
         out["counterfactuals"] = _column_to_numpy(part, key, dim, path).reshape(length, nc, -1, action_dim)
         out["counterfactual_mask"] = _column_to_numpy(part, mask_key, nc, path) > 0.5
+        if "counterfactual_objects" in scene:
+            key = scene["counterfactual_objects"]
+            if int(feats[key]["shape"][0]) != 2 * nc:
+                raise _fail(f"{path}: `{key}` must hold 2·NC = {2 * nc} values (target, receiver per counterfactual)")
+            objs = _column_to_numpy(part, key, 2 * nc, path).reshape(length, nc, 2)
+            out["counterfactual_objects"] = np.rint(objs).astype(np.int64)
     return out
 
 
@@ -1037,8 +1061,9 @@ def load_windows(
 
 
 def _optional_labels(parts: list[np.ndarray | None]) -> np.ndarray | None:
-    """Per-episode optional label arrays -> one array (float32, masks bool), or None unless every episode has them."""
+    """Per-episode optional label arrays -> one array (float32; masks bool and indices int64 as they are), or None
+    unless every episode has them."""
     if any(p is None for p in parts):
         return None
     out = np.concatenate(parts)
-    return out if out.dtype == np.bool_ else out.astype(np.float32)
+    return out if out.dtype in (np.bool_, np.int64) else out.astype(np.float32)

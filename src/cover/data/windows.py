@@ -37,7 +37,7 @@ class ActionStats:
 
 
 # privileged per-frame labels some datasets carry (None when absent)
-OPTIONAL_ARRAYS = ("keypoints", "positions", "objects", "counterfactuals", "counterfactual_mask")
+OPTIONAL_ARRAYS = ("keypoints", "positions", "objects", "counterfactuals", "counterfactual_mask", "counterfactual_objects")
 
 
 @dataclass
@@ -68,6 +68,9 @@ class WindowDataset:
     counterfactuals: np.ndarray | None = None
     # (N, NC) bool: counterfactual c exists and covers every real step of the window's chunk
     counterfactual_mask: np.ndarray | None = None
+    # (N, NC, 2) int64: the task counterfactual c is for, as the rows of its target and receiver in `objects`
+    # (the object catalogue's order), -1 where c does not exist; None when the dataset does not record them
+    counterfactual_objects: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -117,6 +120,8 @@ class WindowDataset:
         cf, mask = self.counterfactuals, self.counterfactual_mask
         if (cf is None) != (mask is None):
             raise ValueError("counterfactuals and counterfactual_mask come together: set both or neither")
+        if cf is None and self.counterfactual_objects is not None:
+            raise ValueError("counterfactual_objects name the tasks of counterfactual chunks; the dataset has none")
         if cf is None or mask is None:
             return
         n, t, a = self.chunks.shape
@@ -124,6 +129,19 @@ class WindowDataset:
             raise ValueError(f"counterfactuals must be (N, NC, T, A) = (N, NC, {t}, {a}) like chunks, got {cf.shape}")
         if mask.shape != cf.shape[:2] or mask.dtype != np.bool_:
             raise ValueError(f"counterfactual_mask must be (N, NC) = {cf.shape[:2]} bool, got {mask.shape} {mask.dtype}")
+        objs = self.counterfactual_objects
+        if objs is None:
+            return
+        if objs.shape != (*cf.shape[:2], 2) or objs.dtype != np.int64:
+            raise ValueError(
+                f"counterfactual_objects must be (N, NC, 2) = {(*cf.shape[:2], 2)} int64, got {objs.shape} {objs.dtype}"
+            )
+        rows = self.objects.shape[1] - 1 if self.objects is not None else None
+        if rows is None:
+            raise ValueError("counterfactual_objects index the scene label's object rows; the dataset has no objects")
+        if objs.size and (objs.min() < -1 or objs.max() >= rows):
+            raise ValueError(f"counterfactual_objects must be -1 or an object row in [0, {rows}), got "
+                             f"[{objs.min()}, {objs.max()}]")
 
     def instruction(self, i: int) -> str:
         return self.tasks[int(self.task_index[i])]

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from cover.data.augment import instruction_sets
 from cover.data.windows import ActionStats, WindowDataset
 from cover.loss import chunk_distance
 
@@ -55,11 +56,16 @@ class NegativesConfig:
     # 1: a context negative per row — its own image under the template naming another graspable object of its
     # scene (`swapped_instructions`), in the a->f denominator, so the instruction and not the image decides
     instruction: int = 0
+    # share of each batch's rows whose mirrored pair joins the batch (`MirrorPairs`): the row's image and
+    # history, a counterfactual chunk as the positive, under an instruction naming that chunk's task
+    mirror: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("counterfactual", "time_shift", "policy"):
             if getattr(self, name) < 0:
                 raise ValueError(f"NegativesConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.mirror <= 1.0:
+            raise ValueError(f"NegativesConfig.mirror is a share of each batch in [0, 1], got {self.mirror}")
         if self.instruction not in (0, 1):
             raise ValueError(f"NegativesConfig.instruction is 0 or 1 (one swapped-instruction context), got {self.instruction}")
         if self.min_shift < 1 or self.duplicate_threshold < 0:
@@ -266,3 +272,102 @@ def swapped_instructions(data: WindowDataset, seed: int = 0) -> list[str | None]
         out.append(None if not others else instruction_for(others[int(rng.integers(len(others)))], pair[1]))
     return out
 
+
+
+def counterfactual_instructions(data: WindowDataset) -> list[list[str | None]]:
+    """Per window and counterfactual c, the template instruction of the task c's chunk is for ("put zucchini on
+    plate" for the expert's chunk toward the zucchini), from `WindowDataset.counterfactual_objects`; None where c
+    does not exist or does not cover the window's chunk (`counterfactual_mask`)."""
+    if data.counterfactuals is None or data.counterfactual_mask is None:
+        raise ValueError("counterfactual instructions need counterfactual chunks (scene labels); generate the data "
+                         "with `cover data generate --scene-labels`")
+    if data.counterfactual_objects is None:
+        raise ValueError("this dataset's counterfactual chunks do not say which task they are for (LeRobot feature "
+                         "action.counterfactual_objects, recorded since that feature was added): regenerate it "
+                         "with `cover data generate` (the same --seed gives the same episodes)")
+    from cover.sim.objects import OBJECTS
+    from cover.sim.tasks import instruction_for
+
+    names = list(OBJECTS)
+    if data.objects is not None and data.objects.shape[1] != len(names) + 1:
+        raise ValueError(f"scene labels have {data.objects.shape[1]} rows, the catalogue {len(names)} objects + the "
+                         "gripper: the dataset was made with another object catalogue")
+    memo: dict[tuple[int, int], str] = {}
+    out: list[list[str | None]] = []
+    for w in range(len(data)):
+        row: list[str | None] = []
+        for c, (t, r) in enumerate(data.counterfactual_objects[w].tolist()):
+            if t < 0 or r < 0 or not data.counterfactual_mask[w, c]:
+                row.append(None)
+                continue
+            if (t, r) not in memo:
+                memo[(t, r)] = instruction_for(names[t], names[r])
+            row.append(memo[(t, r)])
+        out.append(row)
+    return out
+
+
+@dataclass
+class MirrorPairs:
+    """Mirrored training pairs (`NegativesConfig.mirror`): window w's image and executed history, its
+    counterfactual chunk c as the positive, under an instruction of I(l_c), the template naming c's task (and its
+    rephrases from the training bank).
+
+    CoVer picks among candidates by their score under the user's instruction (paper §3.3, Alg. 2), so it can only
+    steer toward the named object if that score depends on the object named. A window and its mirror share the
+    image and the history and differ in instruction and chunk; in one batch each is the other's hardest
+    negative, in both InfoNCE directions, and only the words can tell them apart. Ids: a mirror is
+    `(w · NC + c) · width + r`, r indexing I(l_c); the trainer offsets them past the rephrase pairs."""
+
+    template: np.ndarray  # (N, NC) int64 into `sets`, -1 where window w has no mirror c
+    sets: list[list[str]]  # per mirrored template: the template, then its bank rephrases
+    width: int  # the longest set: ids leave room for it
+
+    @classmethod
+    def of(cls, data: WindowDataset, bank: Mapping[str, Sequence[str]] | None, max_rephrases: int | None = None) -> MirrorPairs:
+        named = counterfactual_instructions(data)
+        templates = sorted({t for row in named for t in row if t is not None})
+        if not templates:
+            raise ValueError("no window has a counterfactual chunk with a recorded task: nothing to mirror")
+        index = {t: i for i, t in enumerate(templates)}
+        known = {k: list(v) for k, v in (bank or {}).items() if k in index}
+        sets = instruction_sets(templates, known or None, max_rephrases)
+        template = np.array([[-1 if t is None else index[t] for t in row] for row in named], np.int64)
+        return cls(template.reshape(len(data), -1), sets, max(len(s) for s in sets))
+
+    @property
+    def slots(self) -> int:
+        return int(self.template.shape[1])
+
+    def texts(self) -> list[str]:
+        return list(dict.fromkeys(t for s in self.sets for t in s))
+
+    def valid(self) -> np.ndarray:
+        return self.template >= 0
+
+    def draw(self, windows: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+        """`count` mirror ids of the given windows (each batch row's window), chosen among the rows that have a
+        mirror (with repetition only when fewer rows have one), c and the phrasing drawn uniformly; from any window
+        of the data when no row has one. (count,) int64."""
+        if count <= 0:
+            return np.zeros(0, np.int64)
+        has = self.valid()[windows].any(1)
+        pool = windows[has] if has.any() else np.flatnonzero(self.valid().any(1))
+        chosen = rng.choice(pool, size=count, replace=len(pool) < count)
+        ids = np.empty(count, np.int64)
+        for i, w in enumerate(chosen):
+            slots = np.flatnonzero(self.template[w] >= 0)
+            c = int(slots[int(rng.integers(len(slots)))])
+            r = int(rng.integers(len(self.sets[int(self.template[w, c])])))
+            ids[i] = (int(w) * self.slots + c) * self.width + r
+        return ids
+
+    def decode(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """Mirror ids -> (windows, counterfactual slots, instruction texts)."""
+        ids = np.asarray(ids, np.int64)
+        r, wc = ids % self.width, ids // self.width
+        w, c = wc // self.slots, wc % self.slots
+        tmpl = self.template[w, c]
+        if (tmpl < 0).any():
+            raise ValueError("a mirror id names a counterfactual that does not exist")
+        return w, c, [self.sets[int(t)][int(k)] for t, k in zip(tmpl, r)]

@@ -41,7 +41,7 @@ from cover.training import distributed
 from cover.training.config import TrainConfig
 from cover.training.gradcache import grad_cache_step
 from cover.training.inputs import ActionTensors, ContextSource
-from cover.training.negatives import NegativeBank, build_negative_bank, swapped_instructions
+from cover.training.negatives import MirrorPairs, NegativeBank, build_negative_bank, swapped_instructions
 from cover.training.validate import heldout_top1
 from cover.types import ActionSpec
 from cover.verifier import Verifier, VerifierHead, checkpoint_meta, checkpoint_tensors, write_checkpoint
@@ -316,6 +316,10 @@ class _Run:
     # own template where there is none) and whether it is a negative (`swapped_instructions`)
     swapped: list[str] | None = None
     swapped_valid: torch.Tensor | None = None
+    # NegativesConfig.mirror: the mirrored pairs and every window's counterfactual chunks (N, NC, T, A) on the
+    # device; a batch row with index >= len(pairs) is mirror `index - len(pairs)` (`MirrorPairs.decode`)
+    mirror: MirrorPairs | None = None
+    mirror_chunks: torch.Tensor | None = None
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
         cfg = self.cfg
@@ -330,18 +334,54 @@ class _Run:
         parts = self._embed(head, pair_index)
         if self.swapped is None:
             return parts
-        windows = self.pairs.window[pair_index]
+        windows, _, _ = self.rows(pair_index)
         with self.autocast():
             swapped = head.fuse(*self.train_source.context(windows, [self.swapped[w] for w in windows]))
         return (*parts, swapped.float()[:, None])
 
+    def rows(self, pair_index: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """Batch rows -> (windows, counterfactual slot or -1, instruction texts): a rephrase pair (index <
+        len(pairs)) or a mirrored pair (`MirrorPairs`, the index past them)."""
+        pair_index = np.asarray(pair_index, np.int64)
+        n = len(self.pairs)
+        is_pair = pair_index < n
+        windows = np.empty(len(pair_index), np.int64)
+        slots = np.full(len(pair_index), -1, np.int64)
+        texts: list[str] = [""] * len(pair_index)
+        own = pair_index[is_pair]
+        windows[is_pair] = self.pairs.window[own]
+        for i, t in zip(np.flatnonzero(is_pair), self.pairs.text[own]):
+            texts[i] = self.pairs.texts[t]
+        if not is_pair.all():
+            if self.mirror is None:
+                raise IndexError(f"pair index {int(pair_index.max())} >= {n} pairs and no mirrored pairs")
+            at = np.flatnonzero(~is_pair)
+            w, c, mirrored = self.mirror.decode(pair_index[at] - n)
+            windows[at], slots[at] = w, c
+            for i, t in zip(at, mirrored):
+                texts[i] = t
+        return windows, slots, texts
+
+    def row_ids(self, pair_index: np.ndarray) -> np.ndarray:
+        """(B,) ids for InfoNCE's false-negative mask: the window for a rephrase pair (two phrasings of one
+        window are not each other's negatives), past every window for a mirror, one id per (window, c)."""
+        windows, slots, _ = self.rows(pair_index)
+        n = len(self.train_source.data)
+        nc = self.mirror.slots if self.mirror is not None else 1
+        return np.where(slots < 0, windows, n + windows * nc + np.maximum(slots, 0))
+
     def _embed(self, head: VerifierHead, pair_index: np.ndarray) -> tuple[torch.Tensor, ...]:
-        windows = self.pairs.window[pair_index]
-        texts = [self.pairs.texts[t] for t in self.pairs.text[pair_index]]
+        windows, slots, texts = self.rows(pair_index)
         rows = torch.from_numpy(windows).to(self.device)
         with self.autocast():
             context = head.fuse(*self.train_source.context(windows, texts))
             histories, chunks, history_mask, chunk_mask = self.train_actions.rows(rows)
+            mirrored = np.flatnonzero(slots >= 0)
+            if len(mirrored):  # the counterfactual chunk is the positive; the window's history and chunk mask stay
+                assert self.mirror_chunks is not None
+                at = torch.from_numpy(mirrored).to(self.device)
+                chunks = chunks.clone()
+                chunks[at] = self.mirror_chunks[rows[at], torch.from_numpy(slots[mirrored]).to(self.device)]
             if self.cfg.history_dropout > 0:
                 # the ambient RNG, whose state GradCache replays, so both passes mask the same rows
                 keep = torch.rand(len(rows), device=self.device) >= self.cfg.history_dropout
@@ -365,17 +405,25 @@ class _Run:
         cfg, world = self.cfg, self.world
         global_batch = sampler.batch(member.step)
         local = global_batch.reshape(world.size, -1)[world.rank]  # this rank's contiguous shard
-        window_ids = torch.from_numpy(self.pairs.window[local]).to(self.device)
+        if self.mirror is not None:  # the same count on every rank, so the gathered batches line up
+            rng = np.random.default_rng([member.seed, member.step, world.rank, 13])
+            count = round(cfg.negatives.mirror * len(local))
+            local = np.concatenate([local, len(self.pairs) + self.mirror.draw(self.pairs.window[local], count, rng)])
+        windows, slots, _ = self.rows(local)
+        window_rows = torch.from_numpy(windows).to(self.device)
+        window_ids = torch.from_numpy(self.row_ids(local)).to(self.device)
+        own = torch.from_numpy(slots < 0).to(self.device)  # a mirror's row has its window's extras masked out
         size = cfg.micro_batch_size if 0 < cfg.micro_batch_size < len(local) else len(local)
         micro = [local[i : i + size] for i in range(0, len(local), size)]
 
         extra_mask = distance = rankable = context_mask = None
         neg_cfg = cfg.negatives
         if self.negatives is not None:
-            extra_mask = self.negatives.valid[window_ids]
-            distance, rankable = self.negatives.distance[window_ids], self.negatives.rankable[window_ids]
+            extra_mask = self.negatives.valid[window_rows] & own[:, None]
+            distance = self.negatives.distance[window_rows]
+            rankable = self.negatives.rankable[window_rows] & own[:, None]
         if self.swapped_valid is not None:
-            context_mask = self.swapped_valid[window_ids][:, None]
+            context_mask = (self.swapped_valid[window_rows] & own)[:, None]
 
         def loss_fn(context: torch.Tensor, actions: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
             extra = rest[0] if self.negatives is not None else None
@@ -598,6 +646,14 @@ def train_verifier(
             swapped_valid = torch.tensor([s is not None for s in named], device=device)
             texts = list(dict.fromkeys(texts + [s for s in named if s is not None]))
             log.info("swapped-instruction contexts: %d of %d windows", int(swapped_valid.sum()), len(named))
+        mirror = mirror_chunks = None
+        if cfg.negatives.mirror > 0:
+            mirror = MirrorPairs.of(train, bank, cfg.max_rephrases)
+            assert train.counterfactuals is not None
+            mirror_chunks = torch.from_numpy(train.counterfactuals).float().to(device)
+            texts = list(dict.fromkeys(texts + mirror.texts()))
+            log.info("mirrored pairs: %d of %d windows have one (%d templates); %.0f%% of each batch",
+                     int(mirror.valid().any(1).sum()), len(train), len(mirror.sets), 100 * cfg.negatives.mirror)
         train_cache = val_cache = None
         if image_tokens is not None and cfg.mode != "cached":
             raise ValueError(f"privileged image tokens replace cached features; use mode='cached', not {cfg.mode!r}")
@@ -627,6 +683,8 @@ def train_verifier(
             image_tokens is not None,
             swapped,
             swapped_valid,
+            mirror,
+            mirror_chunks,
         )  # fmt: skip
         log.info(
             "training on %d pairs (%d windows x rephrases), %d process(es)",
