@@ -77,6 +77,7 @@ def _expert(n: int = 3, c: int = 2, t: int = 3) -> WindowDataset:
         task_index=np.zeros(n, np.int64), episode=np.array([0, 0, 1]), timestep=np.array([0, 1, 0]),
         tasks=["put a on b"], keypoints=np.zeros((n, 4), np.float32),
         counterfactuals=rng.normal(size=(n, 1, t, 2)).astype(np.float32), counterfactual_mask=np.ones((n, 1), bool),
+        objects=np.ones((n, 3, 6), np.float32), counterfactual_objects=np.ones((n, 1, 2), np.int64),
     )  # fmt: skip
 
 
@@ -87,6 +88,7 @@ def test_joined_windows_rank_the_visited_candidates_by_their_distance_to_the_exp
     expert_samples = np.random.default_rng(2).normal(size=(3, 5, 3, 2)).astype(np.float32)
     joined, js = join_visited(expert, expert_samples, w, samples)
     assert len(joined) == 7 and joined.keypoints is None  # scene labels the visited states lack are dropped
+    assert joined.objects is None and joined.counterfactual_objects is None
     assert set(joined.episode[:3]).isdisjoint(joined.episode[3:])  # a split by episode stays one
     assert joined.tasks == ["put a on b", "put c in d"]
     assert js.shape == (7, 4, 3, 2)  # each part's first min(5, 4) samples

@@ -26,8 +26,9 @@ from cover.data.windows import WindowDataset, concat_windows, fit_steps
 if TYPE_CHECKING:
     from cover.eval.visited import VisitedStates
 
-# labels the expert windows carry and visited states do not; the verifier's training reads none of them
-_SCENE_LABELS = ("keypoints", "positions", "objects")
+# labels the expert windows carry and visited states do not; the verifier's training reads none of them (the
+# counterfactuals' tasks are rows of `objects`, so they go with it: joined data has no mirrored pairs)
+_SCENE_LABELS = ("keypoints", "positions", "objects", "counterfactual_objects")
 
 
 def candidate_columns(num_rephrases: int, num_samples: int, count: int) -> np.ndarray:
@@ -91,7 +92,7 @@ def join_visited(
     `concat_windows`), with their policy samples in the same order (each part's first
     min(S_expert, S_visited) samples).
 
-    The expert windows' scene labels (keypoints, positions, objects) are dropped: visited states have none and the
+    The expert windows' scene labels (keypoints, positions, objects, counterfactual_objects) are dropped: visited states have none and the
     verifier does not read them. Counterfactual chunks stay; the visited windows get none (mask False), so no
     counterfactual slot of theirs enters a denominator."""
     if visited.images.shape[1:] != expert.images.shape[1:]:
