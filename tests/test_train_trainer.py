@@ -459,6 +459,11 @@ def test_mirror_pairs_name_the_counterfactual_task_and_decode_their_ids():
     assert set(texts) == {"put zucchini on plate", "place the zucchini onto the plate"}
     w, c, texts = mirror.decode(mirror.draw(np.array([0]), 40, rng))
     assert set(c.tolist()) == {0, 1} and all((ci == 1) == (tx == "put the carrot on the towel") for ci, tx in zip(c, texts))
+    # a counterfactual equal to the window's own chunk (a shared approach) is no mirror: neither chunk is wrong
+    data.counterfactuals[2, 1] = data.chunks[2]
+    dedup = MirrorPairs.of(data, bank, stats=data.action_stats(), duplicate_threshold=0.15)
+    assert dedup.valid()[2].tolist() == [True, False] and dedup.valid()[0].tolist() == [True, True]
+    assert set(dedup.decode(dedup.draw(np.array([2]), 20, rng))[1].tolist()) == {0}
     data.counterfactual_mask[:] = False  # nothing covers the chunks any more
     with pytest.raises(ValueError, match="nothing to mirror"):
         MirrorPairs.of(data, bank)

@@ -324,8 +324,22 @@ class MirrorPairs:
     width: int  # the longest set: ids leave room for it
 
     @classmethod
-    def of(cls, data: WindowDataset, bank: Mapping[str, Sequence[str]] | None, max_rephrases: int | None = None) -> MirrorPairs:
+    def of(
+        cls,
+        data: WindowDataset,
+        bank: Mapping[str, Sequence[str]] | None,
+        max_rephrases: int | None = None,
+        stats: ActionStats | None = None,
+        duplicate_threshold: float = 0.0,
+    ) -> MirrorPairs:
+        """The mirrors of `data`; with `stats`, a counterfactual within `duplicate_threshold` (RMS, normalised
+        units) of the window's own chunk has none (both tasks do the same thing there, e.g. the approach to a
+        target shared by two receivers: neither chunk is wrong, so neither may be the other's negative)."""
         named = counterfactual_instructions(data)
+        if stats is not None and duplicate_threshold > 0:
+            assert data.counterfactuals is not None
+            near = _distance(data.counterfactuals, data, stats) < duplicate_threshold  # (N, NC)
+            named = [[None if near[w, c] else t for c, t in enumerate(row)] for w, row in enumerate(named)]
         templates = sorted({t for row in named for t in row if t is not None})
         if not templates:
             raise ValueError("no window has a counterfactual chunk with a recorded task: nothing to mirror")

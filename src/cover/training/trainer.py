@@ -648,7 +648,7 @@ def train_verifier(
             log.info("swapped-instruction contexts: %d of %d windows", int(swapped_valid.sum()), len(named))
         mirror = mirror_chunks = None
         if cfg.negatives.mirror > 0:
-            mirror = MirrorPairs.of(train, bank, cfg.max_rephrases)
+            mirror = MirrorPairs.of(train, bank, cfg.max_rephrases, train.action_stats(), cfg.negatives.duplicate_threshold)
             assert train.counterfactuals is not None
             mirror_chunks = torch.from_numpy(train.counterfactuals).float().to(device)
             texts = list(dict.fromkeys(texts + mirror.texts()))
