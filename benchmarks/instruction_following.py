@@ -11,8 +11,16 @@ demo's held-out windows of unseen layouts (`cover.eval.offline.instruction_follo
   following  their mean: 1.0 goes where the instruction says, 0.5 ignores it.
 Each with the window's executed history and with it masked (the first decision of an episode has none).
 
+With `--train-mix ROOT ...` (LeRobot datasets whose counterfactual chunks record their task: `cover data
+generate` since `action.counterfactual_objects`) it runs instead on the training-mix templates the demo's split
+rule holds out of verifier training (`split_for_verifier`, `--split-seed`), hundreds of episodes, for both
+counterfactual kinds: c = 0 another graspable object onto the same receiver, c = 1 the same object onto another
+receiver (else a second other object). Pass the roots the verifier was trained on, in the order
+`benchmarks/verifier_ablation.py` joined them (`--train-data` first, then `--extra-data`), so the split is its.
+
     .venv/bin/python benchmarks/instruction_following.py --demo artifacts/demo \\
-        [--verifier artifacts/demo/verifier/verifier other/verifier ...] [--out following.json]
+        [--verifier artifacts/demo/verifier/verifier other/verifier ...] [--out following.json] \\
+        [--train-mix regenerated_train extra_a extra_b --split-seed 0]
 """
 
 from __future__ import annotations
@@ -45,8 +53,14 @@ def main() -> None:
     ap.add_argument("--verifier", nargs="+", default=[], help="verifier folders (default: the demo's)")
     ap.add_argument("--out", default="", help="write the numbers as JSON here")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--train-mix", nargs="*", default=[], metavar="LEROBOT_ROOT",
+                    help="run on the held-out templates of these training-mix datasets instead (see above)")
+    ap.add_argument("--split-seed", type=int, default=0, help="with --train-mix: the verifier's split seed")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.train_mix:
+        held_out_templates(args)
+        return
 
     from cover.ensemble import load_verifier
     from cover.eval.manifest import load_manifest, state_from_manifest
@@ -75,6 +89,48 @@ def main() -> None:
             cells = " | ".join(f"{100 * r['named']:.1f} / {100 * r['swapped']:.1f} / {100 * r['following']:.1f} %"
                                for r in row.values())
             print(f"| {vdir} | {task} | {row['history']['windows']} | {cells} |", flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps(results, indent=2))
+
+
+def held_out_templates(args: argparse.Namespace) -> None:
+    """The swap test on the training-mix templates no verifier row trained on, c = 0 and c = 1."""
+    from cover.data.lerobot import load_windows
+    from cover.data.windows import concat_windows
+    from cover.ensemble import load_verifier
+    from cover.eval.demo_config import DemoConfig
+    from cover.eval.manifest import load_manifest, state_from_manifest
+    from cover.eval.offline import instruction_following
+    from cover.eval.stages.verifier import split_for_verifier
+    from cover.training.negatives import counterfactual_instructions
+
+    manifest = load_manifest(args.demo)
+    state = state_from_manifest(manifest, args.demo)
+    parts = [load_windows(args.train_mix[0])]
+    for root in args.train_mix[1:]:  # as verifier_ablation.py --extra-data: templates the demo's bank rephrases
+        part = load_windows(root)
+        parts.append(part.subset(np.flatnonzero(np.isin(np.asarray(part.tasks)[part.task_index], state.train.tasks))))
+    split = json.loads((Path(args.demo) / "demo_config.json").read_text()).get("verifier_split", "template")
+    _, val = split_for_verifier(DemoConfig(verifier_split=split, seed=args.split_seed), concat_windows(parts))
+    named_all = counterfactual_instructions(val)
+    results: dict[str, dict] = {}
+    print("| verifier | counterfactual | windows (episodes) | with history: named / swapped / following | "
+          "history masked: named / swapped / following |")
+    print("|---|---|---|---|---|")
+    for vdir in args.verifier or [manifest["verifier"]["dir"]]:
+        verifier = load_verifier(vdir).eval()
+        results[vdir] = {}
+        for c, kind in enumerate(("other object", "other receiver")):
+            keep = np.flatnonzero([row[c] is not None for row in named_all])
+            sub = val.subset(keep)
+            named, swapped = [sub.instruction(i) for i in range(len(sub))], [named_all[k][c] for k in keep]
+            row = {h: instruction_following(verifier, sub, named, swapped, counterfactual=c, history=h == "history")
+                   for h in ("history", "masked")}
+            row["episodes"] = int(len(np.unique(sub.episode)))
+            results[vdir][kind] = row
+            cells = " | ".join(f"{100 * row[h]['named']:.1f} / {100 * row[h]['swapped']:.1f} / "
+                               f"{100 * row[h]['following']:.1f} %" for h in ("history", "masked"))
+            print(f"| {vdir} | {kind} | {row['history']['windows']} ({row['episodes']}) | {cells} |", flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2))
 
