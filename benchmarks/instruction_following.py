@@ -93,6 +93,24 @@ def main() -> None:
         Path(args.out).write_text(json.dumps(results, indent=2))
 
 
+def compare_to_first(results: dict[str, dict]) -> None:
+    """Each verifier's "following" minus the first one's, per episode (the same episodes for all), with a paired
+    bootstrap 95 % interval over episodes (windows of one episode are not independent)."""
+    from cover.eval.stats import bootstrap_interval
+
+    names = list(results)
+    for vdir in names[1:]:
+        for kind, row in results[vdir].items():
+            for h in ("history", "masked"):
+                a, b = row[h]["per_episode"], results[names[0]][kind][h]["per_episode"]
+                if a["episode"] != b["episode"]:
+                    raise SystemExit("the verifiers were scored on different episodes; nothing to pair")
+                iv = bootstrap_interval([a["following"]], [b["following"]]).scaled(100.0)
+                sig = "" if iv.low > 0 or iv.high < 0 else " (not significant)"
+                print(f"{vdir} − {names[0]}, {kind}, {h}: following {iv.estimate:+.1f} [{iv.low:+.1f}, "
+                      f"{iv.high:+.1f}] points per episode{sig}")
+
+
 def held_out_templates(args: argparse.Namespace) -> None:
     """The swap test on the training-mix templates no verifier row trained on, c = 0 and c = 1."""
     from cover.data.lerobot import load_windows
@@ -131,6 +149,7 @@ def held_out_templates(args: argparse.Namespace) -> None:
             cells = " | ".join(f"{100 * row[h]['named']:.1f} / {100 * row[h]['swapped']:.1f} / "
                                f"{100 * row[h]['following']:.1f} %" for h in ("history", "masked"))
             print(f"| {vdir} | {kind} | {row['history']['windows']} ({row['episodes']}) | {cells} |", flush=True)
+    compare_to_first(results)
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2))
 

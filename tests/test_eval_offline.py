@@ -139,8 +139,9 @@ class _DirectionVerifier:
 
 
 def test_instruction_following_is_one_for_a_verifier_that_reads_the_instruction_and_one_half_for_a_blind_one():
-    """Hand case: true chunks head +x (object a), counterfactual 0 heads +y (object b), except window 3, whose
-    counterfactual is missing; named = "put a on plate", swapped = "put b on plate"."""
+    """Hand case: true chunks head +x (object a), counterfactual 0 heads +y (object b), except window 2, whose
+    counterfactual heads -y (under "b" the true chunk still wins), and window 3, whose counterfactual is missing;
+    windows 0, 1 are episode 0 and windows 2, 3 episode 1; named = "put a on plate", swapped = "put b on plate"."""
     from cover.eval.offline import instruction_following
 
     n, t = 4, 3
@@ -149,20 +150,23 @@ def test_instruction_following_is_one_for_a_verifier_that_reads_the_instruction_
     cf = np.zeros((n, 2, t, 2), np.float32)
     cf[:, 0, :, 1] = 0.01
     cf[:, 1, :, 0] = -0.01
+    cf[2, 0, :, 1] = -0.01
     data = WindowDataset(
         images=np.zeros((n, 4, 4, 3), np.uint8), states=np.zeros((n, 3), np.float32),
         histories=np.ones((n, 2, 2), np.float32), history_mask=np.ones((n, 2), bool),
         chunks=chunks, chunk_mask=np.ones((n, t), bool), task_index=np.zeros(n, np.int64),
-        episode=np.arange(n), timestep=np.zeros(n, np.int64), tasks=["put a on plate"],
+        episode=np.array([0, 0, 1, 1]), timestep=np.zeros(n, np.int64), tasks=["put a on plate"],
         counterfactuals=cf, counterfactual_mask=np.array([[1, 1], [1, 1], [1, 1], [0, 1]], bool),
     )  # fmt: skip
     named, swapped = ["put a on plate"] * n, ["put b on plate"] * n
     reader = _DirectionVerifier(reads=True)
-    assert instruction_following(reader, data, named, swapped) == {"windows": 3, "named": 1.0, "swapped": 1.0,
-                                                                   "following": 1.0}
+    got = instruction_following(reader, data, named, swapped)
+    assert got == {"windows": 3, "named": 1.0, "swapped": pytest.approx(2 / 3), "following": pytest.approx(5 / 6),
+                   "per_episode": {"episode": [0, 1], "following": [1.0, 0.5]}}
     blind = _DirectionVerifier(reads=False)
     assert instruction_following(blind, data, named, swapped) == {"windows": 3, "named": 1.0, "swapped": 0.0,
-                                                                  "following": 0.5}
+                                                                  "following": 0.5,
+                                                                  "per_episode": {"episode": [0, 1], "following": [0.5, 0.5]}}
     assert all(m.all() for m in blind.history_masks)
     blind.history_masks.clear()
     instruction_following(blind, data, named, swapped, history=False)

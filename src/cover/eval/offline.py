@@ -213,7 +213,8 @@ def instruction_following(
     under `named[i]` (the instruction naming the window's own target); "swapped", the share where the
     counterfactual scores above the true chunk under `swapped[i]` (the instruction naming the counterfactual's
     object); "following", their mean: 1.0 for a verifier that goes where the instruction says, 0.5 for one that
-    ignores it (whatever it prefers). Both chunks are scored with the window's own history, or with it masked
+    ignores it (whatever it prefers); "per_episode", each episode's "following" over its windows (for intervals
+    that resample episodes). Both chunks are scored with the window's own history, or with it masked
     (`history=False`: the first decision of an episode has none). Ties count as misses."""
     if data.counterfactuals is None or data.counterfactual_mask is None:
         raise ValueError("instruction_following needs windows with counterfactual chunks (scene labels); this "
@@ -244,6 +245,12 @@ def instruction_following(
     for key, parts in wins.items():
         out[key] = float(np.concatenate(parts).mean()) if len(keep) else float("nan")
     out["following"] = (out["named"] + out["swapped"]) / 2
+    # per episode (windows of one episode are not independent: intervals resample episodes)
+    both = (np.concatenate(wins["named"]).astype(float) + np.concatenate(wins["swapped"])) / 2 if len(keep) else np.zeros(0)
+    episodes = data.episode[keep]
+    ids = np.unique(episodes)
+    out["per_episode"] = {"episode": ids.tolist(),
+                          "following": [float(both[episodes == e].mean()) for e in ids]}
     return out
 
 
