@@ -73,3 +73,30 @@ def test_cli_proprio_sizes_the_state_input_from_the_data(tmp_path):
     assert v.state_dim == data.states.shape[1] > 0
     saved = json.loads((tmp_path / "out" / "train_config.json").read_text())
     assert saved["verifier"]["state_dim"] == data.states.shape[1]
+
+
+def test_cli_trains_with_mirrored_pairs_and_names_data_that_cannot_have_them(tmp_path, capsys):
+    """`--negatives.mirror` reaches the saved config and trains on windows whose counterfactuals record their
+    task; on data without counterfactual chunks the error says how to get them."""
+    import numpy as np
+
+    from cover.sim.objects import OBJECTS
+
+    names = list(OBJECTS)
+    data = make_synthetic(preset("tiny"))
+    data.save(tmp_path / "plain.npz")
+    n, t, a = data.chunks.shape
+    data.objects = np.zeros((n, len(names) + 1, 6), np.float32)
+    data.counterfactuals = np.random.default_rng(0).normal(size=(n, 2, t, a)).astype(np.float32)
+    data.counterfactual_mask = np.ones((n, 2), bool)
+    data.counterfactual_objects = np.tile(np.array([[names.index("zucchini"), names.index("plate")], [-1, -1]]), (n, 1, 1))
+    data.validate()
+    data.save(tmp_path / "labelled.npz")
+    common = ["train", "verifier", "--preset", "debug", "--cache-dir", str(tmp_path / "cache"), "--tensorboard", "False",
+              "--negatives.mirror", "0.25"]
+    main([*common, "--data", str(tmp_path / "labelled.npz"), "--out", str(tmp_path / "out")])
+    capsys.readouterr()
+    saved = json.loads((tmp_path / "out" / "train_config.json").read_text())
+    assert saved["negatives"]["mirror"] == 0.25
+    with pytest.raises(ValueError, match="scene-labels"):
+        main([*common, "--data", str(tmp_path / "plain.npz"), "--out", str(tmp_path / "out2")])
