@@ -467,6 +467,10 @@ def test_mirror_pairs_name_the_counterfactual_task_and_decode_their_ids():
     data.counterfactual_mask[:] = False  # nothing covers the chunks any more
     with pytest.raises(ValueError, match="nothing to mirror"):
         MirrorPairs.of(data, bank)
+    other = data.subset(np.arange(len(data)))
+    other.objects, other.counterfactual_objects = other.objects[:, 1:], np.zeros_like(other.counterfactual_objects)
+    with pytest.raises(ValueError, match="another object catalogue"):
+        counterfactual_instructions(other)  # scene labels of a catalogue one object shorter
     data.counterfactual_objects = None
     with pytest.raises(ValueError, match="regenerate"):
         counterfactual_instructions(data)

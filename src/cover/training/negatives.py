@@ -251,10 +251,7 @@ def swapped_instructions(data: WindowDataset, seed: int = 0) -> list[str | None]
     from cover.sim.objects import OBJECTS
     from cover.sim.tasks import instruction_for
 
-    names = list(OBJECTS)
-    if data.objects.shape[1] != len(names) + 1:
-        raise ValueError(f"scene labels have {data.objects.shape[1]} rows, the catalogue {len(names)} objects + the "
-                         "gripper: the dataset was made with another object catalogue")
+    names = _catalogue(data)
     graspable = np.array([OBJECTS[n].kind == "object" for n in names])
     rephraser = SceneRephraser()
     pairs: dict[int, tuple[str, str] | None] = {}
@@ -274,6 +271,17 @@ def swapped_instructions(data: WindowDataset, seed: int = 0) -> list[str | None]
 
 
 
+def _catalogue(data: WindowDataset) -> list[str]:
+    """The object catalogue's names, the rows of `data`'s scene labels (an error when they do not match)."""
+    from cover.sim.objects import OBJECTS
+
+    names = list(OBJECTS)
+    if data.objects is not None and data.objects.shape[1] != len(names) + 1:
+        raise ValueError(f"scene labels have {data.objects.shape[1]} rows, the catalogue {len(names)} objects + the "
+                         "gripper: the dataset was made with another object catalogue")
+    return names
+
+
 def counterfactual_instructions(data: WindowDataset) -> list[list[str | None]]:
     """Per window and counterfactual c, the template instruction of the task c's chunk is for ("put zucchini on
     plate" for the expert's chunk toward the zucchini), from `WindowDataset.counterfactual_objects`; None where c
@@ -285,13 +293,9 @@ def counterfactual_instructions(data: WindowDataset) -> list[list[str | None]]:
         raise ValueError("this dataset's counterfactual chunks do not say which task they are for (LeRobot feature "
                          "action.counterfactual_objects, recorded since that feature was added): regenerate it "
                          "with `cover data generate` (the same --seed gives the same episodes)")
-    from cover.sim.objects import OBJECTS
     from cover.sim.tasks import instruction_for
 
-    names = list(OBJECTS)
-    if data.objects is not None and data.objects.shape[1] != len(names) + 1:
-        raise ValueError(f"scene labels have {data.objects.shape[1]} rows, the catalogue {len(names)} objects + the "
-                         "gripper: the dataset was made with another object catalogue")
+    names = _catalogue(data)
     memo: dict[tuple[int, int], str] = {}
     out: list[list[str | None]] = []
     for w in range(len(data)):

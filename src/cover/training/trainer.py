@@ -362,10 +362,10 @@ class _Run:
                 texts[i] = t
         return windows, slots, texts
 
-    def row_ids(self, pair_index: np.ndarray) -> np.ndarray:
-        """(B,) ids for InfoNCE's false-negative mask: the window for a rephrase pair (two phrasings of one
-        window are not each other's negatives), past every window for a mirror, one id per (window, c)."""
-        windows, slots, _ = self.rows(pair_index)
+    def row_ids(self, windows: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """(B,) ids for InfoNCE's false-negative mask, from `rows`' windows and slots: the window for a rephrase
+        pair (two phrasings of one window are not each other's negatives), past every window for a mirror, one
+        id per (window, c)."""
         n = len(self.train_source.data)
         nc = self.mirror.slots if self.mirror is not None else 1
         return np.where(slots < 0, windows, n + windows * nc + np.maximum(slots, 0))
@@ -411,7 +411,7 @@ class _Run:
             local = np.concatenate([local, len(self.pairs) + self.mirror.draw(self.pairs.window[local], count, rng)])
         windows, slots, _ = self.rows(local)
         window_rows = torch.from_numpy(windows).to(self.device)
-        window_ids = torch.from_numpy(self.row_ids(local)).to(self.device)
+        window_ids = torch.from_numpy(self.row_ids(windows, slots)).to(self.device)
         own = torch.from_numpy(slots < 0).to(self.device)  # a mirror's row has its window's extras masked out
         size = cfg.micro_batch_size if 0 < cfg.micro_batch_size < len(local) else len(local)
         micro = [local[i : i + size] for i in range(0, len(local), size)]
