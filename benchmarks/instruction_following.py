@@ -17,10 +17,12 @@ rule holds out of verifier training (`split_for_verifier`, `--split-seed`), hund
 counterfactual kinds: c = 0 another graspable object onto the same receiver, c = 1 the same object onto another
 receiver (else a second other object). Pass the roots the verifier was trained on, in the order
 `benchmarks/verifier_ablation.py` joined them (`--train-data` first, then `--extra-data`), so the split is its.
+`--held-out-templates` does the same on the demo's own verifier data (its training demos, then the verifier's
+extra demos: `DemoConfig.verifier_extra_episodes`), the split the demo's verifier trained with.
 
     .venv/bin/python benchmarks/instruction_following.py --demo artifacts/demo \\
         [--verifier artifacts/demo/verifier/verifier other/verifier ...] [--out following.json] \\
-        [--train-mix regenerated_train extra_a extra_b --split-seed 0]
+        [--train-mix regenerated_train extra_a extra_b --split-seed 0 | --held-out-templates]
 """
 
 from __future__ import annotations
@@ -55,10 +57,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--train-mix", nargs="*", default=[], metavar="LEROBOT_ROOT",
                     help="run on the held-out templates of these training-mix datasets instead (see above)")
+    ap.add_argument("--held-out-templates", action="store_true",
+                    help="run on the held-out templates of the demo's own verifier data (training demos and the "
+                         "verifier's extra demos); --train-mix names other datasets instead")
     ap.add_argument("--split-seed", type=int, default=0, help="with --train-mix: the verifier's split seed")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    if args.train_mix:
+    if args.train_mix or args.held_out_templates:
         held_out_templates(args)
         return
 
@@ -117,19 +122,22 @@ def held_out_templates(args: argparse.Namespace) -> None:
     from cover.data.windows import concat_windows
     from cover.ensemble import load_verifier
     from cover.eval.demo_config import DemoConfig
-    from cover.eval.manifest import load_manifest, state_from_manifest
+    from cover.eval.manifest import load_manifest, state_from_manifest, verifier_windows
     from cover.eval.offline import instruction_following
     from cover.eval.stages.verifier import split_for_verifier
     from cover.training.negatives import counterfactual_instructions
 
     manifest = load_manifest(args.demo)
     state = state_from_manifest(manifest, args.demo)
-    parts = [load_windows(args.train_mix[0])]
-    for root in args.train_mix[1:]:  # as verifier_ablation.py --extra-data: templates the demo's bank rephrases
-        part = load_windows(root)
-        parts.append(part.subset(np.flatnonzero(np.isin(np.asarray(part.tasks)[part.task_index], state.train.tasks))))
+    if args.train_mix:
+        parts = [load_windows(args.train_mix[0])]
+        for root in args.train_mix[1:]:  # as verifier_ablation.py --extra-data: templates the demo's bank rephrases
+            parts.append(load_windows(root).of_templates(state.train.tasks))
+        windows = concat_windows(parts)
+    else:
+        windows = verifier_windows(state)
     split = json.loads((Path(args.demo) / "demo_config.json").read_text()).get("verifier_split", "template")
-    _, val = split_for_verifier(DemoConfig(verifier_split=split, seed=args.split_seed), concat_windows(parts))
+    _, val = split_for_verifier(DemoConfig(verifier_split=split, seed=args.split_seed), windows)
     named_all = counterfactual_instructions(val)
     results: dict[str, dict] = {}
     print("| verifier | counterfactual | windows (episodes) | with history: named / swapped / following | "

@@ -137,21 +137,24 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     demo_cfg = json.loads((Path(args.demo) / "demo_config.json").read_text())
     split_cfg = DemoConfig(verifier_split=demo_cfg.get("verifier_split", "template"), seed=args.seed)
+    from cover.data.windows import concat_windows
+
     windows = state.train
     if args.train_data:
         windows = same_windows(state.train, args.train_data)
+    if state.verifier_extra is not None:  # the demo's verifier trained on more episodes: so does every row
+        windows = concat_windows([windows, state.verifier_extra])
     if args.extra_data:
         from cover.data.lerobot import load_windows
-        from cover.data.windows import concat_windows
         from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
 
         extra = []
         for root in args.extra_data:
             part = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
             # the training mix is combinatorial: a template the demo's data never drew has no bank rephrases
-            known = np.isin(np.asarray(part.tasks)[part.task_index], state.train.tasks)
-            print(f"{root}: {len(part)} windows, {int(known.sum())} of templates the demo's bank rephrases")
-            extra.append(part.subset(np.flatnonzero(known)))
+            known = part.of_templates(state.train.tasks)
+            print(f"{root}: {len(part)} windows, {len(known)} of templates the demo's bank rephrases")
+            extra.append(known)
         windows = concat_windows([windows, *extra])
     train, val = split_for_verifier(split_cfg, windows)  # the demo's own split rule
     policy = load_policy(manifest, "base")

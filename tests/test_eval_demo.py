@@ -49,6 +49,21 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert trained_at["rollouts"] == 2 and 2 <= trained_at["decisions"] <= 4
     assert 0 < trained_at["windows"] <= trained_at["decisions"] and (out / "verifier" / "train_visited.npz").is_file()
     assert f"{trained_at['windows']} windows at the base policy's own states" in report
+    # the verifier's extra expert demos: only windows of the policy data's templates, all of them trained on
+    from cover.data.windows import WindowDataset
+    from cover.eval.demo_config import SMOKE
+
+    extra = manifest["data"]["verifier_extra"]
+    assert extra["generated_episodes"] == SMOKE.verifier_extra_episodes
+    assert 0 < extra["windows"] < extra["generated_windows"], extra
+    kept = WindowDataset.load(extra["file"])
+    policy_templates = set(WindowDataset.load(manifest["data"]["train"]).tasks)
+    assert len(kept) == extra["windows"] and {kept.instruction(i) for i in range(len(kept))} <= policy_templates
+    v = manifest["verifier"]
+    assert v["train_windows"] + v["val_windows"] == (
+        manifest["data"]["train_windows"] + extra["windows"] + trained_at["windows"]
+    ), (v, extra, trained_at)
+    assert f"{extra['windows']} windows of {extra['episodes']} more expert episodes" in report
     compute = json.loads((out / "compute" / "compute.json").read_text())
     assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())
@@ -135,6 +150,25 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert all(0.0 <= acc <= 1.0 for vals in sweeps.values() for _, acc in vals)
     main(["--preset", "smoke", "--out", str(out), "--resume"])
     assert "Verifier scaling sweeps" in (out / "report.md").read_text()
+
+    # the full preset's recipe (mirrored pairs, no visited windows) through the demo's verifier stage
+    import dataclasses
+
+    from cover.eval.demo_config import FULL
+    from cover.eval.manifest import load_manifest, state_from_manifest
+    from cover.eval.progress import Hooks
+    from cover.eval.stages import verifier as verifier_stage
+
+    state = state_from_manifest(load_manifest(out), out)
+    assert len(state.verifier_extra) == extra["windows"]
+    mirrored = dataclasses.replace(SMOKE, out=str(out), negatives=FULL.negatives, verifier_visited=None)
+    verifier_stage.run(mirrored, state, Hooks())
+    v = state.manifest["verifier"]
+    assert v["negatives"]["mirror"] == FULL.negatives.mirror > 0
+    assert 0 < v["training"]["mirror_windows"] <= v["train_windows"]
+    assert v["train_windows"] + v["val_windows"] == manifest["data"]["train_windows"] + extra["windows"]
+    with pytest.raises(ValueError, match="verifier_visited to None"):
+        dataclasses.replace(mirrored, verifier_visited=SMOKE.verifier_visited)
 
 
 def _weights(folder):

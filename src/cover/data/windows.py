@@ -151,6 +151,11 @@ class WindowDataset:
         arrays = {n: a[idx] for n, a in self._arrays().items()}
         return WindowDataset(**arrays, tasks=list(self.tasks))
 
+    def of_templates(self, templates: list[str]) -> WindowDataset:
+        """The windows whose instruction template is one of `templates` (e.g. those a rephrase bank covers)."""
+        keep = np.isin(np.asarray(self.tasks, dtype=object)[self.task_index], list(templates))
+        return self.subset(np.flatnonzero(keep))
+
     def _arrays(self) -> dict[str, np.ndarray]:
         """Every array field that is set (the optional labels only when present)."""
         out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "tasks"}

@@ -14,12 +14,16 @@ from cover.eval.visited import VisitedConfig
 from cover.sim.simpler import tasks as simpler_tasks
 from cover.training.negatives import NegativesConfig
 
-# The verifier recipe the demo deploys (issue-tracked ablation in docs/results.md): same-scene negatives beside
-# the in-batch ones. PAPER_NEGATIVES (none) is the paper-faithful recipe, kept as a preset and ablation row.
+# Verifier recipes (the ablation in docs/results.md). RANKING / RANKED: same-scene negatives beside the in-batch
+# ones (the quick preset's). PAPER_NEGATIVES (none) is the paper-faithful recipe, kept as an ablation row.
 RANKING_NEGATIVES = NegativesConfig(counterfactual=2, time_shift=2, policy=4)
 # + a listwise ranking term over each row's slots (target: closeness to the expert chunk), 8 policy samples as drawn
 RANKED_NEGATIVES = NegativesConfig(counterfactual=2, time_shift=2, policy=8, rank_weight=1.0)
 PAPER_NEGATIVES = NegativesConfig()
+# The full demo's recipe (docs/results.md, "Mirrored pairs"): in-batch negatives at batch 1,024 on 3,000 episodes,
+# a quarter of each batch's rows joined by their mirrored pair (the same image and history, a counterfactual chunk
+# under the instruction naming its task), so the words alone must tell the two chunks apart.
+MIRRORED_NEGATIVES = NegativesConfig(mirror=0.25)
 
 
 @dataclass(frozen=True)
@@ -39,6 +43,10 @@ class DemoConfig:
     # reopening is recorded; cover.data.generate `grip_perturbation`); 0 = none
     grip_perturbation: float = 0.0
     heldout_episodes: int = 14  # expert demonstrations of the 7 evaluation tasks, unseen layouts (sim)
+    # more expert demonstrations of the training mix for the verifier only (sim; seed + 20,000, the training
+    # demos' perturbation); their windows of a template the policy data lacks are dropped (the bank has no
+    # rephrases for it). The policies train on `episodes` alone. 0 = the verifier trains on the policy data
+    verifier_extra_episodes: int = 0
     testtime_rephrases: int = 40  # offline rephrases per held-out template for the scaling analysis
     bank_size: int = 16  # training rephrases per template (the paper's 16x)
     heldout_phrasings: int = 8  # extra rephrases per template kept out of training, for held-out evaluation
@@ -89,6 +97,7 @@ class DemoConfig:
                 name for name, bad in (
                     ("tower_preset must be '' (the tower's object labels)", bool(self.tower_preset)),
                     ("negatives.counterfactual must be 0", self.negatives.counterfactual > 0),
+                    ("negatives.mirror must be 0", self.negatives.mirror > 0),
                     ("visited must be None", self.visited is not None),
                     ("verifier_visited must be None", self.verifier_visited is not None),
                     ("perturbation must be 0 (use expert_noise)", self.perturbation > 0),
@@ -99,6 +108,12 @@ class DemoConfig:
             ]
             if problems:
                 raise ValueError("data_source 'simpler' has no scene labels: " + "; ".join(problems))
+        if self.verifier_extra_episodes and self.data_source != "sim":
+            raise ValueError(f"verifier_extra_episodes needs data_source 'sim' (the embedded suite's expert), got "
+                             f"{self.data_source!r}; set it to 0")
+        if self.negatives.mirror and self.verifier_visited is not None:
+            raise ValueError("negatives.mirror needs the task of every counterfactual chunk, which windows at the base "
+                             "policy's own states do not record: set verifier_visited to None or mirror to 0")
         if not 0.0 < self.heldout_fraction < 1.0:
             raise ValueError(f"heldout_fraction must be in (0, 1), got {self.heldout_fraction}")
         if self.ensemble < 1:
@@ -131,10 +146,12 @@ FULL = DemoConfig(
     heldout_episodes=42,
     policy_preset="default",
     policy_steps=1800,  # what 300 s of training reached on a 2-core machine (1,829 and 1,833 steps)
+    verifier_extra_episodes=2640,  # 3,000 training-mix episodes for the verifier (the scale recipe)
     verifier_preset="demo",  # small head: the tiny one memorises the simulator data (benchmarks/verifier_accuracy.py)
     verifier_steps=600,
-    verifier_batch_size=128,
-    ensemble=2,  # averaged scores; two members trained with same-scene negatives fit the demo's time budget
+    verifier_batch_size=1024,
+    negatives=MIRRORED_NEGATIVES,
+    ensemble=1,  # one member at batch 1,024 takes about 11 min here; a second would put the demo past 45 min
     verifier_threads=2,
     offline=off.FULL,
     visited=VisitedConfig(episodes=10),
@@ -146,6 +163,7 @@ SMOKE = dataclasses.replace(
     QUICK,
     preset="smoke",
     episodes=10,
+    verifier_extra_episodes=40,  # the mix has 186 templates: about 2 of these share one with the 10 above
     tower_preset="debug",
     heldout_episodes=7,
     bank_size=4,
@@ -172,6 +190,9 @@ SIMPLER = dataclasses.replace(
     expert_noise=0.005,
     tower_preset="",
     verifier_image_size=0,
+    verifier_extra_episodes=0,  # (sim only) SIMPLER's verifier trains on the policy's demos
+    verifier_batch_size=128,
+    ensemble=2,
     negatives=NegativesConfig(time_shift=2, policy=8, rank_weight=1.0),
     visited=None,
     closed_loop=dataclasses.replace(cl.FULL, tasks=SIMPLER_TASK_IDS),
@@ -183,6 +204,7 @@ SIMPLER_SMOKE = dataclasses.replace(
     data_source="simpler",
     perturbation=0.0,
     episodes=24,  # 3 training scenes of 8 episodes: 3 templates, so whole templates can be held out
+    verifier_extra_episodes=0,
     heldout_episodes=2,
     expert_noise=0.005,
     tower_preset="",

@@ -21,6 +21,7 @@ class DemoState:
     out: Path
     manifest: dict[str, Any] = field(default_factory=dict)
     train: Any = None  # WindowDataset for policy / verifier training
+    verifier_extra: Any = None  # WindowDataset the verifier also trains on (DemoConfig.verifier_extra_episodes)
     heldout: Any = None  # WindowDataset of unseen layouts
     bank: dict[str, list[str]] | None = None  # training rephrase bank {template: [rephrases]}
     heldout_phrasings: dict[str, list[str]] | None = None  # rephrases never trained on, per template
@@ -50,6 +51,8 @@ def state_from_manifest(manifest: dict[str, Any], out: str | Path | None = None)
         raise ValueError("the manifest records no data stage; rerun `cover demo`")
     state = DemoState(out=Path(out) if out else Path(d["train"]).parent.parent, manifest=manifest)
     state.train, state.heldout = WindowDataset.load(d["train"]), WindowDataset.load(d["heldout"])
+    if "verifier_extra" in d:
+        state.verifier_extra = WindowDataset.load(d["verifier_extra"]["file"])
     state.bank = json.loads(Path(d["bank"]).read_text())
     state.heldout_phrasings = json.loads(Path(d["heldout_phrasings"]).read_text())
     state.testtime_bank = json.loads(Path(d["testtime_rephrases"]).read_text())
@@ -59,6 +62,15 @@ def state_from_manifest(manifest: dict[str, Any], out: str | Path | None = None)
 def read_json(path: str | None) -> Any:
     """The JSON artifact at `path`, or None when no path is recorded or the file is gone."""
     return json.loads(Path(path).read_text()) if path and Path(path).is_file() else None
+
+
+def verifier_windows(state: DemoState) -> Any:
+    """The windows the demo's verifier trains and validates on: the policy data, then the verifier's extra demos."""
+    if state.verifier_extra is None:
+        return state.train
+    from cover.data.windows import concat_windows
+
+    return concat_windows([state.train, state.verifier_extra])
 
 
 def load_policy(state_or_manifest: DemoState | dict[str, Any], name: str) -> Any:

@@ -91,6 +91,7 @@ class TrainResult:
     members: list[MemberResult] = field(default_factory=list)
     train_pairs: int = 0
     val_windows: int = 0
+    mirror_windows: int = 0  # training windows with at least one mirrored pair (NegativesConfig.mirror)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -718,6 +719,7 @@ def train_verifier(
             members=results,
             train_pairs=len(pairs),
             val_windows=0 if val is None else len(val),
+            mirror_windows=0 if mirror is None else int(mirror.valid().any(1).sum()),
         )
         if world.is_main:
             _write_json(out / "result.json", result.to_dict())

@@ -8,7 +8,7 @@ import numpy as np
 
 from cover.eval.artifacts import write_json_atomic
 from cover.eval.demo_config import DemoConfig
-from cover.eval.manifest import DemoState, load_verifier, save_manifest
+from cover.eval.manifest import DemoState, load_verifier, save_manifest, verifier_windows
 from cover.eval.progress import Hooks
 
 
@@ -36,14 +36,15 @@ def compute_costs(state: DemoState) -> list[dict[str, Any]]:
     v = m["verifier"]
     verifier = load_verifier(m)
     probe = state.train.subset(np.arange(min(16, len(state.train))))
-    pairs = rephrase_pairs(state.train, state.bank, None)
+    trained_on = verifier_windows(state)
+    pairs = rephrase_pairs(trained_on, state.bank, None)
     costs.append(
         verifier_train_cost(
             verifier,
             torch.from_numpy(probe.images), torch.from_numpy(probe.histories), torch.from_numpy(probe.chunks),
             torch.from_numpy(probe.history_mask), torch.from_numpy(probe.chunk_mask),
             [probe.instruction(i) for i in range(len(probe))],
-            num_images=len(state.train), num_texts=len(pairs.texts),
+            num_images=len(trained_on), num_texts=len(pairs.texts),
             pairs_seen=v["steps"] * v["batch_size"], members=v["ensemble"],
         )
     )

@@ -65,6 +65,36 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
     return train, heldout, bank, held, testtime, source
 
 
+def _verifier_extra(cfg: DemoConfig, folder: Path, train: Any, hooks: Hooks) -> tuple[Any, dict[str, Any]]:
+    """`cfg.verifier_extra_episodes` more expert demos of the training mix, for the verifier only, keeping the
+    windows of templates the policy data holds (the training mix is combinatorial: a template the policy data
+    never drew has no bank rephrases)."""
+    from cover.data.generate import generate_dataset
+    from cover.data.lerobot import load_windows
+
+    root = folder / "lerobot_verifier_extra"
+    advance = hooks.stage("expert demos (verifier extra)", cfg.verifier_extra_episodes)
+    last = [0]
+
+    def tick(n: int) -> None:
+        advance(n - last[0])
+        last[0] = n
+
+    generate_dataset(
+        root, cfg.verifier_extra_episodes, seed=cfg.seed + 20_000, split="train", workers=2,
+        perturbation=cfg.perturbation, overwrite=True, progress=tick, grip_perturbation=cfg.grip_perturbation,
+    )
+    extra = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
+    kept = extra.of_templates(train.tasks)
+    if not len(kept):
+        raise ValueError(f"none of the {cfg.verifier_extra_episodes} verifier-extra episodes is of a template the "
+                         f"policy data holds; raise episodes or verifier_extra_episodes")
+    info = {"root": str(root), "generated_episodes": cfg.verifier_extra_episodes,
+            "generated_windows": len(extra), "windows": len(kept),
+            "episodes": int(len(np.unique(kept.episode)))}
+    return kept, info
+
+
 def _simpler_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, dict, dict, dict, dict]:
     """Expert demos on SIMPLER: training scenes (never an evaluation configuration) and, held out, the seven
     SIMPLER tasks' own episode configurations (`cover.sim.simpler.data`)."""
@@ -124,6 +154,11 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         train, heldout, bank, held, testtime, source = _sim_data(cfg, folder, hooks)
     state.train, state.heldout, state.bank, state.heldout_phrasings = train, heldout, bank, held
     state.testtime_bank = testtime
+    extra_info: dict[str, Any] = {}
+    if cfg.verifier_extra_episodes:
+        state.verifier_extra, extra_info = _verifier_extra(cfg, folder, train, hooks)
+        state.verifier_extra.save(folder / "verifier_extra.npz")
+        extra_info["file"] = str(folder / "verifier_extra.npz")
     train.save(folder / "train.npz")
     heldout.save(folder / "heldout.npz")
     write_json_atomic(folder / "rephrase_bank.json", bank)
@@ -143,6 +178,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "heldout_episodes": int(len(np.unique(heldout.episode))),
         "train_templates": len(train.tasks),
         "bank_rephrases_per_template": float(np.mean([len(v) for v in bank.values()])) if bank else 0.0,
+        **({"verifier_extra": extra_info} if extra_info else {}),
     }
     save_manifest(state)
-    hooks.done("data", f"{len(train)} training / {len(heldout)} held-out windows, {len(train.tasks)} templates")
+    more = f", {extra_info['windows']} more for the verifier" if extra_info else ""
+    hooks.done("data", f"{len(train)} training / {len(heldout)} held-out windows, {len(train.tasks)} templates{more}")

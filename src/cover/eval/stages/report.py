@@ -25,6 +25,16 @@ def _rel(path: str, out: Path) -> str:
         return str(path)
 
 
+def _extra_training(e: dict[str, Any] | None) -> str:
+    if not e:
+        return ""
+    return (
+        f" The verifier also trained on {e['windows']} windows of {e['episodes']} more expert episodes of the "
+        f"training mix ({e['generated_episodes']} generated; those of a template the policy data lacks are "
+        "dropped), which the policies never saw."
+    )
+
+
 def _visited_training(v: dict[str, Any] | None) -> str:
     if not v:
         return ""
@@ -51,6 +61,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
             f"{d.get('train_windows', '?')} training windows ({d.get('train_episodes', '?')} episodes), "
             f"{d.get('heldout_windows', '?')} held-out windows ({d.get('heldout_episodes', '?')} unseen-layout episodes). "
             f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`)."
+            + _extra_training(d.get("verifier_extra"))
             + _visited_training(m.get("verifier", {}).get("visited")),
         )
     )

@@ -152,10 +152,11 @@ def with_visited(
 
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """The CoVer verifier ensemble, trained with rephrase augmentation (paper §3.2, Alg. 1)."""
+    from cover.eval.manifest import verifier_windows
     from cover.training.trainer import train_verifier
 
     tcfg = verifier_train_config(cfg, tower_dir=state.manifest.get("tower", {}).get("dir", ""))
-    train, val = split_for_verifier(cfg, state.train)
+    train, val = split_for_verifier(cfg, verifier_windows(state))
     if cfg.verifier_proprio:
         tcfg = with_state(tcfg, train)
     import torch
@@ -184,6 +185,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "ensemble_combine": tcfg.ensemble_combine,
         "tower": tcfg.verifier.backbone.image_weights,
         "split": cfg.verifier_split,
+        "train_windows": len(train),
+        "val_windows": len(val),
         "threads": cfg.verifier_threads or threads,
         **({"visited": visited} if visited else {}),
     }
