@@ -183,6 +183,20 @@ def test_wrong_codebase_version(dataset, tmp_path):
         load_windows(root)
 
 
+def test_rows_in_any_order_give_the_same_windows(dataset, tmp_path):
+    """Episodes whose rows are interleaved and out of frame order (another writer's file) read back as written."""
+    root = _broken(dataset, tmp_path)
+    path = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    order = np.random.default_rng(3).permutation(len(table))
+    assert not np.array_equal(order, np.sort(order))
+    pq.write_table(table.take(pa.array(order)), path)
+    again, first = load_windows(root, history=6, chunk=4), load_windows(dataset[0], history=6, chunk=4)
+    for name in ("images", "states", "histories", "history_mask", "chunks", "chunk_mask", "episode", "timestep"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(first, name), err_msg=name)
+    np.testing.assert_array_equal(first.images[:4], dataset[1][0][IMAGE_KEY])  # and those are what was written
+
+
 def test_missing_data_file(dataset, tmp_path):
     root = _broken(dataset, tmp_path)
     (root / "data/chunk-000/file-000.parquet").unlink()

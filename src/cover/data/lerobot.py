@@ -903,9 +903,15 @@ def read_episodes(
                     f"{path}: episode {e} has {len(sel)} frames but meta/episodes says length={length}; "
                     "the dataset is inconsistent: regenerate it"
                 )
-            part = table.take(pa.array(sel))
-            order = np.argsort(part.column("frame_index").to_numpy(), kind="stable")
-            part = part.take(pa.array(order))
+            # an episode written in one piece is a zero-copy slice (a `take` per episode copies every column,
+            # images included: most of the read time on thousands of episodes); frames are put in order if needed
+            if sel[-1] - sel[0] + 1 == len(sel):
+                part = table.slice(int(sel[0]), len(sel))
+            else:
+                part = table.take(pa.array(sel))
+            frames = part.column("frame_index").to_numpy()
+            if np.any(np.diff(frames) < 0):
+                part = part.take(pa.array(np.argsort(frames, kind="stable")))
             imgs = None
             if images and is_video:
                 vpath = meta.root / meta.info["video_path"].format(
