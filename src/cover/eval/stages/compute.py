@@ -45,7 +45,9 @@ def compute_costs(state: DemoState) -> list[dict[str, Any]]:
             torch.from_numpy(probe.history_mask), torch.from_numpy(probe.chunk_mask),
             [probe.instruction(i) for i in range(len(probe))],
             num_images=len(trained_on), num_texts=len(pairs.texts),
-            pairs_seen=v["steps"] * v["batch_size"], members=v["ensemble"],
+            # each step's rows: the batch's pairs plus its mirrored pairs (NegativesConfig.mirror)
+            pairs_seen=v["steps"] * (v["batch_size"] + round(v.get("negatives", {}).get("mirror", 0.0) * v["batch_size"])),
+            members=v["ensemble"],
         )
     )
     return cost_table(costs)
