@@ -23,7 +23,7 @@ from cover.eval.visited import VisitedConfig
 class DemoArgs:
     """Options of `cover demo`."""
 
-    # quick: a few minutes; full: <= 45 min on 2 CPU cores; smoke: CI; simpler: the full budgets on SIMPLER's
+    # quick: a few minutes; full: about an hour on 2 CPU cores; smoke: CI; simpler: the full budgets on SIMPLER's
     # tasks (ManiSkill 3, hours on 2 cores; needs --simpler-assets or $MS_ASSET_DIR); simpler_smoke: its CI run
     preset: Literal["quick", "full", "smoke", "simpler", "simpler_smoke"] = "quick"
     out: str = ""  # artifacts folder; "" = the preset's (artifacts/demo)
