@@ -553,3 +553,51 @@ def test_paired_differences_of_ending_shares_by_hand():
     assert "id" not in out["a - b"]["endings"]["fumbled"] and "endings" not in out["a - c"]
     table = ending_comparisons_markdown({"comparisons": out})
     assert "| a − b | wrong object | OOD | -25.0 |" in table and "right object, fumbled" in table
+
+
+def _episode(row, task, seed, episode, success, ending=None, instruction="do it"):
+    from cover.eval.closed_loop import EpisodeResult
+
+    return EpisodeResult(row=row, task=task, instruction=instruction, seed=seed, episode=episode, success=success,
+                         steps=1, decisions=1, decision_time_s=0.0, ending=ending)
+
+
+def test_pair_runs_pairs_two_runs_over_their_shared_layouts(tmp_path, capsys):
+    """Hand case: run A's row beats run B's row by 2 of 4 ID layouts and loses 1 of 2 OOD layouts; one layout
+    only A ran is left unpaired; other rows of either run are ignored."""
+    from cover.eval.cli import pair
+    from cover.eval.closed_loop import pair_runs
+
+    id_task, ood_task = ID_TASKS[0], OOD_TASKS[0]
+    a = [_episode("base+cover", id_task, 0, e, s, "success" if s else "target_missed")
+         for e, s in enumerate([True, True, True, False, True])]  # episode 4: B never ran it
+    a += [_episode("base+cover", ood_task, 0, e, s, "success" if s else "wrong_object_grasped")
+          for e, s in enumerate([False, True])]
+    a += [_episode("base", id_task, 0, e, False) for e in range(4)]  # another row of run A: not paired
+    b = [_episode("base", id_task, 0, e, s, "success" if s else "target_missed")
+         for e, s in enumerate([True, False, False, False])]
+    b += [_episode("base", ood_task, 0, e, True, "success") for e in range(2)]
+    out = pair_runs(a, "base+cover", b, "base", resamples=200)
+    assert out["shared"] == {id_task: 4, ood_task: 2} and out["unpaired"] == {"A": 1, "B": 0}
+    diff = out["comparisons"]["A - B"]
+    assert diff["id"]["estimate"] == pytest.approx(100 * (3 / 4 - 1 / 4))  # episode 4 left out
+    assert diff["ood"]["estimate"] == pytest.approx(100 * (1 / 2 - 1))
+    assert diff["endings"]["wrong_object"]["ood"]["estimate"] == pytest.approx(50.0)  # one wrong_object_grasped vs none
+    with pytest.raises(ValueError, match="no episode of row 'oracle'.*'base', 'base\\+cover'"):
+        pair_runs(a, "oracle", b, "base")
+    other = [_episode("base", id_task, 0, e, True, instruction="something else") for e in range(4)]
+    with pytest.raises(ValueError, match="share no layout"):
+        pair_runs(a, "base+cover", other, "base")
+
+    # the CLI reads two closed-loop folders and prints the table
+    import dataclasses
+
+    for name, eps in (("a", a), ("b", b)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "episodes.jsonl").write_text("".join(json.dumps(dataclasses.asdict(e)) + "\n" for e in eps))
+    pair(["--a", str(tmp_path / "a"), "--b", str(tmp_path / "b"), "--out", str(tmp_path / "pair.json")])
+    printed = capsys.readouterr().out
+    assert "A base+cover − B base" in printed and "+50.0" in printed and "unpaired: A 1, B 0" in printed
+    assert json.loads((tmp_path / "pair.json").read_text())["shared"] == {id_task: 4, ood_task: 2}
+    with pytest.raises(SystemExit, match="no episodes.jsonl"):
+        pair(["--a", str(tmp_path), "--b", str(tmp_path / "b")])

@@ -169,6 +169,12 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert v["train_windows"] + v["val_windows"] == manifest["data"]["train_windows"] + extra["windows"]
     with pytest.raises(ValueError, match="verifier_visited to None"):
         dataclasses.replace(mirrored, verifier_visited=SMOKE.verifier_visited)
+    # its training compute counts every row a step trained on: the batch's pairs and its mirrored pairs
+    from cover.eval.stages.compute import compute_costs
+
+    cost = next(c for c in compute_costs(state) if c["name"] == "CoVer verifier")
+    batch = SMOKE.verifier_batch_size
+    assert cost["samples_seen"] == SMOKE.verifier_steps * (batch + round(FULL.negatives.mirror * batch)) * SMOKE.ensemble
 
 
 def _weights(folder):

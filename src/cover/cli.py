@@ -23,6 +23,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("eval", "offline"): ("cover.eval.cli:offline", "offline verifier metrics (retrieval, P/R/F1, RMSE)"),
     ("eval", "scaling"): ("cover.eval.cli:scaling", "test-time scaling analysis: oracle NRMSE vs k and FLOPs"),
     ("eval", "closed-loop"): ("cover.eval.cli:closed_loop", "closed-loop success under red-team instructions"),
+    ("eval", "pair"): ("cover.eval.cli:pair", "pair two closed-loop runs over the layouts both ran (paired intervals)"),
     ("eval", "sweeps"): ("cover.eval.cli:sweeps", "verifier scaling sweeps: rephrases, size, batch, epochs, ensemble"),
     ("serve",): ("cover.serving.cli:serve", "serve a base or verified policy over the openpi websocket protocol"),
     ("demo",): ("cover.eval.demo:main", "the main job: data -> policies -> verifier -> metrics -> report"),

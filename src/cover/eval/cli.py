@@ -159,6 +159,48 @@ def closed_loop(argv: list[str]) -> None:
 
 
 @dataclass(frozen=True)
+class PairArgs:
+    """Row A of one closed-loop run minus row B of another (two verifiers, two base policies, two recipes
+    evaluated apart), paired over the layouts both ran, with paired bootstrap 95 % intervals."""
+
+    a: str  # run A: a `cover eval closed-loop` (or demo closed_loop) output folder, or its episodes.jsonl
+    b: str  # run B, the same
+    a_row: str = "base+cover"  # the row of run A
+    b_row: str = "base"  # the row of run B
+    out: str = ""  # also write the comparison as JSON here
+
+
+def _episodes_file(path: str, flag: str) -> Path:
+    p = Path(path)
+    p = p / "episodes.jsonl" if p.is_dir() else p
+    if not p.is_file():
+        raise SystemExit(f"--{flag} {path}: no episodes.jsonl there; pass a closed-loop output folder")
+    return p
+
+
+def pair(argv: list[str]) -> None:
+    args = tyro.cli(PairArgs, args=argv)
+    files = _episodes_file(args.a, "a"), _episodes_file(args.b, "b")
+    names = f"A {args.a_row}", f"B {args.b_row}"
+    try:
+        result = cl.pair_runs(cl.load_episodes(files[0]), args.a_row, cl.load_episodes(files[1]), args.b_row, *names)
+    except ValueError as e:
+        raise SystemExit(f"cover eval pair: {e}") from None
+    print(f"A = row {args.a_row} of {files[0].parent}\nB = row {args.b_row} of {files[1].parent}")
+    print("paired layouts per task: " + ", ".join(f"{t} {n}" for t, n in result["shared"].items())
+          + f" (unpaired: A {result['unpaired'][names[0]]}, B {result['unpaired'][names[1]]})\n")
+    print(comparisons_markdown(result))
+    endings = ending_comparisons_markdown(result)
+    if endings:
+        print("\n" + endings)
+    if args.out:
+        from cover.eval.artifacts import write_json_atomic
+
+        write_json_atomic(Path(args.out), {"a": str(files[0]), "b": str(files[1]), "a_row": args.a_row,
+                                           "b_row": args.b_row, **result})
+
+
+@dataclass(frozen=True)
 class OfflineArgs:
     """Offline verifier metrics on the demo's held-out windows."""
 

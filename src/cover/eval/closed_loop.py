@@ -17,6 +17,7 @@ suite's `cover.sim.expert.expert_chunk` or SIMPLER's `cover.sim.simpler.expert.i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import multiprocessing as mp
@@ -516,6 +517,41 @@ def _in_group(episodes: Sequence[EpisodeResult], row: str, task: str, members: S
     if not cell or any(e.ending is None for e in cell):
         return {}
     return {(e.instruction, e.seed, e.episode): e.ending in members for e in cell}
+
+
+def pair_runs(
+    a: Sequence[EpisodeResult], a_row: str, b: Sequence[EpisodeResult], b_row: str,
+    a_name: str = "A", b_name: str = "B", resamples: int = 10_000, seed: int = 0,
+) -> dict[str, Any]:
+    """Row `a_row` of one closed-loop run minus row `b_row` of another (e.g. two verifiers or two base policies
+    evaluated apart), paired over the layouts both ran: the same (task, instruction, seed, episode) is the same
+    layout and instruction in every run (`layout_seed`). {"comparisons": {"A - B": ...} as in `compare_rows`
+    (success, and the wrong-object / fumbled shares where both carry endings), "shared": {task: paired
+    episodes}, "unpaired": {a_name: n, b_name: n}}; an error when the runs share no layout."""
+    ea = [dataclasses.replace(e, row=a_name) for e in a if e.row == a_row]
+    eb = [dataclasses.replace(e, row=b_name) for e in b if e.row == b_row]
+    for name, row, mine, run in ((a_name, a_row, ea, a), (b_name, b_row, eb, b)):
+        if not mine:
+            raise ValueError(f"run {name} has no episode of row {row!r}; its rows: {sorted({e.row for e in run})}")
+    keys_a = {(e.task, e.instruction, e.seed, e.episode) for e in ea}
+    keys_b = {(e.task, e.instruction, e.seed, e.episode) for e in eb}
+    shared = keys_a & keys_b
+    if not shared:
+        raise ValueError("the two runs share no layout (task, instruction, seed, episode): pair runs made with the "
+                         "same instructions, seeds and episode counts")
+    ran = {k[0] for k in shared}  # the paper's task order first, as the table's own intervals draw them
+    tasks = tuple(t for t in ID_TASKS + OOD_TASKS if t in ran) + tuple(
+        t for t in dict.fromkeys(e.task for e in ea) if t in ran and t not in ID_TASKS + OOD_TASKS
+    )
+    cfg = ClosedLoopConfig(
+        rows=(a_name, b_name), tasks=tasks, seeds=tuple(sorted({k[2] for k in shared})),
+        comparisons=((a_name, b_name),), compare_to_base=False, bootstrap_resamples=resamples, bootstrap_seed=seed,
+    )
+    return {
+        "comparisons": compare_rows(ea + eb, cfg),
+        "shared": {t: sum(1 for k in shared if k[0] == t) for t in tasks},
+        "unpaired": {a_name: len(keys_a - shared), b_name: len(keys_b - shared)},
+    }
 
 
 def decision_rates(episodes: Sequence[EpisodeResult]) -> dict[str, float]:
