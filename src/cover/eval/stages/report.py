@@ -25,25 +25,20 @@ def _rel(path: str, out: Path) -> str:
         return str(path)
 
 
-def _extra_training(e: dict[str, Any] | None) -> str:
-    if not e:
-        return ""
-    return (
-        f" The verifier also trained on {e['windows']} windows of {e['episodes']} more expert episodes of the "
-        f"training mix ({e['generated_episodes']} generated; those of a template the policy data lacks are "
-        "dropped), which the policies never saw."
-    )
-
-
-def _visited_training(v: dict[str, Any] | None) -> str:
-    if not v:
-        return ""
-    return (
-        f" The verifier also trained on {v['windows']} windows at the base policy's own states ({v['rollouts']} "
-        f"training-mix rollouts, {v['decisions']} decisions; the scripted expert's chunk from each state is the "
-        f"true chunk, the policy's candidates are ranked by their distance to it) beside {v['expert_windows']} "
-        "expert windows."
-    )
+def _verifier_data(extra: dict[str, Any] | None, visited: dict[str, Any] | None) -> str:
+    """What the verifier trained on besides the policy's expert windows: the verifier's extra expert demos
+    (`DemoConfig.verifier_extra_episodes`) and windows at the base policy's own states (`verifier_visited`)."""
+    text = ""
+    if extra:
+        text += (f" The verifier also trained on {extra['windows']} windows of {extra['episodes']} more expert "
+                 f"episodes of the training mix ({extra['generated_episodes']} generated; those of a template the "
+                 "policy data lacks are dropped), which the policies never saw.")
+    if visited:
+        text += (f" The verifier also trained on {visited['windows']} windows at the base policy's own states "
+                 f"({visited['rollouts']} training-mix rollouts, {visited['decisions']} decisions; the scripted "
+                 "expert's chunk from each state is the true chunk, the policy's candidates are ranked by their "
+                 f"distance to it) beside {visited['expert_windows']} expert windows.")
+    return text
 
 
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
@@ -61,8 +56,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
             f"{d.get('train_windows', '?')} training windows ({d.get('train_episodes', '?')} episodes), "
             f"{d.get('heldout_windows', '?')} held-out windows ({d.get('heldout_episodes', '?')} unseen-layout episodes). "
             f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`)."
-            + _extra_training(d.get("verifier_extra"))
-            + _visited_training(m.get("verifier", {}).get("visited")),
+            + _verifier_data(d.get("verifier_extra"), m.get("verifier", {}).get("visited")),
         )
     )
     policies = m.get("policies", {})
