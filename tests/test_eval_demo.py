@@ -1,6 +1,7 @@
 """The demo end to end (smoke preset: every stage runs and the report's closed-loop table is complete) and the quick
 preset's bit-for-bit reproducibility."""
 
+import dataclasses
 import json
 import os
 
@@ -229,15 +230,21 @@ def test_demo_config_refuses_visited_training_with_fewer_candidates_than_policy_
 
 def test_visited_rollouts_flag_turns_on_visited_training_and_slot_ranking():
     from cover.eval.demo import DemoArgs, config_from_args
-    from cover.eval.demo_config import FULL, SMOKE
+    from cover.eval.demo_config import FULL, QUICK, RANKED_NEGATIVES, SMOKE
 
     assert FULL.verifier_visited is None and FULL.negatives.rank_true  # the preset as it ships
     on = config_from_args(DemoArgs(preset="full", visited_rollouts=800))
     assert on.verifier_visited is not None and on.verifier_visited.episodes == 800
     assert on.negatives.rank_true is False
-    # everything else of the preset's recipe is kept
-    assert on.negatives.policy == FULL.negatives.policy and on.negatives.rank_weight == FULL.negatives.rank_weight
+    # the full preset's mirrored pairs need counterfactual tasks visited windows lack: the recipe measured with them
+    assert FULL.negatives.mirror > 0 and on.negatives.mirror == 0
+    assert on.negatives.policy == RANKED_NEGATIVES.policy and on.negatives.rank_weight == RANKED_NEGATIVES.rank_weight
+    assert (on.verifier_batch_size, on.ensemble, on.verifier_extra_episodes) == (128, 2, 0)
     assert on.verifier_visited.num_rephrases == 8 and on.verifier_visited.num_samples == 5
+    # a preset without mirrors keeps its recipe, only the slot ranking changes
+    quick = config_from_args(DemoArgs(preset="quick", visited_rollouts=5))
+    assert quick.negatives == dataclasses.replace(QUICK.negatives, rank_true=False)
+    assert quick.verifier_batch_size == QUICK.verifier_batch_size
     # the smoke preset's own sizes stay, only the count changes
     smoke = config_from_args(DemoArgs(preset="smoke", visited_rollouts=3))
     assert smoke.verifier_visited.episodes == 3 and smoke.verifier_visited.num_samples == SMOKE.verifier_visited.num_samples

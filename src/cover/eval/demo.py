@@ -13,7 +13,7 @@ from typing import Any, Literal, TextIO
 
 import tyro
 
-from cover.eval.demo_config import PRESETS, DemoConfig
+from cover.eval.demo_config import PRESETS, VISITED_RECIPE, DemoConfig
 from cover.eval.pipeline import run_demo
 from cover.eval.progress import Hooks
 from cover.eval.visited import VisitedConfig
@@ -34,7 +34,8 @@ class DemoArgs:
     closed_loop_episodes: int = 0  # rollouts per (row, task, seed) in the closed loop; 0 = the preset's
     # the verifier also trains at the base policy's own states in this many training-mix rollouts, their
     # candidates ranked among themselves (DemoConfig.verifier_visited, negatives.rank_true False; docs/results.md);
-    # -1 = the preset's, 0 = expert windows only
+    # on the full preset this also switches its verifier to VISITED_RECIPE (no mirrored pairs: visited windows
+    # do not record the counterfactuals' tasks). -1 = the preset's, 0 = expert windows only
     visited_rollouts: int = -1
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
@@ -132,7 +133,10 @@ def config_from_args(args: DemoArgs) -> DemoConfig:
     elif args.visited_rollouts > 0:
         base = cfg.verifier_visited or VisitedConfig()
         changes["verifier_visited"] = dataclasses.replace(base, episodes=args.visited_rollouts)
-        changes["negatives"] = dataclasses.replace(cfg.negatives, rank_true=False)
+        if cfg.negatives.mirror:  # visited windows carry no counterfactual tasks: the recipe measured with them
+            changes.update(VISITED_RECIPE)
+        else:
+            changes["negatives"] = dataclasses.replace(cfg.negatives, rank_true=False)
     if args.seed >= 0:
         changes["seed"] = args.seed
     if args.torch_threads >= 0:

@@ -137,6 +137,17 @@ class DemoConfig:
             )
 
 
+# `cover demo --visited-rollouts N` on a preset whose verifier uses mirrored pairs (which visited windows cannot
+# carry): the recipe the visited-state training was measured with (docs/results.md, "Ranking the policy's own
+# candidates at its own states"): same-scene negatives and the ranking term, two members at batch 128 on the
+# policy's own episodes, the visited candidates ranked among themselves (rank_true False)
+VISITED_RECIPE = dict(
+    negatives=dataclasses.replace(RANKED_NEGATIVES, rank_true=False),
+    verifier_batch_size=128,
+    ensemble=2,
+    verifier_extra_episodes=0,
+)
+
 QUICK = DemoConfig()
 FULL = DemoConfig(
     preset="full",
