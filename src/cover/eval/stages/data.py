@@ -24,6 +24,17 @@ def _split_bank(full_bank: dict[str, list[str]], n_held: int) -> tuple[dict[str,
     return bank, held
 
 
+def _ticker(advance: Any) -> Any:
+    """A `generate_dataset` progress callback (episodes written so far) that advances a stage by the new ones."""
+    last = [0]
+
+    def tick(n: int) -> None:
+        advance(n - last[0])
+        last[0] = n
+
+    return tick
+
+
 def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, dict, dict, dict, dict]:
     """Expert demos of the training mix (policy / verifier data) and of the 7 evaluation tasks (held out)."""
     from cover.data.generate import generate_dataset
@@ -38,16 +49,9 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
         # unseen layouts of the 7 eval tasks, clean expert paths (the offline metrics score the expert's chunks)
         ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0, 0.0),
     ):
-        advance = hooks.stage(f"expert demos ({name})", episodes)
-        last = [0]
-
-        def tick(n: int, last=last, advance=advance) -> None:
-            advance(n - last[0])
-            last[0] = n
-
         generate_dataset(
             roots[name], episodes, seed=seed, split=split, workers=2, perturbation=perturbation, overwrite=True,
-            progress=tick, grip_perturbation=grip,
+            progress=_ticker(hooks.stage(f"expert demos ({name})", episodes)), grip_perturbation=grip,
         )
     train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
@@ -73,16 +77,10 @@ def _verifier_extra(cfg: DemoConfig, folder: Path, train: Any, hooks: Hooks) -> 
     from cover.data.lerobot import load_windows
 
     root = folder / "lerobot_verifier_extra"
-    advance = hooks.stage("expert demos (verifier extra)", cfg.verifier_extra_episodes)
-    last = [0]
-
-    def tick(n: int) -> None:
-        advance(n - last[0])
-        last[0] = n
-
     generate_dataset(
         root, cfg.verifier_extra_episodes, seed=cfg.seed + 20_000, split="train", workers=2,
-        perturbation=cfg.perturbation, overwrite=True, progress=tick, grip_perturbation=cfg.grip_perturbation,
+        perturbation=cfg.perturbation, overwrite=True, grip_perturbation=cfg.grip_perturbation,
+        progress=_ticker(hooks.stage("expert demos (verifier extra)", cfg.verifier_extra_episodes)),
     )
     extra = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
     kept = extra.of_templates(train.tasks)
@@ -111,15 +109,9 @@ def _simpler_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any
         ("train", cfg.episodes, "train", cfg.seed, cfg.expert_noise),
         ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0),  # clean expert paths, as for "sim"
     ):
-        advance = hooks.stage(f"SIMPLER expert demos ({name})", episodes)
-        last = [0]
-
-        def tick(n: int, last=last, advance=advance) -> None:
-            advance(n - last[0])
-            last[0] = n
-
         generate_dataset(roots[name], episodes, seed=seed, split=split, workers=2, expert_noise=noise,
-                         overwrite=True, progress=tick, suite="simpler")
+                         overwrite=True, progress=_ticker(hooks.stage(f"SIMPLER expert demos ({name})", episodes)),
+                         suite="simpler")
     train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     bank = build_bank(train.tasks, n=cfg.bank_size, seed=cfg.seed)
