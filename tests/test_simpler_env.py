@@ -177,6 +177,17 @@ def test_imagined_expert_chunk_leaves_the_rollout_untouched_and_heads_for_the_re
     assert np.all(chunk[:, 6] == 0.0), "the imagined carry opened the gripper"
     assert moves @ to_plate / np.linalg.norm(moves) > 0.9, f"the chunk moves along {moves}, the plate is along {to_plate}"
 
+    # the grasp is contact-derived: a restored env has no contacts until it steps, so the snapshot carries it
+    from cover.sim.simpler.expert import _shadow
+
+    shadow = _shadow(env)
+    shadow.reset(seed=5)
+    assert not shadow.is_grasped(env.task.source)
+    shadow.restore(env.snapshot())
+    assert shadow.is_grasped(env.task.source), "a restored env forgot the grasp it was given"
+    shadow.step_unobserved(chunk[0])
+    assert shadow.is_grasped(env.task.source), "the held carrot fell out of the restored grip after one step"
+
 
 def test_info_says_how_an_episode_ends_the_expert_succeeds_a_close_over_the_distractor_is_the_wrong_object(asset_root):
     """The keys `episode_ending` reads, on the OOD scene whose distractor shares the target's noun: the expert's

@@ -193,6 +193,7 @@ class SimplerEnv(gym.Env):
         self._frame: np.ndarray | None = None
         self._commanded_open = True  # the last gripper command (episodes start open)
         self._closed_near: str | None = None
+        self._grasped_at_restore: dict[str, bool] | None = None  # contact-derived grasps a `restore` carries over
         self.episode_id = 0
 
     @staticmethod
@@ -238,6 +239,7 @@ class SimplerEnv(gym.Env):
         self._steps = 0
         self._success = bool(_np(info.get("success", False)).reshape(-1)[0]) if "success" in info else False
         self._commanded_open, self._closed_near = True, None
+        self._grasped_at_restore = None
         return self._observation(obs), self._info(info)
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
@@ -247,6 +249,7 @@ class SimplerEnv(gym.Env):
         opening = ms_action[6] > 0
         self._closed_near = self.nearest_movable() if self._commanded_open and not opening else None
         self._commanded_open = bool(opening)
+        self._grasped_at_restore = None
         obs, _, _, _, info = self.ms.step(ms_action)
         self._steps += 1
         self._success = bool(_np(info["success"]).reshape(-1)[0])
@@ -264,10 +267,13 @@ class SimplerEnv(gym.Env):
     def snapshot(self) -> dict[str, Any]:
         """What the next step depends on, copied: ManiSkill's sim state (actor and articulation poses and
         velocities, joint positions), the arm controller's accumulated target pose, ManiSkill's step counter,
-        SIMPLER's grasp counter and episode stats, and this wrapper's own step count, success and frame."""
+        SIMPLER's grasp counter and episode stats, this wrapper's own step count, success and frame, and which
+        objects the gripper holds (SIMPLER's `is_grasping` reads PhysX contacts, which a restored env only has
+        again after its next step)."""
         b = self.base
         state = b.get_state_dict()  # includes "controller": {"arm": {"target_pose": ...}}
         return {
+            "grasped": {m: self.is_grasped(m) for m in b.objs},
             "state": copy.deepcopy(state),
             "elapsed": copy.deepcopy(b._elapsed_steps),
             "consecutive_grasp": copy.deepcopy(getattr(b, "consecutive_grasp", None)),
@@ -281,7 +287,7 @@ class SimplerEnv(gym.Env):
         Poses, velocities, joint positions and controller targets come back exactly; PhysX's contact warm-start
         state does not, so a restored env in contact departs from the original within a step (an object's angular
         velocity 0.26 vs 1.37 rad/s after one step of a grasp); `imagine_simpler_chunk` looks ahead in a separate
-        env instead."""
+        env instead. Nor do its contacts, so until the next step `is_grasped` answers from the snapshot."""
         b = self.base
         state = copy.deepcopy(snap["state"])
         controller = state.pop("controller", None)
@@ -294,10 +300,12 @@ class SimplerEnv(gym.Env):
         if snap["episode_stats"] is not None:
             b.episode_stats = copy.deepcopy(snap["episode_stats"])
         self._steps, self._success, self._frame, self._commanded_open, self._closed_near = copy.deepcopy(snap["wrapper"])
+        self._grasped_at_restore = dict(snap["grasped"])  # until the next step computes contacts again
 
     def step_unobserved(self, action: Any) -> None:
         """Advance the physics by one action without rendering, evaluating success or counting the step: the
         scripted expert's look-ahead in a shadow env (it reads poses and contacts only)."""
+        self._grasped_at_restore = None
         self.base._step_action(self._ms_action(action))
 
     # ---- privileged state (scripted expert, data labels, tests) ----
@@ -430,6 +438,10 @@ class SimplerEnv(gym.Env):
         return float(np.clip((q - GRIPPER_CLOSED_Q) / (GRIPPER_OPEN_Q - GRIPPER_CLOSED_Q), 0.0, 1.0))
 
     def is_grasped(self, model: str) -> bool:
+        """SIMPLER's contact-based grasp test; right after a `restore`, the snapshot's answer (contacts are stale
+        until the next step)."""
+        if self._grasped_at_restore is not None:
+            return self._grasped_at_restore[model]
         return bool(_np(self.base.agent.is_grasping(self.base.objs[model])).reshape(-1)[0])
 
     @property
