@@ -4,6 +4,7 @@ preset's bit-for-bit reproducibility."""
 import dataclasses
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -67,6 +68,24 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     assert f"{extra['windows']} windows of {extra['episodes']} more expert episodes" in report
     compute = json.loads((out / "compute" / "compute.json").read_text())
     assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
+    # DAgger: two rounds of 3 driven episodes, one window per frame each recorded; round 1's driver trained on
+    # the expert windows plus round 0's; both policies on the expert windows plus every round's
+    dagger = manifest["dagger"]
+    rounds = dagger["rounds"]
+    assert [r["episodes"] for r in rounds] == [SMOKE.policy_dagger_episodes] * 2
+    for r in rounds:
+        info = json.loads((Path(r["root"]) / "meta" / "info.json").read_text())
+        assert info["total_episodes"] == r["episodes"] and r["windows"] == info["total_frames"] > 0, (r, info)
+        assert (Path(r["driver"]) / "model.safetensors").is_file()
+    n_train = manifest["data"]["train_windows"]
+    assert [r["trained_on_windows"] for r in rounds] == [n_train, n_train + rounds[0]["windows"]]
+    assert dagger["windows"] == rounds[0]["windows"] + rounds[1]["windows"] == len(WindowDataset.load(dagger["file"]))
+    assert len(WindowDataset.load(dagger["policy_train"])) == n_train + dagger["windows"]
+    for name in ("base", "inst_aug"):
+        t = manifest["policies"][name]["training"]
+        assert n_train < t["train_windows"] + t["val_windows"] <= n_train + dagger["windows"], (name, t)
+    assert [c["name"].split(",")[0] for c in compute].count("DAgger driver policy") == 2
+    assert f"plus {dagger['windows']} DAgger windows" in report
     scaling = json.loads((out / "scaling" / "scaling.json").read_text())
     assert set(scaling["fits_k"]) == {"repeated", "gaussian", "rephrase", "hybrid"}
 
@@ -162,6 +181,7 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
 
     state = state_from_manifest(load_manifest(out), out)
     assert len(state.verifier_extra) == extra["windows"]
+    assert len(state.dagger) == manifest["dagger"]["windows"]  # a resumed run reloads the policies' DAgger data
     mirrored = dataclasses.replace(SMOKE, out=str(out), negatives=FULL.negatives, verifier_visited=None)
     verifier_stage.run(mirrored, state, Hooks())
     v = state.manifest["verifier"]
@@ -207,6 +227,17 @@ def _assert_same_run(a, b):
     assert [strip(x) for x in ea] == [strip(x) for x in eb]
     for name in ("offline/offline.json", "scaling/scaling.json", "compute/compute.json"):
         assert (a / name).read_text() == (b / name).read_text(), name
+
+
+def test_demo_config_dagger_errors_name_the_problem():
+    from cover.eval.demo_config import SIMPLER_SMOKE, SMOKE
+
+    with pytest.raises(ValueError, match="policy_dagger_rounds needs data_source 'sim'"):
+        dataclasses.replace(SIMPLER_SMOKE, policy_dagger_rounds=1)
+    with pytest.raises(ValueError, match=r"policy_dagger_share must be in \(0, 1\], got 0.0"):
+        dataclasses.replace(SMOKE, policy_dagger_share=0.0)
+    with pytest.raises(ValueError, match="must be >= 0, got 1 and -1"):
+        dataclasses.replace(SMOKE, policy_dagger_rounds=1, policy_dagger_episodes=-1)
 
 
 def test_demo_config_refuses_more_policy_slots_than_samples():
@@ -260,6 +291,20 @@ def test_visited_rollouts_flag_errors_name_the_problem():
         config_from_args(DemoArgs(preset="full", visited_rollouts=-2))
     with pytest.raises(SystemExit, match="verifier_visited must be None"):
         config_from_args(DemoArgs(preset="simpler", visited_rollouts=10))
+
+
+def test_dagger_rounds_flag_sets_the_rounds_and_names_bad_values():
+    from cover.eval.demo import DemoArgs, config_from_args
+    from cover.eval.demo_config import FULL, SMOKE
+
+    assert config_from_args(DemoArgs(preset="full", dagger_rounds=2)).policy_dagger_rounds == 2
+    assert config_from_args(DemoArgs(preset="smoke", dagger_rounds=0)).policy_dagger_rounds == 0
+    assert config_from_args(DemoArgs(preset="smoke")).policy_dagger_rounds == SMOKE.policy_dagger_rounds
+    assert config_from_args(DemoArgs(preset="full")).policy_dagger_rounds == FULL.policy_dagger_rounds
+    with pytest.raises(SystemExit, match="--dagger-rounds must be >= 0"):
+        config_from_args(DemoArgs(preset="full", dagger_rounds=-2))
+    with pytest.raises(SystemExit, match="policy_dagger_rounds needs data_source 'sim'"):
+        config_from_args(DemoArgs(preset="simpler", dagger_rounds=1))
 
 
 def test_grip_perturbation_reaches_the_training_demos_and_not_the_heldout_ones(tmp_path, monkeypatch):

@@ -37,6 +37,9 @@ class DemoArgs:
     # on the full preset this also switches its verifier to VISITED_RECIPE (no mirrored pairs: visited windows
     # do not record the counterfactuals' tasks). -1 = the preset's, 0 = expert windows only
     visited_rollouts: int = -1
+    # DAgger rounds for both policies (DemoConfig.policy_dagger_rounds: a driver base policy runs a share of the
+    # chunks of new training-mix episodes, the scripted expert labels every frame); -1 = the preset's, 0 = none
+    dagger_rounds: int = -1
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
 
@@ -137,6 +140,10 @@ def config_from_args(args: DemoArgs) -> DemoConfig:
             changes.update(VISITED_RECIPE)
         else:
             changes["negatives"] = dataclasses.replace(cfg.negatives, rank_true=False)
+    if args.dagger_rounds < -1:
+        raise SystemExit(f"--dagger-rounds must be >= 0 (or -1 = the preset's), got {args.dagger_rounds}")
+    if args.dagger_rounds >= 0:
+        changes["policy_dagger_rounds"] = args.dagger_rounds
     if args.seed >= 0:
         changes["seed"] = args.seed
     if args.torch_threads >= 0:

@@ -55,6 +55,14 @@ class DemoConfig:
     policy_preset: str = "tiny"  # cover.policies.training.TRAIN_PRESETS key
     policy_steps: int = 0  # optimizer steps per policy (fixed, never a time budget); 0 = the preset's
     policy_workers: int = 2  # policies trained at once, one process each (1 = one after the other in this process)
+    # DAgger for both policies (Ross et al., 2011; stage policies): per round, a base policy trained on the data so
+    # far (the driver) executes a `policy_dagger_share` of the chunks of `policy_dagger_episodes` training-mix
+    # episodes and the scripted expert labels every frame with its own chunk from that state (`cover data generate
+    # --driver`; seed + 30,000 + round, the demos' perturbation). Base and inst. aug. then train on the expert
+    # demos plus every round's windows. 0 = expert demos only (sim only)
+    policy_dagger_rounds: int = 0
+    policy_dagger_episodes: int = 0  # episodes per DAgger round; 0 = `episodes`
+    policy_dagger_share: float = 0.5  # share of a DAgger episode's chunks the driver executes
     verifier_preset: str = "quick"  # cover.training.config.TrainConfig preset
     verifier_steps: int = 80  # optimizer steps per ensemble member
     verifier_batch_size: int = 64  # (window, rephrase) pairs per step = in-batch negatives + 1
@@ -111,6 +119,14 @@ class DemoConfig:
         if self.verifier_extra_episodes and self.data_source != "sim":
             raise ValueError(f"verifier_extra_episodes needs data_source 'sim' (the embedded suite's expert), got "
                              f"{self.data_source!r}; set it to 0")
+        if self.policy_dagger_rounds and self.data_source != "sim":
+            raise ValueError(f"policy_dagger_rounds needs data_source 'sim' (the embedded suite's expert labels a "
+                             f"driven episode), got {self.data_source!r}; set it to 0")
+        if self.policy_dagger_rounds < 0 or self.policy_dagger_episodes < 0:
+            raise ValueError(f"policy_dagger_rounds and policy_dagger_episodes must be >= 0, got "
+                             f"{self.policy_dagger_rounds} and {self.policy_dagger_episodes}")
+        if not 0.0 < self.policy_dagger_share <= 1.0:
+            raise ValueError(f"policy_dagger_share must be in (0, 1], got {self.policy_dagger_share}")
         if self.negatives.mirror and self.verifier_visited is not None:
             raise ValueError("negatives.mirror needs the task of every counterfactual chunk, which windows at the base "
                              "policy's own states do not record: set verifier_visited to None or mirror to 0")
@@ -175,6 +191,8 @@ SMOKE = dataclasses.replace(
     preset="smoke",
     episodes=10,
     verifier_extra_episodes=40,  # the mix has 186 templates: about 2 of these share one with the 10 above
+    policy_dagger_rounds=2,  # two rounds: the second driver trains on the first round's windows too
+    policy_dagger_episodes=3,
     tower_preset="debug",
     heldout_episodes=7,
     bank_size=4,
@@ -216,6 +234,7 @@ SIMPLER_SMOKE = dataclasses.replace(
     perturbation=0.0,
     episodes=24,  # 3 training scenes of 8 episodes: 3 templates, so whole templates can be held out
     verifier_extra_episodes=0,
+    policy_dagger_rounds=0,  # (sim only) the embedded expert labels driven episodes
     heldout_episodes=2,
     expert_noise=0.005,
     tower_preset="",

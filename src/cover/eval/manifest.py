@@ -22,6 +22,7 @@ class DemoState:
     manifest: dict[str, Any] = field(default_factory=dict)
     train: Any = None  # WindowDataset for policy / verifier training
     verifier_extra: Any = None  # WindowDataset the verifier also trains on (DemoConfig.verifier_extra_episodes)
+    dagger: Any = None  # WindowDataset of the DAgger rounds' windows the policies also train on (stage policies)
     heldout: Any = None  # WindowDataset of unseen layouts
     bank: dict[str, list[str]] | None = None  # training rephrase bank {template: [rephrases]}
     heldout_phrasings: dict[str, list[str]] | None = None  # rephrases never trained on, per template
@@ -53,6 +54,9 @@ def state_from_manifest(manifest: dict[str, Any], out: str | Path | None = None)
     state.train, state.heldout = WindowDataset.load(d["train"]), WindowDataset.load(d["heldout"])
     if "verifier_extra" in d:
         state.verifier_extra = WindowDataset.load(d["verifier_extra"]["file"])
+    dagger = manifest.get("dagger")
+    if dagger:
+        state.dagger = WindowDataset.load(dagger["file"])
     state.bank = json.loads(Path(d["bank"]).read_text())
     state.heldout_phrasings = json.loads(Path(d["heldout_phrasings"]).read_text())
     state.testtime_bank = json.loads(Path(d["testtime_rephrases"]).read_text())
@@ -71,6 +75,15 @@ def verifier_windows(state: DemoState) -> Any:
     from cover.data.windows import concat_windows
 
     return concat_windows([state.train, state.verifier_extra])
+
+
+def policy_windows(state: DemoState) -> Any:
+    """The windows the demo's policies train on: the expert demos, then the DAgger rounds' windows."""
+    if state.dagger is None:
+        return state.train
+    from cover.data.windows import concat_windows
+
+    return concat_windows([state.train, state.dagger])
 
 
 def load_policy(state_or_manifest: DemoState | dict[str, Any], name: str) -> Any:

@@ -24,6 +24,11 @@ def compute_costs(state: DemoState) -> list[dict[str, Any]]:
     for name, label in (("base", "base policy"), ("inst_aug", "policy w/ inst. aug.")):
         t = m["policies"][name]["training"]
         costs.append(TrainingCost(label, t["flops_per_sample"], t["samples_seen"], t["one_time_flops"], "measured (policy trainer)"))
+    for r, rnd in enumerate(m.get("dagger", {}).get("rounds", [])):
+        t = rnd["driver_training"]
+        costs.append(TrainingCost(f"DAgger driver policy, round {r} (drives both policies' DAgger episodes)",
+                                  t["flops_per_sample"], t["samples_seen"], t["one_time_flops"],
+                                  "measured (policy trainer); the driven rollouts are not counted"))
     aug = m["policies"]["inst_aug"]["training"]
     variants = float(aug.get("instruction_variants", 1.0))
     costs.append(

@@ -4,6 +4,12 @@ Each trains a fixed number of steps (the preset's or `DemoConfig.policy_steps`),
 so the same seed and thread count give the same weights however busy the machine is. With
 `policy_workers = 2` the two train at once, each in its own process with `torch_threads` threads (the same
 weights as one after the other: each run depends only on its config and data).
+
+With `policy_dagger_rounds` > 0 both train on the expert demos plus DAgger windows (Ross et al., 2011): each round
+trains a driver base policy on the data so far, lets it execute a share of the chunks of new training-mix episodes
+and keeps the scripted expert's chunk from every frame those episodes reach as the label (`cover data generate
+--driver`). The base policy then learns what to do at the states its own mistakes lead to, which expert demos
+alone never show it (docs/results.md, "DAgger for the base policy").
 """
 
 from __future__ import annotations
@@ -17,8 +23,11 @@ from pathlib import Path
 from typing import Any
 
 from cover.eval.demo_config import DemoConfig
-from cover.eval.manifest import DemoState, save_manifest
+from cover.eval.manifest import DemoState, policy_windows, save_manifest
 from cover.eval.progress import Hooks
+from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
+
+DAGGER_SEED = 30_000  # DAgger round r generates its episodes with seed + DAGGER_SEED + r
 
 PROGRESS_EVERY = 10  # steps between progress messages from a training process
 
@@ -51,7 +60,7 @@ def _train_in_process(name: str, tcfg: Any, train_path: str, folder: str, bank: 
         messages.put(("error", name, traceback.format_exc()))
 
 
-def _train_parallel(jobs: list[tuple[str, Any]], tcfg: Any, state: DemoState, hooks: Hooks) -> None:
+def _train_parallel(jobs: list[tuple[str, Any]], tcfg: Any, state: DemoState, train_path: str, hooks: Hooks) -> None:
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch state
     messages = ctx.Queue()
     advance, seen = {}, {}
@@ -59,7 +68,7 @@ def _train_parallel(jobs: list[tuple[str, Any]], tcfg: Any, state: DemoState, ho
     for name, bank in jobs:
         advance[name], seen[name] = hooks.stage(f"policy {name}", tcfg.steps), 0
         folder = str(state.out / "policies" / name)
-        args = (name, tcfg, state.manifest["data"]["train"], folder, bank, messages)
+        args = (name, tcfg, train_path, folder, bank, messages)
         procs.append(ctx.Process(target=_train_in_process, args=args, name=f"cover-policy-{name}"))
     for p in procs:
         p.start()
@@ -96,22 +105,80 @@ def _record(state: DemoState, name: str, hooks: Hooks) -> None:
     hooks.done(f"policy {name}", f"{result['steps']} steps in {result['seconds']:.0f} s, held-out MSE {result['val_mse']:.3f}")
 
 
+def _dagger(cfg: DemoConfig, state: DemoState, hooks: Hooks, tcfg: Any) -> dict[str, Any]:
+    """`cfg.policy_dagger_rounds` DAgger rounds: per round a driver base policy trained (fixed steps) on the expert
+    demos and the earlier rounds' windows drives `policy_dagger_episodes` expert-labelled training-mix episodes.
+    Sets `state.dagger` (every round's windows, saved to data/dagger.npz) and returns the manifest record."""
+    from cover.data.generate import generate_dataset
+    from cover.data.lerobot import load_windows
+    from cover.data.windows import concat_windows
+    from cover.eval.stages.data import _ticker
+    from cover.policies.training import train_policy
+
+    episodes = cfg.policy_dagger_episodes or cfg.episodes
+    rounds, parts = [], []
+    for r in range(cfg.policy_dagger_rounds):
+        driver = state.out / "policies" / f"dagger_driver_{r}"
+        advance = hooks.stage(f"DAgger driver policy (round {r})", tcfg.steps)
+        data = concat_windows([state.train, *parts]) if parts else state.train
+        train_policy(tcfg, data, driver, rephrase_bank=None, progress=lambda s, t, loss, adv=advance: adv(1))
+        training = json.loads((driver / "config.json").read_text())["training"]
+        root = state.out / "data" / f"lerobot_dagger_{r}"
+        seed = cfg.seed + DAGGER_SEED + r
+        generate_dataset(
+            root, episodes, seed=seed, split="train", workers=2, perturbation=cfg.perturbation, overwrite=True,
+            driver=driver, driver_share=cfg.policy_dagger_share, grip_perturbation=cfg.grip_perturbation,
+            progress=_ticker(hooks.stage(f"DAgger episodes (round {r})", episodes)),
+        )
+        windows = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
+        parts.append(windows)
+        rounds.append({"driver": str(driver), "driver_training": training, "root": str(root), "seed": seed,
+                       "episodes": episodes, "windows": len(windows), "trained_on_windows": len(data)})
+        hooks.done(f"DAgger round {r}", f"driver {training['steps']} steps on {len(data)} windows; "
+                   f"{episodes} episodes, {len(windows)} expert-labelled windows")
+    state.dagger = concat_windows(parts) if len(parts) > 1 else parts[0]
+    path = state.out / "data" / "dagger.npz"
+    state.dagger.save(path)
+    return {"rounds": rounds, "share": cfg.policy_dagger_share, "file": str(path), "windows": len(state.dagger)}
+
+
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
-    """The base policy (templates only) and the instruction-augmented one ("π0 (rephrase)")."""
+    """The base policy (templates only) and the instruction-augmented one ("π0 (rephrase)"), after any DAgger
+    rounds on the data both train on."""
     import torch
 
     from cover.policies.training import train_policy
 
     tcfg = train_config(cfg, torch.get_num_threads())  # the demo's resolved thread count (pipeline.run_demo)
-    jobs = [("base", None), ("inst_aug", state.bank)]
     state.manifest["policies"] = {}
+    state.manifest.pop("dagger", None)
+    state.dagger = None
+    train_path = state.manifest["data"]["train"]
+    dagger = None
+    if cfg.policy_dagger_rounds:
+        # a driver trains alone: on the cores the two policies share later (a fixed count, so fixed weights)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(threads * max(1, cfg.policy_workers))
+        try:
+            dagger = _dagger(cfg, state, hooks, train_config(cfg, torch.get_num_threads()))
+        finally:
+            torch.set_num_threads(threads)
+        train = policy_windows(state)
+        train_path = str(state.out / "data" / "policy_train.npz")
+        train.save(train_path)
+        dagger["policy_train"] = train_path
+    else:
+        train = state.train
+    jobs = [("base", None), ("inst_aug", state.bank)]
     if cfg.policy_workers > 1:
-        _train_parallel(jobs, tcfg, state, hooks)
-        state.manifest["policies"] = {name: state.manifest["policies"][name] for name, _ in jobs}  # fixed order
-        save_manifest(state)
-        return
-    for name, bank in jobs:
-        advance = hooks.stage(f"policy {name}", tcfg.steps)
-        train_policy(tcfg, state.train, state.out / "policies" / name, rephrase_bank=bank,
-                     progress=lambda s, t, loss, adv=advance: adv(1))
-        _record(state, name, hooks)
+        _train_parallel(jobs, tcfg, state, train_path, hooks)
+    else:
+        for name, bank in jobs:
+            advance = hooks.stage(f"policy {name}", tcfg.steps)
+            train_policy(tcfg, train, state.out / "policies" / name, rephrase_bank=bank,
+                         progress=lambda s, t, loss, adv=advance: adv(1))
+            _record(state, name, hooks)
+    state.manifest["policies"] = {name: state.manifest["policies"][name] for name, _ in jobs}  # fixed order
+    if dagger:
+        state.manifest["dagger"] = dagger
+    save_manifest(state)

@@ -41,6 +41,18 @@ def _verifier_data(extra: dict[str, Any] | None, visited: dict[str, Any] | None)
     return text
 
 
+def _dagger_text(dagger: dict[str, Any] | None) -> str:
+    """How the DAgger rounds (`DemoConfig.policy_dagger_rounds`) grew the policies' data."""
+    if not dagger:
+        return ""
+    rounds = dagger["rounds"]
+    each = "; ".join(f"round {r}: {d['episodes']} episodes, {d['windows']} windows (driver trained on "
+                     f"{d['trained_on_windows']})" for r, d in enumerate(rounds))
+    return (f"\n\nBoth policies trained on the expert windows plus {dagger['windows']} DAgger windows: a driver base "
+            f"policy executed {100 * dagger['share']:.0f} % of the chunks of new training-mix episodes and the "
+            f"scripted expert labelled every frame with its own chunk from there ({each}).")
+
+
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """report.md with every table beside the paper's numbers and the plots next to it."""
     from cover.eval import report as rp
@@ -77,7 +89,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
                 "error on the target / receiver offsets from the gripper.\n\n"
                 + rp.markdown_table(
                     ["policy", "steps", "seconds", "action MSE", "keypoint error", "goal error (cm)"], rows
-                ),
+                )
+                + _dagger_text(m.get("dagger")),
             )
         )
     closed = read_json(m.get("closed_loop", {}).get("json"))
