@@ -62,9 +62,14 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     policy_templates = set(WindowDataset.load(manifest["data"]["train"]).tasks)
     assert len(kept) == extra["windows"] and {kept.instruction(i) for i in range(len(kept))} <= policy_templates
     v = manifest["verifier"]
+    # and the DAgger windows of the expert demos' templates (counted here from the saved DAgger data)
+    dagger_data = WindowDataset.load(manifest["dagger"]["file"])
+    of_templates = sum(dagger_data.instruction(i) in policy_templates for i in range(len(dagger_data)))
+    assert v["dagger_windows"] == of_templates > 0, (v["dagger_windows"], of_templates)
     assert v["train_windows"] + v["val_windows"] == (
-        manifest["data"]["train_windows"] + extra["windows"] + trained_at["windows"]
+        manifest["data"]["train_windows"] + extra["windows"] + trained_at["windows"] + of_templates
     ), (v, extra, trained_at)
+    assert f"{of_templates} of the policies' DAgger windows" in report
     assert f"{extra['windows']} windows of {extra['episodes']} more expert episodes" in report
     compute = json.loads((out / "compute" / "compute.json").read_text())
     assert compute[0]["relative"] == pytest.approx(1.0) and all(c["total_flops"] > 0 for c in compute)
@@ -187,7 +192,9 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     v = state.manifest["verifier"]
     assert v["negatives"]["mirror"] == FULL.negatives.mirror > 0
     assert 0 < v["training"]["mirror_windows"] <= v["train_windows"]
-    assert v["train_windows"] + v["val_windows"] == manifest["data"]["train_windows"] + extra["windows"]
+    assert v["train_windows"] + v["val_windows"] == (
+        manifest["data"]["train_windows"] + extra["windows"] + manifest["verifier"]["dagger_windows"])
+    assert v["dagger_windows"] == manifest["verifier"]["dagger_windows"] > 0
     with pytest.raises(ValueError, match="verifier_visited to None"):
         dataclasses.replace(mirrored, verifier_visited=SMOKE.verifier_visited)
     # its training compute counts every row a step trained on: the batch's pairs and its mirrored pairs
@@ -238,6 +245,8 @@ def test_demo_config_dagger_errors_name_the_problem():
         dataclasses.replace(SMOKE, policy_dagger_share=0.0)
     with pytest.raises(ValueError, match="must be >= 0, got 1 and -1"):
         dataclasses.replace(SMOKE, policy_dagger_rounds=1, policy_dagger_episodes=-1)
+    with pytest.raises(ValueError, match="verifier_dagger trains the verifier on the DAgger rounds' windows"):
+        dataclasses.replace(SMOKE, policy_dagger_rounds=0)
 
 
 def test_demo_config_refuses_more_policy_slots_than_samples():
@@ -298,9 +307,15 @@ def test_dagger_rounds_flag_sets_the_rounds_and_names_bad_values():
     from cover.eval.demo_config import FULL, SMOKE
 
     assert config_from_args(DemoArgs(preset="full", dagger_rounds=2)).policy_dagger_rounds == 2
-    assert config_from_args(DemoArgs(preset="smoke", dagger_rounds=0)).policy_dagger_rounds == 0
+    none = config_from_args(DemoArgs(preset="smoke", dagger_rounds=0))  # and no DAgger windows for the verifier
+    assert (none.policy_dagger_rounds, none.verifier_dagger) == (0, False) and SMOKE.verifier_dagger
+    with pytest.raises(SystemExit, match="set policy_dagger_rounds > 0 or verifier_dagger False"):
+        config_from_args(DemoArgs(preset="smoke", dagger_rounds=0, verifier_dagger=True))
     assert config_from_args(DemoArgs(preset="smoke")).policy_dagger_rounds == SMOKE.policy_dagger_rounds
     assert config_from_args(DemoArgs(preset="full")).policy_dagger_rounds == FULL.policy_dagger_rounds
+    both = config_from_args(DemoArgs(preset="full", dagger_rounds=1, verifier_dagger=True))
+    assert (both.policy_dagger_rounds, both.verifier_dagger) == (1, True)
+    assert not config_from_args(DemoArgs(preset="smoke", verifier_dagger=False)).verifier_dagger
     with pytest.raises(SystemExit, match="--dagger-rounds must be >= 0"):
         config_from_args(DemoArgs(preset="full", dagger_rounds=-2))
     with pytest.raises(SystemExit, match="policy_dagger_rounds needs data_source 'sim'"):

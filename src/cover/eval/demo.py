@@ -40,6 +40,8 @@ class DemoArgs:
     # DAgger rounds for both policies (DemoConfig.policy_dagger_rounds: a driver base policy runs a share of the
     # chunks of new training-mix episodes, the scripted expert labels every frame); -1 = the preset's, 0 = none
     dagger_rounds: int = -1
+    # the verifier also trains on those rounds' windows (DemoConfig.verifier_dagger); None = the preset's
+    verifier_dagger: bool | None = None
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
 
@@ -144,6 +146,10 @@ def config_from_args(args: DemoArgs) -> DemoConfig:
         raise SystemExit(f"--dagger-rounds must be >= 0 (or -1 = the preset's), got {args.dagger_rounds}")
     if args.dagger_rounds >= 0:
         changes["policy_dagger_rounds"] = args.dagger_rounds
+    if args.verifier_dagger is not None:
+        changes["verifier_dagger"] = args.verifier_dagger
+    elif args.dagger_rounds == 0:  # no rounds: no DAgger windows for the verifier either
+        changes["verifier_dagger"] = False
     if args.seed >= 0:
         changes["seed"] = args.seed
     if args.torch_threads >= 0:

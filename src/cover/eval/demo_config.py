@@ -63,6 +63,9 @@ class DemoConfig:
     policy_dagger_rounds: int = 0
     policy_dagger_episodes: int = 0  # episodes per DAgger round; 0 = `episodes`
     policy_dagger_share: float = 0.5  # share of a DAgger episode's chunks the driver executes
+    # the verifier also trains and validates on the DAgger windows (the policy's states, the expert's chunk from
+    # each; of the expert demos' templates): needs policy_dagger_rounds > 0
+    verifier_dagger: bool = False
     verifier_preset: str = "quick"  # cover.training.config.TrainConfig preset
     verifier_steps: int = 80  # optimizer steps per ensemble member
     verifier_batch_size: int = 64  # (window, rephrase) pairs per step = in-batch negatives + 1
@@ -125,6 +128,9 @@ class DemoConfig:
         if self.policy_dagger_rounds < 0 or self.policy_dagger_episodes < 0:
             raise ValueError(f"policy_dagger_rounds and policy_dagger_episodes must be >= 0, got "
                              f"{self.policy_dagger_rounds} and {self.policy_dagger_episodes}")
+        if self.verifier_dagger and not self.policy_dagger_rounds:
+            raise ValueError("verifier_dagger trains the verifier on the DAgger rounds' windows: set "
+                             "policy_dagger_rounds > 0 or verifier_dagger False")
         if not 0.0 < self.policy_dagger_share <= 1.0:
             raise ValueError(f"policy_dagger_share must be in (0, 1], got {self.policy_dagger_share}")
         if self.negatives.mirror and self.verifier_visited is not None:
@@ -193,6 +199,7 @@ SMOKE = dataclasses.replace(
     verifier_extra_episodes=40,  # the mix has 186 templates: about 2 of these share one with the 10 above
     policy_dagger_rounds=2,  # two rounds: the second driver trains on the first round's windows too
     policy_dagger_episodes=3,
+    verifier_dagger=True,
     tower_preset="debug",
     heldout_episodes=7,
     bank_size=4,
@@ -235,6 +242,7 @@ SIMPLER_SMOKE = dataclasses.replace(
     episodes=24,  # 3 training scenes of 8 episodes: 3 templates, so whole templates can be held out
     verifier_extra_episodes=0,
     policy_dagger_rounds=0,  # (sim only) the embedded expert labels driven episodes
+    verifier_dagger=False,
     heldout_episodes=2,
     expert_noise=0.005,
     tower_preset="",

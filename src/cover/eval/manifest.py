@@ -68,13 +68,25 @@ def read_json(path: str | None) -> Any:
     return json.loads(Path(path).read_text()) if path and Path(path).is_file() else None
 
 
-def verifier_windows(state: DemoState) -> Any:
-    """The windows the demo's verifier trains and validates on: the policy data, then the verifier's extra demos."""
-    if state.verifier_extra is None:
+def verifier_windows(state: DemoState, dagger: bool | None = None) -> Any:
+    """The windows the demo's verifier trains and validates on: the policy's expert demos, then the verifier's extra
+    demos, then (with `dagger`) the DAgger rounds' windows of the expert demos' templates (the bank rephrases no
+    other). `dagger` None: as the manifest's verifier was trained (`manifest["verifier"]["dagger_windows"]`)."""
+    if dagger is None:
+        dagger = bool(state.manifest.get("verifier", {}).get("dagger_windows"))
+    if dagger and state.dagger is None:
+        raise ValueError("the verifier is to train on DAgger windows but the demo ran no DAgger round; set "
+                         "policy_dagger_rounds > 0 or verifier_dagger False")
+    parts = [state.train]
+    if state.verifier_extra is not None:
+        parts.append(state.verifier_extra)
+    if dagger:
+        parts.append(state.dagger.of_templates(state.train.tasks))
+    if len(parts) == 1:
         return state.train
     from cover.data.windows import concat_windows
 
-    return concat_windows([state.train, state.verifier_extra])
+    return concat_windows(parts)
 
 
 def policy_windows(state: DemoState) -> Any:

@@ -25,9 +25,10 @@ def _rel(path: str, out: Path) -> str:
         return str(path)
 
 
-def _verifier_data(extra: dict[str, Any] | None, visited: dict[str, Any] | None) -> str:
+def _verifier_data(extra: dict[str, Any] | None, visited: dict[str, Any] | None, dagger_windows: int = 0) -> str:
     """What the verifier trained on besides the policy's expert windows: the verifier's extra expert demos
-    (`DemoConfig.verifier_extra_episodes`) and windows at the base policy's own states (`verifier_visited`)."""
+    (`DemoConfig.verifier_extra_episodes`), windows at the base policy's own states (`verifier_visited`) and the
+    policies' DAgger windows (`verifier_dagger`)."""
     text = ""
     if extra:
         text += (f" The verifier also trained on {extra['windows']} windows of {extra['episodes']} more expert "
@@ -38,6 +39,10 @@ def _verifier_data(extra: dict[str, Any] | None, visited: dict[str, Any] | None)
                  f"({visited['rollouts']} training-mix rollouts, {visited['decisions']} decisions; the scripted "
                  "expert's chunk from each state is the true chunk, the policy's candidates are ranked by their "
                  f"distance to it) beside {visited['expert_windows']} expert windows.")
+    if dagger_windows:
+        text += (f" The verifier also trained and validated on {dagger_windows} of the policies' DAgger windows (the "
+                 "states a driver base policy reached, the expert's chunk from each; those of the expert demos' "
+                 "templates).")
     return text
 
 
@@ -68,7 +73,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
             f"{d.get('train_windows', '?')} training windows ({d.get('train_episodes', '?')} episodes), "
             f"{d.get('heldout_windows', '?')} held-out windows ({d.get('heldout_episodes', '?')} unseen-layout episodes). "
             f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`)."
-            + _verifier_data(d.get("verifier_extra"), m.get("verifier", {}).get("visited")),
+            + _verifier_data(d.get("verifier_extra"), m.get("verifier", {}).get("visited"),
+                             m.get("verifier", {}).get("dagger_windows", 0)),
         )
     )
     policies = m.get("policies", {})
