@@ -40,6 +40,24 @@ def test_train_policy_cli_with_rephrase_bank(tmp_path, monkeypatch, capsys) -> N
     assert len(policy.text) == 2
 
 
+def test_train_policy_cli_trains_on_the_extra_datasets_too(tmp_path, monkeypatch, capsys) -> None:
+    sizes = {"ds": 6, "dagger": 4}
+    calls = []
+
+    def fake_load_windows(root, history, chunk):
+        calls.append(root.name)
+        return make_dataset(n_episodes=sizes[root.name], length=3)
+
+    monkeypatch.setattr(lerobot_data, "load_windows", fake_load_windows)
+    out = tmp_path / "policy"
+    main(["train", "policy", "--data", str(tmp_path / "ds"), "--extra-data", str(tmp_path / "dagger"), "--out",
+          str(out), "--preset", "tiny", "--steps", "2", "--seed", "1", "--num-threads", "1"])  # fmt: skip
+    assert calls == ["ds", "dagger"]
+    summary = json.loads(capsys.readouterr().out)
+    # 10 episodes of 3 frames: every window is in the training or the held-out split
+    assert summary["train_windows"] + summary["val_windows"] == 3 * (6 + 4), summary
+
+
 def test_train_policy_cli_reports_a_missing_bank(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match="rephrase bank"):
         main(["train", "policy", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--rephrase-bank",

@@ -20,6 +20,8 @@ class TrainPolicyArgs:
 
     data: Path  # LeRobot v3.0 dataset folder (e.g. written by `cover data generate`)
     out: Path  # checkpoint directory to write (config.json + model.safetensors)
+    # more LeRobot datasets trained on with it, e.g. DAgger episodes (`cover data generate --driver POLICY`)
+    extra_data: tuple[Path, ...] = ()
     rephrase_bank: Path | None = None  # JSON {template: [rephrases]}: trains "π0 (rephrase)"
     preset: Literal["tiny", "quick", "default"] = "default"  # PolicyTrainConfig preset
     steps: int | None = None  # override the preset's optimizer steps
@@ -47,6 +49,10 @@ def train_policy(argv: list[str]) -> None:
     cfg = dataclasses.replace(TRAIN_PRESETS[args.preset], **overrides)
     bank = load_rephrase_bank(args.rephrase_bank) if args.rephrase_bank else None
     data = load_windows(args.data, args.history, args.chunk)
+    if args.extra_data:
+        from cover.data.windows import concat_windows
+
+        data = concat_windows([data, *(load_windows(root, args.history, args.chunk) for root in args.extra_data)])
     with tqdm(total=cfg.steps, desc="policy", unit="step") as bar:
 
         def progress(step: int, total: int, loss: float) -> None:
