@@ -151,10 +151,13 @@ class WindowDataset:
         arrays = {n: a[idx] for n, a in self._arrays().items()}
         return WindowDataset(**arrays, tasks=list(self.tasks))
 
+    def template_mask(self, templates: list[str]) -> np.ndarray:
+        """(N,) bool: whether each window's instruction template is one of `templates` (no window is copied)."""
+        return np.isin(np.asarray(self.tasks, dtype=object)[self.task_index], list(templates))
+
     def of_templates(self, templates: list[str]) -> WindowDataset:
         """The windows whose instruction template is one of `templates` (e.g. those a rephrase bank covers)."""
-        keep = np.isin(np.asarray(self.tasks, dtype=object)[self.task_index], list(templates))
-        return self.subset(np.flatnonzero(keep))
+        return self.subset(np.flatnonzero(self.template_mask(templates)))
 
     def _arrays(self) -> dict[str, np.ndarray]:
         """Every array field that is set (the optional labels only when present)."""

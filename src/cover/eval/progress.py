@@ -17,3 +17,15 @@ class Hooks:
 
     def done(self, name: str, summary: str) -> None:
         log.info("%s: %s", name, summary)
+
+
+def ticker(advance: Callable[[int], None]) -> Callable[[int], None]:
+    """A progress callback that reports a running total (e.g. `generate_dataset`'s episodes written so far) and
+    advances a stage by the new ones."""
+    last = [0]
+
+    def tick(n: int) -> None:
+        advance(n - last[0])
+        last[0] = n
+
+    return tick

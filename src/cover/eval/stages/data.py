@@ -11,7 +11,7 @@ import numpy as np
 from cover.eval.artifacts import write_config, write_json_atomic
 from cover.eval.demo_config import DemoConfig
 from cover.eval.manifest import DemoState, save_manifest
-from cover.eval.progress import Hooks
+from cover.eval.progress import Hooks, ticker
 from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
 
 
@@ -22,17 +22,6 @@ def _split_bank(full_bank: dict[str, list[str]], n_held: int) -> tuple[dict[str,
         k = min(n_held, max(1, len(reps) // 4))
         bank[template], held[template] = reps[: len(reps) - k], reps[len(reps) - k :]
     return bank, held
-
-
-def _ticker(advance: Any) -> Any:
-    """A `generate_dataset` progress callback (episodes written so far) that advances a stage by the new ones."""
-    last = [0]
-
-    def tick(n: int) -> None:
-        advance(n - last[0])
-        last[0] = n
-
-    return tick
 
 
 def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, dict, dict, dict, dict]:
@@ -51,7 +40,7 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
     ):
         generate_dataset(
             roots[name], episodes, seed=seed, split=split, workers=2, perturbation=perturbation, overwrite=True,
-            progress=_ticker(hooks.stage(f"expert demos ({name})", episodes)), grip_perturbation=grip,
+            progress=ticker(hooks.stage(f"expert demos ({name})", episodes)), grip_perturbation=grip,
         )
     train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
@@ -80,7 +69,7 @@ def _verifier_extra(cfg: DemoConfig, folder: Path, train: Any, hooks: Hooks) -> 
     generate_dataset(
         root, cfg.verifier_extra_episodes, seed=cfg.seed + 20_000, split="train", workers=2,
         perturbation=cfg.perturbation, overwrite=True, grip_perturbation=cfg.grip_perturbation,
-        progress=_ticker(hooks.stage("expert demos (verifier extra)", cfg.verifier_extra_episodes)),
+        progress=ticker(hooks.stage("expert demos (verifier extra)", cfg.verifier_extra_episodes)),
     )
     extra = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
     kept = extra.of_templates(train.tasks)
@@ -110,7 +99,7 @@ def _simpler_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any
         ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0),  # clean expert paths, as for "sim"
     ):
         generate_dataset(roots[name], episodes, seed=seed, split=split, workers=2, expert_noise=noise,
-                         overwrite=True, progress=_ticker(hooks.stage(f"SIMPLER expert demos ({name})", episodes)),
+                         overwrite=True, progress=ticker(hooks.stage(f"SIMPLER expert demos ({name})", episodes)),
                          suite="simpler")
     train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)

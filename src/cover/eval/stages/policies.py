@@ -24,7 +24,7 @@ from typing import Any
 
 from cover.eval.demo_config import DemoConfig
 from cover.eval.manifest import DemoState, policy_windows, save_manifest
-from cover.eval.progress import Hooks
+from cover.eval.progress import Hooks, ticker
 from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
 
 DAGGER_SEED = 30_000  # DAgger round r generates its episodes with seed + DAGGER_SEED + r
@@ -112,7 +112,6 @@ def _dagger(cfg: DemoConfig, state: DemoState, hooks: Hooks, tcfg: Any) -> dict[
     from cover.data.generate import generate_dataset
     from cover.data.lerobot import load_windows
     from cover.data.windows import concat_windows
-    from cover.eval.stages.data import _ticker
     from cover.policies.training import train_policy
 
     episodes = cfg.policy_dagger_episodes or cfg.episodes
@@ -128,7 +127,7 @@ def _dagger(cfg: DemoConfig, state: DemoState, hooks: Hooks, tcfg: Any) -> dict[
         generate_dataset(
             root, episodes, seed=seed, split="train", workers=2, perturbation=cfg.perturbation, overwrite=True,
             driver=driver, driver_share=cfg.policy_dagger_share, grip_perturbation=cfg.grip_perturbation,
-            progress=_ticker(hooks.stage(f"DAgger episodes (round {r})", episodes)),
+            progress=ticker(hooks.stage(f"DAgger episodes (round {r})", episodes)),
         )
         windows = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
         parts.append(windows)

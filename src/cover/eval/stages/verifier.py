@@ -150,11 +150,6 @@ def with_visited(
     return joined, joined_samples, info
 
 
-def _count_of_templates(data: Any, templates: list[str]) -> int:
-    """len(data.of_templates(templates)), without copying the windows."""
-    return int(np.isin(np.asarray(data.tasks, dtype=object)[data.task_index], list(templates)).sum())
-
-
 def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     """The CoVer verifier ensemble, trained with rephrase augmentation (paper §3.2, Alg. 1)."""
     from cover.eval.manifest import verifier_windows
@@ -190,7 +185,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "ensemble_combine": tcfg.ensemble_combine,
         "tower": tcfg.verifier.backbone.image_weights,
         "split": cfg.verifier_split,
-        "dagger_windows": _count_of_templates(state.dagger, state.train.tasks) if cfg.verifier_dagger else 0,
+        "dagger_windows": int(state.dagger.template_mask(state.train.tasks).sum()) if cfg.verifier_dagger else 0,
         "train_windows": len(train),
         "val_windows": len(val),
         "threads": cfg.verifier_threads or threads,
