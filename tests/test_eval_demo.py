@@ -315,11 +315,25 @@ def test_dagger_rounds_flag_sets_the_rounds_and_names_bad_values():
     assert config_from_args(DemoArgs(preset="full")).policy_dagger_rounds == FULL.policy_dagger_rounds
     both = config_from_args(DemoArgs(preset="full", dagger_rounds=1, verifier_dagger=True))
     assert (both.policy_dagger_rounds, both.verifier_dagger) == (1, True)
-    assert not config_from_args(DemoArgs(preset="smoke", verifier_dagger=False)).verifier_dagger
+    assert not config_from_args(DemoArgs(preset="smoke", no_verifier_dagger=True)).verifier_dagger
+    with pytest.raises(SystemExit, match="contradict each other"):
+        config_from_args(DemoArgs(preset="full", dagger_rounds=1, verifier_dagger=True, no_verifier_dagger=True))
     with pytest.raises(SystemExit, match="--dagger-rounds must be >= 0"):
         config_from_args(DemoArgs(preset="full", dagger_rounds=-2))
     with pytest.raises(SystemExit, match="policy_dagger_rounds needs data_source 'sim'"):
         config_from_args(DemoArgs(preset="simpler", dagger_rounds=1))
+
+
+def test_the_readme_dagger_command_line_parses_to_both_dagger_settings():
+    import tyro
+
+    from cover.eval.demo import DemoArgs, config_from_args
+
+    argv = ["--preset", "full", "--dagger-rounds", "1", "--verifier-dagger"]  # as README.md writes it
+    cfg = config_from_args(tyro.cli(DemoArgs, args=argv))
+    assert (cfg.policy_dagger_rounds, cfg.verifier_dagger) == (1, True)
+    off = config_from_args(tyro.cli(DemoArgs, args=["--preset", "smoke", "--no-verifier-dagger"]))
+    assert (off.policy_dagger_rounds, off.verifier_dagger) == (2, False)
 
 
 def test_grip_perturbation_reaches_the_training_demos_and_not_the_heldout_ones(tmp_path, monkeypatch):

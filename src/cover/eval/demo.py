@@ -9,7 +9,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal, TextIO
+from typing import Annotated, Any, Literal, TextIO
 
 import tyro
 
@@ -40,8 +40,11 @@ class DemoArgs:
     # DAgger rounds for both policies (DemoConfig.policy_dagger_rounds: a driver base policy runs a share of the
     # chunks of new training-mix episodes, the scripted expert labels every frame); -1 = the preset's, 0 = none
     dagger_rounds: int = -1
-    # the verifier also trains on those rounds' windows (DemoConfig.verifier_dagger); None = the preset's
-    verifier_dagger: bool | None = None
+    # the verifier also trains on those rounds' windows (DemoConfig.verifier_dagger); neither this nor
+    # --no-verifier-dagger = the preset's
+    verifier_dagger: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
+    # the verifier trains on the expert demos' windows only, even where the preset adds the DAgger rounds'
+    no_verifier_dagger: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
 
@@ -146,7 +149,9 @@ def config_from_args(args: DemoArgs) -> DemoConfig:
         raise SystemExit(f"--dagger-rounds must be >= 0 (or -1 = the preset's), got {args.dagger_rounds}")
     if args.dagger_rounds >= 0:
         changes["policy_dagger_rounds"] = args.dagger_rounds
-    if args.verifier_dagger is not None:
+    if args.verifier_dagger and args.no_verifier_dagger:
+        raise SystemExit("--verifier-dagger and --no-verifier-dagger contradict each other: give one of them")
+    if args.verifier_dagger or args.no_verifier_dagger:
         changes["verifier_dagger"] = args.verifier_dagger
     elif args.dagger_rounds == 0:  # no rounds: no DAgger windows for the verifier either
         changes["verifier_dagger"] = False
