@@ -277,3 +277,52 @@ def test_head_learns_image_dependent_actions() -> None:
     assert (
         (s.argmax(1) == torch.arange(2)).all() and (s[0, 0] - s[0, 1]) > 0.05 and (s[1, 1] - s[1, 0]) > 0.05
     ), s
+
+
+def test_attention_matches_torch_multihead_attention_from_the_same_seed() -> None:
+    """`Attention` replaces nn.MultiheadAttention: same initial weights from one seed, same parameter names (old
+    checkpoints load), same outputs with a key-padding mask, for cross- and self-attention."""
+    from cover.verifier import Attention
+
+    torch.manual_seed(3)
+    reference = torch.nn.MultiheadAttention(32, 4, batch_first=True)
+    torch.manual_seed(3)
+    ours = Attention(32, 4, dropout=0.0)
+    ref_state, our_state = reference.state_dict(), ours.state_dict()
+    assert sorted(ref_state) == sorted(our_state)
+    assert all(torch.equal(ref_state[k], our_state[k]) for k in ref_state)
+    g = torch.Generator().manual_seed(0)
+    q, kv = torch.randn(5, 7, 32, generator=g), torch.randn(5, 11, 32, generator=g)
+    pad = torch.zeros(5, 11, dtype=torch.bool)
+    pad[1, 6:], pad[4, 1:] = True, True  # row 4 keeps one key
+    cross, _ = reference(q, kv, kv, key_padding_mask=pad, need_weights=False)
+    torch.testing.assert_close(ours(q, kv, pad), cross, rtol=1e-5, atol=1e-5)
+    self_pad = pad[:, :7]
+    own, _ = reference(q, q, q, key_padding_mask=self_pad, need_weights=False)
+    torch.testing.assert_close(ours(q, q, self_pad), own, rtol=1e-5, atol=1e-5)
+    moved = kv.clone()
+    moved[1, 6:] += 100.0  # padded keys never reach the output
+    torch.testing.assert_close(ours(q, moved, pad), ours(q, kv, pad))
+
+
+def test_action_encoder_matches_torch_transformer_encoder_from_the_same_seed() -> None:
+    """`Encoder` replaces nn.TransformerEncoder(pre-norm, GELU): same weights and names from one seed, same
+    outputs under a padding mask."""
+    from cover.verifier import Encoder
+
+    torch.manual_seed(5)
+    layer = torch.nn.TransformerEncoderLayer(
+        32, 4, 128, 0.0, activation="gelu", batch_first=True, norm_first=True
+    )
+    reference = torch.nn.TransformerEncoder(layer, 2, norm=torch.nn.LayerNorm(32), enable_nested_tensor=False)
+    torch.manual_seed(5)
+    ours = Encoder(32, 4, 128, 0.0, layers=2)
+    ref_state, our_state = reference.state_dict(), ours.state_dict()
+    assert sorted(ref_state) == sorted(our_state)
+    assert all(torch.equal(ref_state[k], our_state[k]) for k in ref_state)
+    x = torch.randn(6, 9, 32, generator=torch.Generator().manual_seed(1))
+    pad = torch.zeros(6, 9, dtype=torch.bool)
+    pad[2, 5:] = True
+    reference.train(), ours.train()  # the training path (no fast path), dropout 0
+    torch.testing.assert_close(ours(x, src_key_padding_mask=pad), reference(x, src_key_padding_mask=pad),
+                               rtol=1e-5, atol=1e-5)  # fmt: skip

@@ -14,6 +14,7 @@ computed while the policy samples and only `encode_actions` + `score` sit on the
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
@@ -166,6 +167,44 @@ PRESETS: dict[str, VerifierConfig] = {
 # ----------------------------------------------------------------------------------------------------------------
 # head: every trainable part
 # ----------------------------------------------------------------------------------------------------------------
+class Attention(nn.Module):
+    """Batch-first multi-head attention over `F.scaled_dot_product_attention`.
+
+    Parameters and their layout are `nn.MultiheadAttention`'s (`in_proj_weight` (3W, W) packing q, k, v;
+    `in_proj_bias`; `out_proj`), so checkpoints of either load into the other. It skips that module's
+    sequence-first transposes and packed-projection copies, which took a quarter of a verifier training step at
+    batch 1,024 (`benchmarks/verifier_step.py`)."""
+
+    def __init__(self, width: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        if width % heads:
+            raise ValueError(f"attention width {width} must be divisible by its {heads} heads")
+        self.width, self.heads, self.dropout = int(width), int(heads), float(dropout)
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * width, width))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * width))
+        self.out_proj = nn.Linear(width, width)
+        nn.init.xavier_uniform_(self.in_proj_weight)  # nn.MultiheadAttention's initialisation
+        nn.init.zeros_(self.out_proj.bias)
+
+    def _split(self, x: torch.Tensor, parts: int) -> tuple[torch.Tensor, ...]:
+        """(B, L, parts * W) -> `parts` tensors (B, heads, L, W / heads), views without copies."""
+        b, n, _ = x.shape
+        return x.view(b, n, parts, self.heads, self.width // self.heads).permute(2, 0, 3, 1, 4).unbind(0)
+
+    def forward(self, queries: torch.Tensor, keys: torch.Tensor, key_pad: torch.Tensor | None = None) -> torch.Tensor:
+        """queries (B, L, W) attend over keys (B, P, W) (the values too); key_pad (B, P) bool, True = padding,
+        never attended to -> (B, L, W). `keys is queries` is self-attention (one packed projection)."""
+        w, b = self.in_proj_weight, self.in_proj_bias
+        if keys is queries:
+            q, k, v = self._split(F.linear(queries, w, b), 3)
+        else:
+            (q,) = self._split(F.linear(queries, w[: self.width], b[: self.width]), 1)
+            k, v = self._split(F.linear(keys, w[self.width :], b[self.width :]), 2)
+        mask = None if key_pad is None else ~key_pad.bool()[:, None, None, :]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
+        return self.out_proj(out.transpose(1, 2).reshape(queries.shape))
+
+
 class CrossAttentionBlock(nn.Module):
     """Pre-norm block where text tokens (queries) attend over image patches (keys/values), then an MLP."""
 
@@ -173,7 +212,7 @@ class CrossAttentionBlock(nn.Module):
         super().__init__()
         self.norm_q = nn.LayerNorm(width)
         self.norm_kv = nn.LayerNorm(width)
-        self.attn = nn.MultiheadAttention(width, heads, dropout=dropout, batch_first=True)
+        self.attn = Attention(width, heads, dropout)
         self.norm_mlp = nn.LayerNorm(width)
         self.mlp = nn.Sequential(
             nn.Linear(width, 4 * width), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * width, width)
@@ -181,10 +220,41 @@ class CrossAttentionBlock(nn.Module):
 
     def forward(self, queries: torch.Tensor, patches: torch.Tensor, patch_pad: torch.Tensor) -> torch.Tensor:
         """queries (B, L, W), patches (B, P, W), patch_pad (B, P) bool True = padding -> (B, L, W)."""
-        kv = self.norm_kv(patches)
-        attended, _ = self.attn(self.norm_q(queries), kv, kv, key_padding_mask=patch_pad, need_weights=False)
-        x = queries + attended
+        x = queries + self.attn(self.norm_q(queries), self.norm_kv(patches), patch_pad)
         return x + self.mlp(self.norm_mlp(x))
+
+
+class EncoderLayer(nn.Module):
+    """Pre-norm transformer encoder layer (GELU MLP): `nn.TransformerEncoderLayer(norm_first=True,
+    activation="gelu", batch_first=True)`, with its parameter names, over `Attention`."""
+
+    def __init__(self, width: int, heads: int, mlp: int, dropout: float) -> None:
+        super().__init__()
+        self.self_attn = Attention(width, heads, dropout)
+        self.linear1, self.linear2 = nn.Linear(width, mlp), nn.Linear(mlp, width)
+        self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.dropout, self.dropout1, self.dropout2 = nn.Dropout(dropout), nn.Dropout(dropout), nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, pad: torch.Tensor | None = None) -> torch.Tensor:
+        h = self.norm1(x)
+        x = x + self.dropout1(self.self_attn(h, h, pad))
+        return x + self.dropout2(self.linear2(self.dropout(F.gelu(self.linear1(self.norm2(x))))))
+
+
+class Encoder(nn.Module):
+    """A stack of `EncoderLayer`s and a final LayerNorm: `nn.TransformerEncoder`'s call, parameter names and
+    initialisation (one layer initialised, then copied: every layer starts from the same weights)."""
+
+    def __init__(self, width: int, heads: int, mlp: int, dropout: float, layers: int) -> None:
+        super().__init__()
+        layer = EncoderLayer(width, heads, mlp, dropout)
+        self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(layers))
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, x: torch.Tensor, src_key_padding_mask: torch.Tensor | None = None) -> torch.Tensor:
+        for layer in self.layers:
+            x = layer(x, src_key_padding_mask)
+        return self.norm(x)
 
 
 def checked_stats(
@@ -243,18 +313,7 @@ class VerifierHead(nn.Module):
         self.action_pos = nn.Parameter(torch.randn(1, steps, w) * 0.02)
         self.action_segment = nn.Embedding(2, w)  # 0 = history, 1 = future chunk
         self.action_cls = nn.Parameter(torch.randn(1, 1, w) * 0.02)
-        layer = nn.TransformerEncoderLayer(
-            w,
-            config.action_heads,
-            4 * w,
-            config.dropout,
-            activation="gelu",
-            batch_first=True,
-            norm_first=True,
-        )
-        self.action_encoder = nn.TransformerEncoder(
-            layer, config.action_layers, norm=nn.LayerNorm(w), enable_nested_tensor=False
-        )
+        self.action_encoder = Encoder(w, config.action_heads, 4 * w, config.dropout, config.action_layers)
         self.action_out = nn.Linear(w, config.embed_dim)
         segment = torch.cat([torch.zeros(spec.history), torch.ones(spec.chunk)]).long()
         self.register_buffer("segment_ids", segment, persistent=False)
