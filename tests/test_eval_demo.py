@@ -85,7 +85,8 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     n_train = manifest["data"]["train_windows"]
     assert [r["trained_on_windows"] for r in rounds] == [n_train, n_train + rounds[0]["windows"]]
     assert dagger["windows"] == rounds[0]["windows"] + rounds[1]["windows"] == len(WindowDataset.load(dagger["file"]))
-    assert len(WindowDataset.load(dagger["policy_train"])) == n_train + dagger["windows"]
+    assert dagger["policy_data"] == [manifest["data"]["train"], dagger["file"]]  # joined in memory, not copied
+    assert not (out / "data" / "policy_train.npz").exists()
     for name in ("base", "inst_aug"):
         t = manifest["policies"][name]["training"]
         assert n_train < t["train_windows"] + t["val_windows"] <= n_train + dagger["windows"], (name, t)
@@ -313,6 +314,11 @@ def test_dagger_rounds_flag_sets_the_rounds_and_names_bad_values():
         config_from_args(DemoArgs(preset="smoke", dagger_rounds=0, verifier_dagger=True))
     assert config_from_args(DemoArgs(preset="smoke")).policy_dagger_rounds == SMOKE.policy_dagger_rounds
     assert config_from_args(DemoArgs(preset="full")).policy_dagger_rounds == FULL.policy_dagger_rounds
+    assert (FULL.policy_dagger_rounds, FULL.verifier_dagger) == (1, True)  # the preset as it ships
+    expert_only = config_from_args(DemoArgs(preset="full", dagger_rounds=0))  # the earlier default recipe
+    assert (expert_only.policy_dagger_rounds, expert_only.verifier_dagger) == (0, False)
+    policy_only = config_from_args(DemoArgs(preset="full", no_verifier_dagger=True))
+    assert (policy_only.policy_dagger_rounds, policy_only.verifier_dagger) == (1, False)
     both = config_from_args(DemoArgs(preset="full", dagger_rounds=1, verifier_dagger=True))
     assert (both.policy_dagger_rounds, both.verifier_dagger) == (1, True)
     assert not config_from_args(DemoArgs(preset="smoke", no_verifier_dagger=True)).verifier_dagger

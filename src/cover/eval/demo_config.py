@@ -186,6 +186,10 @@ FULL = DemoConfig(
     negatives=MIRRORED_NEGATIVES,
     ensemble=1,  # one member at batch 1,024 takes about 11 min here; a second would put the demo past 45 min
     verifier_threads=2,
+    # one DAgger round (360 driven episodes): base 40.0 / 23.3 against 21.7 / 16.7 from expert demos alone, +18.3
+    # [+10.8, +25.8] ID on the same layouts (docs/results.md, "The demo with DAgger"); a second round added nothing
+    policy_dagger_rounds=1,
+    verifier_dagger=True,  # the verifier ranks that policy's candidates: it trains on the states it reaches too
     offline=off.FULL,
     visited=VisitedConfig(episodes=10),
     scaling=sc.FULL,
@@ -227,6 +231,8 @@ SIMPLER = dataclasses.replace(
     tower_preset="",
     verifier_image_size=0,
     verifier_extra_episodes=0,  # (sim only) SIMPLER's verifier trains on the policy's demos
+    policy_dagger_rounds=0,  # (sim only) the embedded expert labels driven episodes
+    verifier_dagger=False,
     verifier_batch_size=128,
     ensemble=2,
     negatives=NegativesConfig(time_shift=2, policy=8, rank_weight=1.0),

@@ -44,23 +44,32 @@ def train_config(cfg: DemoConfig, threads: int) -> Any:
     )
 
 
-def _train_in_process(name: str, tcfg: Any, train_path: str, folder: str, bank: Any, messages: Any) -> None:
+def _load_windows(paths: list[str]) -> Any:
+    """The windows of the saved datasets `paths`, in order (the expert demos, then the DAgger rounds')."""
+    from cover.data.windows import WindowDataset, concat_windows
+
+    parts = [WindowDataset.load(p) for p in paths]
+    return parts[0] if len(parts) == 1 else concat_windows(parts)
+
+
+def _train_in_process(name: str, tcfg: Any, train_paths: list[str], folder: str, bank: Any, messages: Any) -> None:
     """Body of a training process: progress and the outcome go back through `messages`."""
     try:
-        from cover.data.windows import WindowDataset
         from cover.policies.training import train_policy
 
         def progress(step: int, total: int, loss: float) -> None:
             if step % PROGRESS_EVERY == 0 or step == total:
                 messages.put(("step", name, step))
 
-        train_policy(tcfg, WindowDataset.load(train_path), folder, rephrase_bank=bank, progress=progress)
+        train_policy(tcfg, _load_windows(train_paths), folder, rephrase_bank=bank, progress=progress)
         messages.put(("done", name, None))
     except BaseException:  # noqa: BLE001 - reported to the parent, which raises
         messages.put(("error", name, traceback.format_exc()))
 
 
-def _train_parallel(jobs: list[tuple[str, Any]], tcfg: Any, state: DemoState, train_path: str, hooks: Hooks) -> None:
+def _train_parallel(
+    jobs: list[tuple[str, Any]], tcfg: Any, state: DemoState, train_paths: list[str], hooks: Hooks
+) -> None:
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch state
     messages = ctx.Queue()
     advance, seen = {}, {}
@@ -68,7 +77,7 @@ def _train_parallel(jobs: list[tuple[str, Any]], tcfg: Any, state: DemoState, tr
     for name, bank in jobs:
         advance[name], seen[name] = hooks.stage(f"policy {name}", tcfg.steps), 0
         folder = str(state.out / "policies" / name)
-        args = (name, tcfg, train_path, folder, bank, messages)
+        args = (name, tcfg, train_paths, folder, bank, messages)
         procs.append(ctx.Process(target=_train_in_process, args=args, name=f"cover-policy-{name}"))
     for p in procs:
         p.start()
@@ -152,7 +161,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     state.manifest["policies"] = {}
     state.manifest.pop("dagger", None)
     state.dagger = None
-    train_path = state.manifest["data"]["train"]
+    train_paths = [state.manifest["data"]["train"]]
     dagger = None
     if cfg.policy_dagger_rounds:
         # a driver trains alone: on the cores the two policies share later (a fixed count, so fixed weights)
@@ -163,14 +172,13 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         finally:
             torch.set_num_threads(threads)
         train = policy_windows(state)
-        train_path = str(state.out / "data" / "policy_train.npz")
-        train.save(train_path)
-        dagger["policy_train"] = train_path
+        train_paths.append(dagger["file"])  # each process joins the two files: no third copy on disk
+        dagger["policy_data"] = train_paths
     else:
         train = state.train
     jobs = [("base", None), ("inst_aug", state.bank)]
     if cfg.policy_workers > 1:
-        _train_parallel(jobs, tcfg, state, train_path, hooks)
+        _train_parallel(jobs, tcfg, state, train_paths, hooks)
     else:
         for name, bank in jobs:
             advance = hooks.stage(f"policy {name}", tcfg.steps)
