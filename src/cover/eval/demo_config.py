@@ -193,7 +193,14 @@ FULL = DemoConfig(
     offline=off.FULL,
     visited=VisitedConfig(episodes=10),
     scaling=sc.FULL,
-    closed_loop=cl.FULL,
+    # the paper's six rows and CoVer with rephrase memory (k* by the scores summed over the episode so far), which
+    # an earlier run found +15.6 [+6.7, +24.4] OOD over Alg. 2's per-chunk choice (docs/results.md, "Rephrase
+    # memory"); its pairs against base + CoVer, base + inst. aug. and base are reported beside the paper's
+    closed_loop=dataclasses.replace(
+        cl.FULL,
+        rows=cl.FULL.rows + ("base+cover_memory",),
+        comparisons=cl.FULL.comparisons + (("base+cover_memory", "base+cover"), ("base+cover_memory", "base+inst_aug")),
+    ),
 )
 # CI smoke test: every stage and every table row / task, with the smallest sizes that still mean something.
 SMOKE = dataclasses.replace(
