@@ -27,6 +27,11 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     for stage in ("data", "policies", "verifier", "offline", "scaling", "closed_loop", "compute", "report"):
         assert stage in manifest, f"stage {stage} missing from the manifest"
     report = (out / "report.md").read_text()
+    import torch
+
+    env = manifest["environment"]  # what a second same-seed run must match to repeat these numbers bit for bit
+    assert env["packages"]["torch"] == torch.__version__ and env["cpu_count"] == os.cpu_count()
+    assert f"torch kernels {env['torch_cpu_capability']}" in report.split("## Run")[1].split("##")[0]
     table = report.split("## Closed loop")[1].split("##")[0]
     for row in ROWS:
         assert ROW_LABELS[row] in table

@@ -4,6 +4,8 @@ last demo's checkpoints and `--resume` skips finished stages; `DemoState` is the
 from __future__ import annotations
 
 import json
+import os
+import platform
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -12,6 +14,8 @@ from cover.eval.artifacts import write_json_atomic
 
 DEFAULT_OUT = Path("artifacts/demo")
 MANIFEST = "manifest.json"
+# the packages whose versions decide a fixed-step run's floats (physics, kernels, tokenisation) beside the seed
+ENVIRONMENT_PACKAGES = ("torch", "numpy", "mujoco", "gymnasium", "transformers", "safetensors", "mani-skill", "cover")
 
 
 @dataclass
@@ -28,6 +32,54 @@ class DemoState:
     heldout_phrasings: dict[str, list[str]] | None = None  # rephrases never trained on, per template
     testtime_bank: dict[str, list[str]] | None = None  # test-time rephrases per held-out template
     timings: dict[str, float] = field(default_factory=dict)
+
+
+def cpu_model() -> str:
+    """The CPU's model name (`/proc/cpuinfo`), else what `platform.processor()` says, else "unknown"."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def environment() -> dict[str, Any]:
+    """What decides a fixed-step run's floats besides its seed and thread count (`manifest["environment"]`):
+    the package versions, the CPU and the instruction set torch's kernels dispatch to on it. Two same-seed demos
+    are bit-identical only where these match; where they differ, they are the first place to look."""
+    from importlib import metadata
+
+    import torch
+
+    packages: dict[str, str | None] = {}
+    for name in ENVIRONMENT_PACKAGES:
+        try:
+            packages[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            packages[name] = None
+    return {
+        "python": platform.python_version(),
+        "packages": packages,
+        "cpu": cpu_model(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+    }
+
+
+def environment_differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Where two runs' `environment()` records differ, one "key: A -> B" line each (packages by name)."""
+    lines = []
+    for key in sorted(set(a) | set(b)):
+        if key == "packages":
+            pa, pb = a.get(key) or {}, b.get(key) or {}
+            lines += [f"{name}: {pa.get(name)} -> {pb.get(name)}" for name in sorted(set(pa) | set(pb))
+                      if pa.get(name) != pb.get(name)]
+        elif a.get(key) != b.get(key):
+            lines.append(f"{key}: {a.get(key)} -> {b.get(key)}")
+    return lines
 
 
 def save_manifest(state: DemoState) -> None:

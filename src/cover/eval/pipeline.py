@@ -17,7 +17,14 @@ from typing import Any
 
 from cover.eval.artifacts import write_config
 from cover.eval.demo_config import DemoConfig
-from cover.eval.manifest import MANIFEST, DemoState, save_manifest, state_from_manifest
+from cover.eval.manifest import (
+    MANIFEST,
+    DemoState,
+    environment,
+    environment_differences,
+    save_manifest,
+    state_from_manifest,
+)
 from cover.eval.progress import Hooks
 from cover.eval.stages import STAGES
 
@@ -59,6 +66,11 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
         state = DemoState(out=out, manifest={"preset": cfg.preset})
     state.manifest["preset"] = cfg.preset
     state.manifest["torch_threads"] = threads  # results are bit-identical for the same seed and thread count
+    env = environment()  # ... and the same packages and CPU kernels: recorded so two runs can be compared
+    if previous and previous.get("environment") and environment_differences(previous["environment"], env):
+        log.warning("resuming in another environment than the finished stages ran in: %s",
+                    "; ".join(environment_differences(previous["environment"], env)))
+    state.manifest["environment"] = env
     write_config(out, cfg, "demo_config.json")
     t_all = time.perf_counter()
     done = set(previous.get("timings_s", {})) if previous else set()  # stages that ran to completion

@@ -46,6 +46,16 @@ def _verifier_data(extra: dict[str, Any] | None, visited: dict[str, Any] | None,
     return text
 
 
+def _environment_text(env: dict[str, Any] | None, threads: int | None) -> str:
+    """The machine and packages the run's floats came from (`manifest["environment"]`)."""
+    if not env:
+        return ""
+    packages = ", ".join(f"{k} {v}" for k, v in env["packages"].items() if v)
+    return (f" Ran on {env['cpu']} ({env['cpu_count']} cores, torch kernels {env['torch_cpu_capability']}, "
+            f"{threads} torch thread(s) per process), Python {env['python']}, {packages}; a same-seed run "
+            "repeats these numbers bit for bit only with the same packages, kernels and thread count.")
+
+
 def _dagger_text(dagger: dict[str, Any] | None) -> str:
     """How the DAgger rounds (`DemoConfig.policy_dagger_rounds`) grew the policies' data."""
     if not dagger:
@@ -73,6 +83,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
             f"{d.get('train_windows', '?')} training windows ({d.get('train_episodes', '?')} episodes), "
             f"{d.get('heldout_windows', '?')} held-out windows ({d.get('heldout_episodes', '?')} unseen-layout episodes). "
             f"Stage wall times: {timing}. Resolved configs sit next to every artifact (`config.json`)."
+            + _environment_text(m.get("environment"), m.get("torch_threads"))
             + _verifier_data(d.get("verifier_extra"), m.get("verifier", {}).get("visited"),
                              m.get("verifier", {}).get("dagger_windows", 0)),
         )
