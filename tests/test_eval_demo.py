@@ -16,7 +16,7 @@ from cover.eval.report import ID_TASKS, OOD_TASKS, ROW_LABELS, ROWS  # noqa: E40
 pytest.importorskip("mujoco")
 
 
-def test_demo_smoke_end_to_end(tmp_path, capsys):
+def test_demo_smoke_end_to_end(tmp_path, capsys, caplog):
     from cover.eval.demo import main
 
     out = tmp_path / "demo"
@@ -179,7 +179,14 @@ def test_demo_smoke_end_to_end(tmp_path, capsys):
     sweeps = sweeps_from_manifest(manifest, tiny, out / "sweeps")
     assert [n for n, _ in sweeps["ensemble_size"]] == [1, 2]
     assert all(0.0 <= acc <= 1.0 for vals in sweeps.values() for _, acc in vals)
-    main(["--preset", "smoke", "--out", str(out), "--resume"])
+    # resuming where the finished stages ran with another torch: the warning names the package and both versions
+    on_disk = json.loads((out / "manifest.json").read_text())
+    on_disk["environment"]["packages"]["torch"] = "0.0.0"
+    (out / "manifest.json").write_text(json.dumps(on_disk))
+    with caplog.at_level("WARNING", logger="cover.eval.pipeline"):
+        main(["--preset", "smoke", "--out", str(out), "--resume"])
+    assert f"torch: 0.0.0 -> {torch.__version__}" in caplog.text
+    assert json.loads((out / "manifest.json").read_text())["environment"]["packages"]["torch"] == torch.__version__
     assert "Verifier scaling sweeps" in (out / "report.md").read_text()
 
     # the full preset's recipe (mirrored pairs, no visited windows) through the demo's verifier stage

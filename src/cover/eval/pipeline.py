@@ -67,9 +67,9 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
     state.manifest["preset"] = cfg.preset
     state.manifest["torch_threads"] = threads  # results are bit-identical for the same seed and thread count
     env = environment()  # ... and the same packages and CPU kernels: recorded so two runs can be compared
-    if previous and previous.get("environment") and environment_differences(previous["environment"], env):
-        log.warning("resuming in another environment than the finished stages ran in: %s",
-                    "; ".join(environment_differences(previous["environment"], env)))
+    changed = environment_differences(previous["environment"], env) if previous and "environment" in previous else []
+    if changed:
+        log.warning("resuming in another environment than the finished stages ran in: %s", "; ".join(changed))
     state.manifest["environment"] = env
     write_config(out, cfg, "demo_config.json")
     t_all = time.perf_counter()
