@@ -39,6 +39,10 @@ def test_simpler_demo_runs_every_stage_on_simpler_tasks(tmp_path):
     for stage in ("data", "policies", "verifier", "offline", "scaling", "closed_loop", "report"):
         assert stage in manifest, f"stage {stage} missing from the manifest"
     assert manifest["data"]["source"]["kind"] == "simpler"
+    # scene labels on SIMPLER's catalogue: the tower trained on them, the verifier had counterfactual negatives
+    assert manifest["tower"]["dir"] and manifest["tower"]["val_error"] is not None, manifest["tower"]
+    tower = json.loads((Path(manifest["tower"]["dir"]) / "config.json").read_text())
+    assert tower["data"]["classes"] == 10  # SIMPLER's 9 models + the gripper
     # the training scenes are SIMPLER's robot and objects, never an evaluation instruction of the OOD variants
     train_tasks = set(json.loads((out / "data" / "rephrase_bank.json").read_text()))
     assert "put the yellow block on the plate" not in train_tasks
@@ -57,14 +61,18 @@ def test_simpler_demo_runs_every_stage_on_simpler_tasks(tmp_path):
     assert any(n.startswith("base__simpler-carrot_on_plate__") for n in videos)
 
 
-def test_simpler_preset_refuses_what_simpler_data_cannot_give():
+def test_simpler_preset_refuses_what_unlabelled_simpler_data_cannot_give():
     from cover.eval.demo_config import SIMPLER
     from cover.training.negatives import NegativesConfig
 
-    with pytest.raises(ValueError, match="tower_preset must be ''"):
+    with pytest.raises(ValueError, match="tower_preset must be ''.*simpler_scene_labels"):
         dataclasses.replace(SIMPLER, tower_preset="demo")
     with pytest.raises(ValueError, match="counterfactual must be 0"):
         dataclasses.replace(SIMPLER, negatives=NegativesConfig(counterfactual=2, policy=4))
+    # with the scene labels recorded, both are allowed
+    labelled = dataclasses.replace(SIMPLER, simpler_scene_labels=True, tower_preset="demo",
+                                   negatives=NegativesConfig(counterfactual=2, policy=4))
+    assert labelled.tower_preset == "demo"
     with pytest.raises(ValueError, match="simpler/... tasks"):
         import cover.eval.closed_loop as cl
 

@@ -235,3 +235,113 @@ def test_info_says_how_an_episode_ends_the_expert_succeeds_a_close_over_the_dist
         assert run.closes == [green] and run.grasps == [] and run.ending == "closed_near_other"
     finally:
         env.close()
+
+
+@pytest.fixture(scope="module")
+def ood_env(asset_root):
+    """The OOD scene whose distractor a gripper could take: the eggplant onto the plate, beside the carrot."""
+    from cover.sim.simpler.env import SimplerEnv
+
+    e = SimplerEnv("simpler/eggplant_on_plate", assets=str(asset_root), image_size=64, camera_width=160, camera_height=120)
+    yield e
+    e.close()
+
+
+def test_scene_label_names_every_object_where_it_is_drawn(ood_env):
+    """One row per catalogue model, in order, then the end effector: the scene's three objects and the gripper are
+    present, every other row is zero; the source and receiver rows are `object_positions` / `image_keypoints`; the
+    projected pixels of the carrot and the eggplant show their colours (orange, purple), not the table."""
+    from cover.sim.simpler.tasks import MODELS
+
+    env = ood_env
+    obs, _ = env.reset(seed=1)
+    label = env.scene_objects()
+    names = list(MODELS)
+    assert label.shape == (len(names) + 1, 6) and label.dtype == np.float32
+    present = {names[i] for i in np.flatnonzero(label[:-1, 0] > 0.5)}
+    assert present == {"eggplant", "bridge_plate_objaverse_larger", "bridge_carrot_generated_modified"}
+    assert label[-1, 0] == 1.0
+    absent = [i for i, n in enumerate(names) if n not in present]
+    assert not label[absent].any()
+    src, plate = names.index("eggplant"), names.index("bridge_plate_objaverse_larger")
+    np.testing.assert_allclose(label[src, 3:6], env.object_positions()[:3], atol=1e-5)
+    np.testing.assert_allclose(label[plate, 3:6], env.object_positions()[3:], atol=1e-5)
+    np.testing.assert_allclose(label[[src, plate], 1:3].reshape(-1), env.image_keypoints(), atol=1e-5)
+    np.testing.assert_allclose(label[-1, 3:6], env.ee_pose()[0], atol=1e-5)
+
+    def colour(row: int) -> np.ndarray:
+        x, y = ((label[row, 1:3] + 1) / 2 * 64).astype(int)
+        return obs["image"][y, x].astype(int)
+
+    r, g, b = colour(names.index("bridge_carrot_generated_modified"))
+    assert r > b + 40, f"the carrot's labelled pixel is rgb({r}, {g}, {b})"
+    r, g, b = colour(src)
+    assert b > g + 40, f"the eggplant's labelled pixel is rgb({r}, {g}, {b})"
+
+
+def test_counterfactual_chunk_heads_for_the_other_object_and_leaves_the_rollout_alone(ood_env):
+    """c = 0 of the eggplant scene is the carrot onto the plate (its only other movable object; no c = 1): imagined
+    from the start state its chunk differs from the true one, and executed it brings the hand nearer the carrot
+    while the true chunk brings it nearer the eggplant. Imagining it changes neither the env nor the shadow's task."""
+    from cover.sim.simpler.data import counterfactual_simpler_objects, counterfactual_simpler_tasks
+    from cover.sim.simpler.expert import _shadow, imagine_simpler_chunk
+    from cover.sim.simpler.tasks import MODELS
+
+    env = ood_env
+    carrot, eggplant = "bridge_carrot_generated_modified", "eggplant"
+    alternatives = counterfactual_simpler_tasks(env.task, np.random.default_rng(0))
+    assert alternatives[1] is None and alternatives[0].source == carrot and alternatives[0].target == env.task.target
+    assert alternatives[0].instruction == "put the carrot on the plate"
+    rows = list(MODELS)
+    assert counterfactual_simpler_objects(alternatives).tolist() == [
+        [rows.index(carrot), rows.index(env.task.target)], [-1, -1]]
+
+    def gap(model: str) -> float:
+        centre = env.to_base(env.object_pose(model)[0][None])[0]
+        return float(np.linalg.norm(centre[:2] - env.ee_pose()[0][:2]))
+
+    def run(chunk: np.ndarray) -> dict[str, float]:
+        env.reset(seed=1)
+        before = {m: gap(m) for m in (carrot, eggplant)}
+        for a in chunk:
+            env.step(a)
+        return {m: before[m] - gap(m) for m in (carrot, eggplant)}  # how much nearer each object the hand came
+
+    env.reset(seed=1)
+    state = env.ms.unwrapped.get_state_dict()
+    true = imagine_simpler_chunk(env, 4)
+    other = imagine_simpler_chunk(env, 4, task=alternatives[0])
+    after = env.ms.unwrapped.get_state_dict()
+    assert all(np.array_equal(np.asarray(state["actors"][k]), np.asarray(after["actors"][k])) for k in state["actors"])
+    assert _shadow(env).task == env.task, "the shadow env kept the counterfactual task"
+    assert np.abs(true - other).max() > 0.01, "the counterfactual chunk is the true chunk"
+    toward_true, toward_other = run(true), run(other)
+    assert toward_other[carrot] > 0.02 and toward_other[carrot] > toward_true[carrot] + 0.02, (toward_true, toward_other)
+    assert toward_true[eggplant] > toward_other[eggplant], (toward_true, toward_other)
+
+    with pytest.raises(ValueError, match="the scene's own objects"):
+        from dataclasses import replace
+
+        imagine_simpler_chunk(env, 4, task=replace(env.task, source="bridge_spoon_generated_modified"))
+
+
+def test_simpler_data_with_scene_labels_names_the_counterfactual_tasks(ood_env, tmp_path):
+    """A labelled SIMPLER dataset (one training scene: carrot onto plate beside the spoon) loads with SIMPLER's
+    catalogue: the scene label's rows, counterfactual chunks for c = 0 only, and their instruction is the
+    template naming the spoon."""
+    from cover.data.generate import generate_dataset
+    from cover.data.lerobot import load_windows
+    from cover.sim.simpler.tasks import MODELS, training_scene
+    from cover.training.negatives import counterfactual_instructions
+    from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
+
+    assert training_scene(0).distractors == ("bridge_spoon_generated_modified",)
+    generate_dataset(tmp_path / "d", 1, seed=0, split="train", image_size=32, suite="simpler", scene_labels=True)
+    w = load_windows(tmp_path / "d", DEFAULT_HISTORY, DEFAULT_CHUNK)
+    assert w.tasks == [training_scene(0).instruction]
+    assert w.objects.shape == (len(w), len(MODELS) + 1, 6) and w.counterfactuals.shape == (len(w), 2, DEFAULT_CHUNK, 7)
+    # the window's last steps run past the episode: masked, zero-padded; c = 1 never exists here
+    assert w.counterfactual_mask[:, 1].sum() == 0 and w.counterfactual_mask[:, 0].mean() > 0.7
+    said = counterfactual_instructions(w)
+    assert {row[0] for row, m in zip(said, w.counterfactual_mask[:, 0]) if m} == {"put the spoon on the plate"}
+    assert np.abs(w.counterfactuals[w.counterfactual_mask[:, 0], 0] - w.chunks[w.counterfactual_mask[:, 0]]).max() > 0.01

@@ -344,7 +344,9 @@ def generate_dataset(
     the number of episodes written so far.
 
     `suite="simpler"` rolls SIMPLER scenes (`cover.sim.simpler.data`: training scenes or the SIMPLER tasks'
-    episode configurations) instead of the embedded MuJoCo suite; no scene labels, no perturbation there.
+    episode configurations) instead of the embedded MuJoCo suite; no perturbation there. Its scene labels use
+    SIMPLER's object catalogue (`cover.sim.simpler.tasks.MODELS`) and are off unless asked for: two look-ahead
+    chunks in a shadow env per frame multiply the generation time (`benchmarks/dataset_generation.py`).
 
     `driver` (a FlowPolicy checkpoint folder) executes a `driver_share` of the chunks, every frame labelled by
     the expert (`rollout`); driven episodes are written whether or not they succeed.
@@ -354,7 +356,6 @@ def generate_dataset(
             raise ValueError("perturbation / grip_perturbation are not supported for suite='simpler'; use expert_noise")
         if driver is not None:
             raise ValueError("a driver policy is not supported for suite='simpler'")
-        scene_labels = False
     if driver is not None:
         if not Path(driver).is_dir():
             raise FileNotFoundError(f"driver policy {driver} does not exist; pass a FlowPolicy checkpoint folder")
@@ -368,6 +369,7 @@ def generate_dataset(
         raise ValueError(f"split must be 'train' or 'eval', got {split!r}")
     from cover.sim.env import STATE_DIM
     from cover.sim.objects import OBJECTS
+    from cover.sim.simpler.tasks import MODELS
 
     t0 = time.perf_counter()
     features = default_features(
@@ -377,7 +379,7 @@ def generate_dataset(
         video=video,
         fps=CONTROL_HZ,
         keypoints=True,
-        object_names=[*OBJECTS, "gripper"] if scene_labels else None,
+        object_names=[*(MODELS if suite == "simpler" else OBJECTS), "gripper"] if scene_labels else None,
         counterfactual_chunk=DEFAULT_CHUNK if scene_labels else 0,
         driven_chunk=DEFAULT_CHUNK if driver is not None else 0,
     )
@@ -392,7 +394,7 @@ def generate_dataset(
         if suite == "simpler":
             from cover.sim.simpler.data import simpler_jobs, simpler_rollout
 
-            jobs, roll = simpler_jobs(seed, image_size, split, expert_noise), simpler_rollout
+            jobs, roll = simpler_jobs(seed, image_size, split, expert_noise, scene_labels), simpler_rollout
         else:
             jobs = _jobs(seed, image_size, split, expert_noise, perturbation, scene_labels,
                          str(driver) if driver is not None else "", driver_share if driver is not None else 0.0,

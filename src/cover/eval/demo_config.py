@@ -36,6 +36,9 @@ class DemoConfig:
     # ManiSkill 3, `cover.sim.simpler`) or "synthetic" (cover.data.synthetic)
     data_source: str = "sim"
     simpler_assets: str = ""  # data_source "simpler": ManiSkill asset root (`cover sim simpler-assets`); "" = $MS_ASSET_DIR
+    # data_source "simpler": record the scene labels (every object's position, two counterfactual expert chunks per
+    # frame, imagined in a shadow env) that the image tower and the counterfactual / mirrored negatives need
+    simpler_scene_labels: bool = False
     expert_noise: float = 0.0  # std (m) of the scripted expert's Δxyz noise in the training demos (SIMPLER's diversity)
     episodes: int = 48  # expert demonstrations of the training mix (sim)
     perturbation: float = 0.02  # DART noise (m) on the training demos' executed Δxyz (cover.data.generate)
@@ -102,13 +105,16 @@ class DemoConfig:
         if self.data_source not in ("sim", "simpler", "synthetic"):
             raise ValueError(f"data_source must be 'sim', 'simpler' or 'synthetic', got {self.data_source!r}")
         if self.data_source == "simpler":
-            # SIMPLER frames carry no scene labels: no object targets for the tower, no counterfactual chunks, and
-            # the visited-state measurement needs the embedded expert's resume from a simulator state
+            # without simpler_scene_labels SIMPLER frames carry no scene labels: no object targets for the tower, no
+            # counterfactual chunks; the visited-state measurement needs the embedded expert's resume either way
+            unlabelled = not self.simpler_scene_labels
             problems = [
                 name for name, bad in (
-                    ("tower_preset must be '' (the tower's object labels)", bool(self.tower_preset)),
-                    ("negatives.counterfactual must be 0", self.negatives.counterfactual > 0),
-                    ("negatives.mirror must be 0", self.negatives.mirror > 0),
+                    ("tower_preset must be '' (the tower's object labels; or set simpler_scene_labels)",
+                     bool(self.tower_preset) and unlabelled),
+                    ("negatives.counterfactual must be 0 (or set simpler_scene_labels)",
+                     self.negatives.counterfactual > 0 and unlabelled),
+                    ("negatives.mirror must be 0 (or set simpler_scene_labels)", self.negatives.mirror > 0 and unlabelled),
                     ("visited must be None", self.visited is not None),
                     ("verifier_visited must be None", self.verifier_visited is not None),
                     ("perturbation must be 0 (use expert_noise)", self.perturbation > 0),
@@ -118,7 +124,7 @@ class DemoConfig:
                 ) if bad
             ]
             if problems:
-                raise ValueError("data_source 'simpler' has no scene labels: " + "; ".join(problems))
+                raise ValueError("data_source 'simpler' cannot run this config: " + "; ".join(problems))
         if self.verifier_extra_episodes and self.data_source != "sim":
             raise ValueError(f"verifier_extra_episodes needs data_source 'sim' (the embedded suite's expert), got "
                              f"{self.data_source!r}; set it to 0")
@@ -258,8 +264,10 @@ SIMPLER_SMOKE = dataclasses.replace(
     verifier_dagger=False,
     heldout_episodes=2,
     expert_noise=0.005,
-    tower_preset="",
-    negatives=NegativesConfig(time_shift=2, policy=4, rank_weight=1.0),
+    # the scene-label path on SIMPLER end to end: the tower on SIMPLER's catalogue, counterfactual and mirrored pairs
+    simpler_scene_labels=True,
+    tower_preset="debug",
+    negatives=NegativesConfig(counterfactual=2, time_shift=2, policy=4, rank_weight=1.0, mirror=0.25),
     visited=None,
     verifier_visited=None,
     closed_loop=dataclasses.replace(SMOKE.closed_loop, tasks=("simpler/carrot_on_plate", "simpler/eggplant_on_plate"),

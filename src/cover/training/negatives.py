@@ -249,9 +249,11 @@ def swapped_instructions(data: WindowDataset, seed: int = 0) -> list[str | None]
                          "dataset has none: generate it with `cover data generate --scene-labels`")
     from cover.rephrase.bank import SceneRephraser
     from cover.sim.objects import OBJECTS
-    from cover.sim.tasks import instruction_for
 
-    names = _catalogue(data)
+    names, instruction_for = _catalogue(data)
+    if names[0] not in OBJECTS:
+        raise ValueError("swapped instructions parse the embedded suite's templates; this dataset's scene labels use "
+                         "SIMPLER's catalogue: use counterfactual or mirrored negatives there")
     graspable = np.array([OBJECTS[n].kind == "object" for n in names])
     rephraser = SceneRephraser()
     pairs: dict[int, tuple[str, str] | None] = {}
@@ -271,15 +273,23 @@ def swapped_instructions(data: WindowDataset, seed: int = 0) -> list[str | None]
 
 
 
-def _catalogue(data: WindowDataset) -> list[str]:
-    """The object catalogue's names, the rows of `data`'s scene labels (an error when they do not match)."""
+def _catalogue(data: WindowDataset) -> tuple[list[str], Callable[[str, str], str]]:
+    """(the object catalogue's names, the rows of `data`'s scene labels; its template instruction of a (target,
+    receiver) pair). The embedded suite's catalogue (`cover.sim.objects.OBJECTS`) or SIMPLER's
+    (`cover.sim.simpler.tasks.MODELS`), told apart by the number of rows (catalogue + the gripper); an error when
+    neither matches."""
     from cover.sim.objects import OBJECTS
+    from cover.sim.simpler import tasks as simpler_tasks
+    from cover.sim.tasks import instruction_for
 
-    names = list(OBJECTS)
-    if data.objects is not None and data.objects.shape[1] != len(names) + 1:
-        raise ValueError(f"scene labels have {data.objects.shape[1]} rows, the catalogue {len(names)} objects + the "
-                         "gripper: the dataset was made with another object catalogue")
-    return names
+    rows = None if data.objects is None else data.objects.shape[1]
+    if rows == len(simpler_tasks.MODELS) + 1:
+        return list(simpler_tasks.MODELS), simpler_tasks.instruction_for
+    if rows is not None and rows != len(OBJECTS) + 1:
+        raise ValueError(f"scene labels have {rows} rows, the embedded catalogue {len(OBJECTS)} objects + the gripper "
+                         f"and SIMPLER's {len(simpler_tasks.MODELS)} + the gripper: the dataset was made with another "
+                         "object catalogue")
+    return list(OBJECTS), instruction_for
 
 
 def counterfactual_instructions(data: WindowDataset) -> list[list[str | None]]:
@@ -293,9 +303,7 @@ def counterfactual_instructions(data: WindowDataset) -> list[list[str | None]]:
         raise ValueError("this dataset's counterfactual chunks do not say which task they are for (LeRobot feature "
                          "action.counterfactual_objects, recorded since that feature was added): regenerate it "
                          "with `cover data generate` (the same --seed gives the same episodes)")
-    from cover.sim.tasks import instruction_for
-
-    names = _catalogue(data)
+    names, instruction_for = _catalogue(data)
     memo: dict[tuple[int, int], str] = {}
     out: list[list[str | None]] = []
     for w in range(len(data)):

@@ -100,7 +100,7 @@ def _simpler_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any
     ):
         generate_dataset(roots[name], episodes, seed=seed, split=split, workers=2, expert_noise=noise,
                          overwrite=True, progress=ticker(hooks.stage(f"SIMPLER expert demos ({name})", episodes)),
-                         suite="simpler")
+                         suite="simpler", scene_labels=cfg.simpler_scene_labels)
     train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     bank = build_bank(train.tasks, n=cfg.bank_size, seed=cfg.seed)

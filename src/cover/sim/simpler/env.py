@@ -378,13 +378,58 @@ class SimplerEnv(gym.Env):
             pose = self.base.agent.robot.pose
             p, q = _np(pose.p).reshape(3), _np(pose.q).reshape(4)
             world = np.asarray(positions, np.float64).reshape(2, 3) @ quat2mat(q).T + p
+        return self.project(world).reshape(-1).astype(np.float32)
+
+    def project(self, world: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N, 2) float64 image coordinates in [-1, 1] (x right, y down) of the camera."""
         params = self.base.scene.sensors[CAMERA].get_params()
         ext, k = _np(params["extrinsic_cv"])[0], _np(params["intrinsic_cv"])[0]
-        cam = np.concatenate([world, np.ones((len(world), 1))], axis=1) @ ext.T  # (2, 3) camera frame
+        world = np.asarray(world, np.float64).reshape(-1, 3)
+        cam = np.concatenate([world, np.ones((len(world), 1))], axis=1) @ ext.T  # (N, 3) camera frame
         uv = cam @ k.T
         uv = uv[:, :2] / uv[:, 2:3]
         size = np.array([self.config.camera_width, self.config.camera_height], np.float64)
-        return (2 * uv / size - 1).reshape(-1).astype(np.float32)
+        return 2 * uv / size - 1
+
+    def label_point(self, model: str) -> np.ndarray:
+        """(3,) world point a scene label gives for a model: the centre of an object a gripper could take, the top
+        centre of a receiver or fixture (where a placed object rests), as `world_points` gives them."""
+        from cover.sim.simpler.tasks import MODELS
+
+        if model == "sink" and "sink" not in self.base.objs:  # the sink is a fixture of the stage, not an object
+            p = _np(self.base.sink.pose.p).reshape(3).astype(np.float64)
+            return np.array([p[0], p[1], p[2] + 0.115])
+        p, _ = self.object_pose(model)
+        if MODELS[model][1] in FIXED_CATEGORIES:
+            return np.array([p[0], p[1], self.object_top(model)])
+        return p
+
+    def scene_objects(self) -> np.ndarray:
+        """(len(MODELS) + 1, 6) float32 privileged scene label, as `TabletopEnv.scene_objects` gives it for the
+        embedded suite: one row per `cover.sim.simpler.tasks.MODELS` entry in catalogue order, then the gripper's
+        end effector; each row [present (1/0), image x, image y, base-frame x, y, z] (the frame of the state's
+        xyz and of `object_positions`). The point is `label_point`. Models not in the scene are all-zero rows. A
+        training label (the image tower's targets, the counterfactual chunks' objects), never an observation."""
+        from cover.sim.simpler.tasks import MODELS
+
+        names = list(MODELS)
+        present = [i for i, m in enumerate(names) if m in self.task.objects
+                   or (m == "sink" and self.task.setting == "sink")]
+        world = np.stack([self.label_point(names[i]) for i in present] + [self._ee_world()])
+        out = np.zeros((len(names) + 1, 6), np.float32)
+        rows = present + [len(names)]
+        out[rows, 0] = 1.0
+        out[rows, 1:3] = self.project(world)
+        out[rows, 3:6] = self.to_base(world)
+        return out
+
+    def _ee_world(self) -> np.ndarray:
+        """(3,) the end effector's position in the world frame."""
+        from transforms3d.quaternions import quat2mat
+
+        pose = self.base.agent.robot.pose
+        p, q = _np(pose.p).reshape(3), _np(pose.q).reshape(4)
+        return self.ee_pose()[0] @ quat2mat(q).T + p
 
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """(position (3,), wxyz quaternion (4,)) of the end effector in the base frame."""

@@ -190,7 +190,9 @@ class SimplerExpert:
         return a.astype(np.float32)
 
 
-def imagine_simpler_chunk(env: Any, steps: int) -> np.ndarray:
+def imagine_simpler_chunk(
+    env: Any, steps: int, task: SimplerTask | None = None, snapshot: dict[str, Any] | None = None
+) -> np.ndarray:
     """(steps, 7) float32: what a fresh noise-free expert would do from the env's current state.
 
     The SIMPLER counterpart of `cover.sim.expert.imagine_chunk` (the privileged reference of the diagnostic
@@ -200,19 +202,33 @@ def imagine_simpler_chunk(env: Any, steps: int) -> np.ndarray:
     (`SimplerEnv.step_unobserved`; the last one is only decided). The env itself is only read, so the rollout is
     bit for bit the one it would be without the call; restoring the env in place would not be, since PhysX keeps
     contact warm-start state that a state dict does not carry.
+
+    `task`: another task of the same scene (`counterfactual_simpler_tasks`: another source or receiver among the
+    scene's objects) — the expert's chunk from this state toward it: a counterfactual chunk, the same-scene
+    negative of `NegativesConfig.counterfactual`; the real task's success does not count for it. `snapshot`: the
+    env's `snapshot()` when the caller already took one (several counterfactuals of one frame share it).
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     e: SimplerEnv = env.unwrapped if not isinstance(env, SimplerEnv) else env
+    if task is not None and set(task.objects) != set(e.task.objects):
+        raise ValueError(f"a counterfactual task must use the scene's own objects {sorted(e.task.objects)}, "
+                         f"got {task.id!r} with {sorted(task.objects)}")
     shadow = _shadow(e)
-    shadow.restore(e.snapshot())
-    expert = SimplerExpert()
-    expert.resume(shadow)
-    actions = np.zeros((steps, 7), np.float32)
-    for t in range(steps):
-        actions[t] = expert.act(shadow)
-        if t < steps - 1:
-            shadow.step_unobserved(actions[t])
+    shadow.restore(e.snapshot() if snapshot is None else snapshot)
+    real = shadow.task
+    try:
+        if task is not None:
+            shadow.task, shadow._success = task, False
+        expert = SimplerExpert()
+        expert.resume(shadow)
+        actions = np.zeros((steps, 7), np.float32)
+        for t in range(steps):
+            actions[t] = expert.act(shadow)
+            if t < steps - 1:
+                shadow.step_unobserved(actions[t])
+    finally:
+        shadow.task = real
     return actions
 
 
