@@ -9,6 +9,8 @@ Rows, each adding one step to the one before (fixed step budgets, the same data,
   +batch      batch 1,024 pairs per step
   +scores     an ensemble of 3, combined by averaged scores instead of averaged embeddings
   privileged  (diagnostic ceiling) the +negatives recipe with true object labels in place of the image tower
+The demo may be a simpler preset's with scene labels (`cover demo --preset simpler --simpler-scene-labels
+--until tower`); the visited-state G needs the embedded suite (`--visited-episodes 0` there).
 For every row: held-out top-1 @ 64 on unseen layouts (templates, and held-out phrasings), top-1 in a same-scene
 pool (true chunk vs counterfactual, time-shifted, policy-sample chunks), the gap closure G at 16 policy
 candidates (all three at expert windows), G of Alg. 2 at the base policy's own closed-loop states with the
@@ -131,6 +133,8 @@ def main() -> None:
     from cover.training.trainer import train_verifier
 
     manifest = load_manifest(args.demo)
+    if manifest.get("data", {}).get("source", {}).get("kind") == "simpler" and args.visited_episodes:
+        raise SystemExit("the visited-state G rolls the embedded suite's expert; on a SIMPLER demo pass --visited-episodes 0")
     state = state_from_manifest(manifest, args.demo)
     tower_dir = manifest.get("tower", {}).get("dir", "")
     out = Path(args.out)
@@ -289,9 +293,11 @@ def closed_loop_row(manifest: dict[str, Any], verifier_dir: str, folder: Path, a
     from cover.eval import closed_loop as cl
     from cover.eval.stages.closed_loop import closed_loop_from_manifest
 
-    m = {**manifest, "verifier": {**manifest["verifier"], "dir": verifier_dir}}
+    m = {**manifest, "verifier": {**manifest.get("verifier", {}), "dir": verifier_dir}}
+    # the demo's own tasks: the embedded suite's seven, or the simpler presets' simpler/... ones
+    tasks = json.loads((Path(args.demo) / "demo_config.json").read_text())["closed_loop"]["tasks"]
     cfg = dataclasses.replace(cl.FULL, rows=tuple(args.closed_loop_rows), episodes=args.closed_loop_episodes,
-                              seeds=tuple(args.seeds), videos_per_cell=0)
+                              seeds=tuple(args.seeds), videos_per_cell=0, tasks=tuple(tasks))
     res = closed_loop_from_manifest(m, cfg, folder)
     return {r: {"id": v["id_avg"], "ood": v["ood_avg"]} for r, v in res["rows"].items()}
 

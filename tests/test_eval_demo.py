@@ -377,3 +377,33 @@ def test_grip_perturbation_reaches_the_training_demos_and_not_the_heldout_ones(t
     assert (held_n, held["split"], held["grip_perturbation"]) == (3, "eval", 0.0)  # the expert's clean paths
     with pytest.raises(ValueError, match="grip_perturbation must be 0"):
         DemoConfig(data_source="simpler", grip_perturbation=0.1)
+
+
+def test_until_stops_after_the_named_stage_and_an_unknown_one_is_named(tmp_path, monkeypatch):
+    """`cover demo --until tower` runs the stages up to and including the tower, none after it (nor the report)."""
+    from cover.eval import pipeline
+    from cover.eval.demo import DemoArgs, config_from_args
+    from cover.eval.stages import Stage
+
+    ran = []
+    fake = tuple(Stage(n, lambda cfg, state, hooks, n=n: ran.append(n), always=n == "report")
+                 for n in ("data", "policies", "tower", "verifier", "report"))
+    monkeypatch.setattr(pipeline, "STAGES", fake)
+    cfg = config_from_args(DemoArgs(preset="smoke", out=str(tmp_path / "a"), until="tower"))
+    manifest = pipeline.run_demo(cfg)
+    assert ran == ["data", "policies", "tower"]
+    assert set(manifest["timings_s"]) == {"data", "policies", "tower"}
+    with pytest.raises(ValueError, match=r"unknown until_stage 'towers'; stages: \['data', 'policies', 'tower'"):
+        pipeline.run_demo(dataclasses.replace(cfg, until_stage="towers"))
+
+
+def test_simpler_scene_labels_flag_turns_on_the_labels_and_the_tower_on_simpler_only():
+    from cover.eval.demo import DemoArgs, config_from_args
+    from cover.eval.demo_config import FULL
+
+    cfg = config_from_args(DemoArgs(preset="simpler", simpler_scene_labels=True))
+    assert cfg.simpler_scene_labels and cfg.tower_preset == FULL.tower_preset and cfg.verifier_image_size == 128
+    assert cfg.negatives.counterfactual == 0  # the preset's verifier recipe stays as it is
+    assert not config_from_args(DemoArgs(preset="simpler")).simpler_scene_labels
+    with pytest.raises(SystemExit, match="needs a simpler preset"):
+        config_from_args(DemoArgs(preset="full", simpler_scene_labels=True))

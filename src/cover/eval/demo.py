@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal, TextIO
 
 import tyro
 
-from cover.eval.demo_config import PRESETS, VISITED_RECIPE, DemoConfig
+from cover.eval.demo_config import FULL, PRESETS, VISITED_RECIPE, DemoConfig
 from cover.eval.pipeline import run_demo
 from cover.eval.progress import Hooks
 from cover.eval.visited import VisitedConfig
@@ -47,6 +47,10 @@ class DemoArgs:
     no_verifier_dagger: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
+    until: str = ""  # stop after this stage (e.g. tower: data, policies and the tower for an ablation); no report
+    # simpler presets: record SIMPLER's scene labels (object positions, counterfactual expert chunks) and pretrain
+    # the image tower on them (the full preset's tower at 128 px); the verifier's negatives stay the preset's
+    simpler_scene_labels: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
 
 
 class _RichHooks(Hooks):
@@ -155,12 +159,18 @@ def config_from_args(args: DemoArgs) -> DemoConfig:
         changes["verifier_dagger"] = args.verifier_dagger
     elif args.dagger_rounds == 0:  # no rounds: no DAgger windows for the verifier either
         changes["verifier_dagger"] = False
+    if args.simpler_scene_labels:
+        if cfg.data_source != "simpler":
+            raise SystemExit(f"--simpler-scene-labels needs a simpler preset; {args.preset} records the embedded "
+                             "suite's scene labels already")
+        changes.update(simpler_scene_labels=True, tower_preset=FULL.tower_preset,
+                       verifier_image_size=FULL.verifier_image_size)
     if args.seed >= 0:
         changes["seed"] = args.seed
     if args.torch_threads >= 0:
         changes["torch_threads"] = args.torch_threads
     try:
-        return dataclasses.replace(cfg, resume=args.resume, from_stage=args.from_stage, **changes)
+        return dataclasses.replace(cfg, resume=args.resume, from_stage=args.from_stage, until_stage=args.until, **changes)
     except ValueError as err:  # a preset that cannot take the change (e.g. visited states on SIMPLER)
         raise SystemExit(f"cover demo --preset {args.preset}: {err}") from err
 

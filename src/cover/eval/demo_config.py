@@ -96,6 +96,7 @@ class DemoConfig:
     seed: int = 0  # data, training and evaluation seed
     resume: bool = False  # skip stages the manifest in `out` records as finished
     from_stage: str = ""  # with resume: rerun this stage and every later one ("" = only unfinished ones)
+    until_stage: str = ""  # stop after this stage (its later ones, the report included, do not run); "" = run all
     # torch intra-op threads of this process and of each policy-training process. Fixed (not chosen by load),
     # because results are bit-identical only for the same thread count; one per process also keeps a shared
     # CPU from stalling (OpenMP workers spin). 0 = all cores if the machine is idle, else 1

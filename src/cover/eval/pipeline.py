@@ -74,12 +74,14 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
     write_config(out, cfg, "demo_config.json")
     t_all = time.perf_counter()
     done = set(previous.get("timings_s", {})) if previous else set()  # stages that ran to completion
+    names = [s.name for s in STAGES]
+    for flag, name in (("from_stage", cfg.from_stage), ("until_stage", cfg.until_stage)):
+        if name and name not in names:
+            raise ValueError(f"unknown {flag} {name!r}; stages: {names}")
     if cfg.from_stage:
-        names = [s.name for s in STAGES]
-        if cfg.from_stage not in names:
-            raise ValueError(f"unknown stage {cfg.from_stage!r}; stages: {names}")
         done -= set(names[names.index(cfg.from_stage) :])
-    for stage in STAGES:
+    last = names.index(cfg.until_stage) if cfg.until_stage else len(names) - 1
+    for stage in STAGES[: last + 1]:
         if stage.name in done and not stage.always:
             continue
         t0 = time.perf_counter()
