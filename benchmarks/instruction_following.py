@@ -20,6 +20,9 @@ receiver (else a second other object). Pass the roots the verifier was trained o
 `--held-out-templates` does the same on the demo's own verifier data (its training demos, then the verifier's
 extra demos: `DemoConfig.verifier_extra_episodes`), the split the demo's verifier trained with.
 
+On a SIMPLER demo recorded with `--simpler-scene-labels` the default run takes every held-out task whose scene
+holds another object or receiver (the OOD variants), with SIMPLER's instruction templates.
+
     .venv/bin/python benchmarks/instruction_following.py --demo artifacts/demo \\
         [--verifier artifacts/demo/verifier/verifier other/verifier ...] [--out following.json] \\
         [--train-mix regenerated_train extra_a extra_b --split-seed 0 | --held-out-templates]
@@ -75,6 +78,9 @@ def main() -> None:
     manifest = load_manifest(args.demo)
     state = state_from_manifest(manifest, args.demo)
     held = state.heldout
+    if manifest.get("data", {}).get("source", {}).get("kind") == "simpler":
+        simpler_heldout(args, manifest, held)
+        return
     templates = np.asarray(held.tasks)[held.task_index]
     tasks = one_distractor_tasks(list(ID_TASKS + OOD_TASKS))
     if not tasks:
@@ -94,6 +100,45 @@ def main() -> None:
             cells = " | ".join(f"{100 * r['named']:.1f} / {100 * r['swapped']:.1f} / {100 * r['following']:.1f} %"
                                for r in row.values())
             print(f"| {vdir} | {task} | {row['history']['windows']} | {cells} |", flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps(results, indent=2))
+
+
+def simpler_heldout(args: argparse.Namespace, manifest: dict, held) -> None:
+    """The swap test on a SIMPLER demo's held-out windows (the seven tasks' own configurations, recorded with
+    `--simpler-scene-labels`): per task and counterfactual kind, the task's instruction against the one naming
+    the counterfactual's task (`counterfactual_instructions`, SIMPLER's catalogue), where the scene offers one:
+    the OOD scenes' distractors (the green block, the carrot: another object; the towel: another receiver)."""
+    from cover.ensemble import load_verifier
+    from cover.eval.offline import instruction_following
+    from cover.training.negatives import counterfactual_instructions
+
+    if held.counterfactual_objects is None:
+        raise SystemExit(f"{args.demo}'s held-out windows carry no counterfactual tasks: run the demo with "
+                         "--simpler-scene-labels")
+    said = counterfactual_instructions(held)
+    templates = np.asarray(held.tasks)[held.task_index]
+    results: dict[str, dict] = {}
+    print("| verifier | template | counterfactual | windows | with history: named / swapped / following | "
+          "history masked: named / swapped / following |")
+    print("|---|---|---|---|---|---|")
+    for vdir in args.verifier or [manifest["verifier"]["dir"]]:
+        verifier = load_verifier(vdir).eval()
+        results[vdir] = {}
+        for template in sorted(set(templates)):
+            for c, kind in enumerate(("other object", "other receiver")):
+                keep = np.flatnonzero((templates == template) & np.array([row[c] is not None for row in said]))
+                if not len(keep):
+                    continue
+                sub = held.subset(keep)
+                named, swapped = [template] * len(sub), [said[k][c] for k in keep]
+                row = {h: instruction_following(verifier, sub, named, swapped, counterfactual=c, history=h == "history")
+                       for h in ("history", "masked")}
+                results[vdir][f"{template} / {kind}"] = row
+                cells = " | ".join(f"{100 * row[h]['named']:.1f} / {100 * row[h]['swapped']:.1f} / "
+                                   f"{100 * row[h]['following']:.1f} %" for h in ("history", "masked"))
+                print(f"| {vdir} | {template} | {kind}: {swapped[0]!r} | {row['history']['windows']} | {cells} |",
+                      flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2))
 

@@ -345,8 +345,8 @@ def generate_dataset(
 
     `suite="simpler"` rolls SIMPLER scenes (`cover.sim.simpler.data`: training scenes or the SIMPLER tasks'
     episode configurations) instead of the embedded MuJoCo suite; no perturbation there. Its scene labels use
-    SIMPLER's object catalogue (`cover.sim.simpler.tasks.MODELS`) and are off unless asked for: two look-ahead
-    chunks in a shadow env per frame multiply the generation time (`benchmarks/dataset_generation.py`).
+    SIMPLER's object catalogue (`cover.sim.simpler.tasks.MODELS`); each frame's look-ahead chunks in a shadow env
+    halve the episodes/s there (0.50x on one worker, `benchmarks/dataset_generation.py --suite simpler`).
 
     `driver` (a FlowPolicy checkpoint folder) executes a `driver_share` of the chunks, every frame labelled by
     the expert (`rollout`); driven episodes are written whether or not they succeed.
