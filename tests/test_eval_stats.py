@@ -118,3 +118,28 @@ def test_results_json_and_report_say_significant_only_where_the_interval_exclude
     text = comparisons_markdown(tie)
     assert "not significant" in text and "| significant" not in text
     assert "| significant |" in comparisons_markdown(res)
+
+
+def test_an_interval_that_ends_exactly_at_zero_is_not_significant():
+    """Three tasks of five paired episodes whose resampled mean differences reach exactly 0 at the 2.5th
+    percentile. Summed in floats, one of them came out as +3.6e-17, and the interval [+0.0, +0.6] was called
+    significant. The reference recomputes the same resamples (same generator, same draws) in exact fractions."""
+    from fractions import Fraction
+
+    a = [[1, 1, 1, 1, 1], [1, 0, 1, 0, 0], [1, 1, 1, 0, 1]]
+    b = [[0, 1, 0, 1, 0], [1, 0, 0, 0, 0], [0, 0, 1, 1, 1]]
+    iv = bootstrap_interval(a, b, num_resamples=200, seed=0)
+
+    rng = np.random.default_rng(0)
+    diffs = [[x - y for x, y in zip(ta, tb)] for ta, tb in zip(a, b)]
+    exact = [Fraction(0)] * 200
+    for d in diffs:
+        idx = rng.integers(0, len(d), size=(200, len(d)))
+        exact = [m + Fraction(sum(d[j] for j in row), len(d)) for m, row in zip(exact, idx.tolist())]
+    exact = sorted(m / 3 for m in exact)
+    pos = Fraction(25, 1000) * 199  # numpy's linear percentile: between order statistics floor(pos), floor(pos) + 1
+    lo = exact[int(pos)] + (pos - int(pos)) * (exact[int(pos) + 1] - exact[int(pos)])
+    assert lo == 0
+    assert iv.low == 0.0 and not iv.excludes_zero
+    assert iv.to_dict()["significant"] is False
+    assert abs(iv.high - 0.6) < 1e-12 and abs(iv.estimate - float(Fraction(1, 3))) < 1e-12

@@ -105,7 +105,11 @@ def bootstrap_interval(
         idx = rng.integers(0, len(v), size=(num_resamples, len(v)))  # (R, n_t)
         means += v[idx].mean(axis=1)
     means /= len(values)
-    estimate = float(np.mean([v.mean() for v in values]))
+    # float sums leave about 1e-16 where the exact mean is 0 (e.g. 1/5 + 2/5 - 3/5): an interval that ends at 0
+    # would be called significant by that rounding alone. Means of 0 / 1 outcomes over tens of episodes differ
+    # by far more than 1e-12, so rounding there removes only the noise.
+    means = np.round(means, 12) + 0.0  # + 0.0: no -0.0
+    estimate = float(np.round(np.mean([v.mean() for v in values]), 12) + 0.0)
     tail = 100.0 * (1.0 - confidence) / 2.0
     low, high = np.percentile(means, [tail, 100.0 - tail])
     return Interval(estimate, float(low), float(high), confidence)
