@@ -193,6 +193,9 @@ def held_out_templates(args: argparse.Namespace) -> None:
         results[vdir] = {}
         for c, kind in enumerate(("other object", "other receiver")):
             keep = np.flatnonzero([row[c] is not None for row in named_all])
+            if not len(keep):  # e.g. SIMPLER's training scenes: one distractor, never another receiver
+                print(f"| {vdir} | {kind} | 0 | – | – |")
+                continue
             sub = val.subset(keep)
             named, swapped = [sub.instruction(i) for i in range(len(sub))], [named_all[k][c] for k in keep]
             row = {h: instruction_following(verifier, sub, named, swapped, counterfactual=c, history=h == "history")
