@@ -396,6 +396,16 @@ def test_until_stops_after_the_named_stage_and_an_unknown_one_is_named(tmp_path,
     with pytest.raises(ValueError, match=r"unknown until_stage 'towers'; stages: \['data', 'policies', 'tower'"):
         pipeline.run_demo(dataclasses.replace(cfg, until_stage="towers"))
 
+    # resumed in a folder whose manifest names an old report: stopping before the report drops that entry
+    from cover.eval.manifest import DemoState
+
+    old = {"preset": "smoke", "data": {}, "report": "stale/report.md", "timings_s": {"data": 1.0}}
+    (tmp_path / "a" / "manifest.json").write_text(json.dumps(old))
+    monkeypatch.setattr(pipeline, "state_from_manifest", lambda m, out: DemoState(out=tmp_path / "a", manifest=m))
+    ran.clear()
+    manifest = pipeline.run_demo(dataclasses.replace(cfg, resume=True, from_stage="policies", until_stage="verifier"))
+    assert ran == ["policies", "tower", "verifier"] and "report" not in manifest
+
 
 def test_simpler_scene_labels_flag_turns_on_the_labels_and_the_tower_on_simpler_only():
     from cover.eval.demo import DemoArgs, config_from_args

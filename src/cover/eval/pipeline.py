@@ -89,6 +89,9 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
         state.timings[stage.name] = time.perf_counter() - t0
         state.manifest["timings_s"] = {**state.manifest.get("timings_s", {}), **state.timings}
         save_manifest(state)
+    if "report" not in names[: last + 1]:
+        # stopped before the report: a resumed folder's old report describes other results; do not point at it
+        state.manifest.pop("report", None)
     state.manifest["wall_time_s"] = time.perf_counter() - t_all
     save_manifest(state)
     return state.manifest
