@@ -171,6 +171,22 @@ def counterfactual_objects(alternatives: list[Any]) -> np.ndarray:
     ).reshape(len(alternatives), 2)
 
 
+def scene_label_arrays(
+    alternatives: list[Any], objects: list[np.ndarray], counterfactuals: list[list[np.ndarray]], rows: np.ndarray
+) -> dict[str, np.ndarray]:
+    """An episode's per-frame scene labels as `Rollout` fields: the scene label per frame, the NC counterfactual
+    chunks per frame, their mask (False where the scene offers no alternative; one per episode) and the (NC, 2)
+    catalogue `rows` of each alternative's target and receiver, repeated per frame."""
+    steps = len(objects)
+    mask = np.array([t is not None for t in alternatives])
+    return {
+        "objects": np.stack(objects),
+        "counterfactuals": np.asarray(counterfactuals, np.float32),
+        "counterfactual_mask": np.broadcast_to(mask, (steps, len(mask))).copy(),
+        "counterfactual_objects": np.broadcast_to(rows, (steps, len(alternatives), 2)).copy(),
+    }
+
+
 def rollout(job: Job) -> Rollout | None:
     """Run the expert once: (episode seed, image size, eval task id or None, action noise, perturbation, scene
     labels, driver, driver share) -> Rollout, or None when the expert failed (the episode is then not written).
@@ -263,17 +279,7 @@ def rollout(job: Job) -> Rollout | None:
     if not success and driver is None:
         return None
     task = env.unwrapped.task
-    labels = {}
-    if scene_labels:
-        mask = np.array([t is not None for t in alternatives])
-        labels = {
-            "objects": np.stack(objects),
-            "counterfactuals": np.asarray(counterfactuals, np.float32),
-            "counterfactual_mask": np.broadcast_to(mask, (len(actions), len(mask))).copy(),
-            "counterfactual_objects": np.broadcast_to(
-                counterfactual_objects(alternatives), (len(actions), len(alternatives), 2)
-            ).copy(),
-        }
+    labels = scene_label_arrays(alternatives, objects, counterfactuals, counterfactual_objects(alternatives)) if scene_labels else {}
     if driver is not None:
         labels.update(executed=np.stack(ran), expert_chunks=np.stack(expert_chunks))
     return Rollout(

@@ -97,7 +97,7 @@ def counterfactual_simpler_objects(alternatives: list[Any]) -> np.ndarray:
 
 def simpler_rollout(job: SimplerJob) -> Any:
     """One SimplerExpert episode -> `cover.data.generate.Rollout`, or None when it failed."""
-    from cover.data.generate import Rollout
+    from cover.data.generate import Rollout, scene_label_arrays
     from cover.sim.simpler.expert import SimplerExpert, imagine_simpler_chunk
     from cover.types import DEFAULT_CHUNK
 
@@ -130,16 +130,8 @@ def simpler_rollout(job: SimplerJob) -> Any:
             break
     if not success:
         return None
-    labels = {}
-    if scene_labels:
-        mask = np.array([t is not None for t in alternatives])
-        labels = {
-            "objects": np.stack(objects),
-            "counterfactuals": np.asarray(counterfactuals, np.float32),
-            "counterfactual_mask": np.broadcast_to(mask, (len(actions), len(mask))).copy(),
-            "counterfactual_objects": np.broadcast_to(
-                counterfactual_simpler_objects(alternatives), (len(actions), len(alternatives), 2)).copy(),
-        }
+    labels = (scene_label_arrays(alternatives, objects, counterfactuals, counterfactual_simpler_objects(alternatives))
+              if scene_labels else {})
     return Rollout(
         np.stack(images), np.stack(states).astype(np.float32), np.stack(actions).astype(np.float32),
         np.stack(keypoints), np.stack(positions), env.task.instruction, env.task.id, **labels,
