@@ -72,7 +72,6 @@ def main() -> None:
 
     from cover.ensemble import load_verifier
     from cover.eval.manifest import load_manifest, state_from_manifest
-    from cover.eval.offline import instruction_following
     from cover.eval.report import ID_TASKS, OOD_TASKS
 
     manifest = load_manifest(args.demo)
@@ -94,14 +93,23 @@ def main() -> None:
         results[vdir] = {}
         for task, (named, swapped) in tasks.items():
             sub = held.subset(np.flatnonzero(templates == named))
-            row = {h: instruction_following(verifier, sub, [named] * len(sub), [swapped] * len(sub), history=h == "history")
-                   for h in ("history", "masked")}
+            row, cells = following_row(verifier, sub, [named] * len(sub), [swapped] * len(sub), 0)
             results[vdir][task] = row
-            cells = " | ".join(f"{100 * r['named']:.1f} / {100 * r['swapped']:.1f} / {100 * r['following']:.1f} %"
-                               for r in row.values())
             print(f"| {vdir} | {task} | {row['history']['windows']} | {cells} |", flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2))
+
+
+def following_row(verifier, sub, named: list[str], swapped: list[str], c: int) -> tuple[dict, str]:
+    """The swap test of counterfactual `c` on windows `sub`, with the history and with it masked, and its table
+    cells (named / swapped / following, each way)."""
+    from cover.eval.offline import instruction_following
+
+    row = {h: instruction_following(verifier, sub, named, swapped, counterfactual=c, history=h == "history")
+           for h in ("history", "masked")}
+    cells = " | ".join(f"{100 * row[h]['named']:.1f} / {100 * row[h]['swapped']:.1f} / "
+                       f"{100 * row[h]['following']:.1f} %" for h in ("history", "masked"))
+    return row, cells
 
 
 def simpler_heldout(args: argparse.Namespace, manifest: dict, held) -> None:
@@ -110,7 +118,6 @@ def simpler_heldout(args: argparse.Namespace, manifest: dict, held) -> None:
     the counterfactual's task (`counterfactual_instructions`, SIMPLER's catalogue), where the scene offers one:
     the OOD scenes' distractors (the green block, the carrot: another object; the towel: another receiver)."""
     from cover.ensemble import load_verifier
-    from cover.eval.offline import instruction_following
     from cover.training.negatives import counterfactual_instructions
 
     if held.counterfactual_objects is None:
@@ -132,11 +139,8 @@ def simpler_heldout(args: argparse.Namespace, manifest: dict, held) -> None:
                     continue
                 sub = held.subset(keep)
                 named, swapped = [template] * len(sub), [said[k][c] for k in keep]
-                row = {h: instruction_following(verifier, sub, named, swapped, counterfactual=c, history=h == "history")
-                       for h in ("history", "masked")}
+                row, cells = following_row(verifier, sub, named, swapped, c)
                 results[vdir][f"{template} / {kind}"] = row
-                cells = " | ".join(f"{100 * row[h]['named']:.1f} / {100 * row[h]['swapped']:.1f} / "
-                                   f"{100 * row[h]['following']:.1f} %" for h in ("history", "masked"))
                 print(f"| {vdir} | {template} | {kind}: {swapped[0]!r} | {row['history']['windows']} | {cells} |",
                       flush=True)
     if args.out:
@@ -168,7 +172,6 @@ def held_out_templates(args: argparse.Namespace) -> None:
     from cover.ensemble import load_verifier
     from cover.eval.demo_config import DemoConfig
     from cover.eval.manifest import load_manifest, state_from_manifest, verifier_windows
-    from cover.eval.offline import instruction_following
     from cover.eval.stages.verifier import split_for_verifier
     from cover.training.negatives import counterfactual_instructions
 
@@ -198,12 +201,9 @@ def held_out_templates(args: argparse.Namespace) -> None:
                 continue
             sub = val.subset(keep)
             named, swapped = [sub.instruction(i) for i in range(len(sub))], [named_all[k][c] for k in keep]
-            row = {h: instruction_following(verifier, sub, named, swapped, counterfactual=c, history=h == "history")
-                   for h in ("history", "masked")}
+            row, cells = following_row(verifier, sub, named, swapped, c)
             row["episodes"] = int(len(np.unique(sub.episode)))
             results[vdir][kind] = row
-            cells = " | ".join(f"{100 * row[h]['named']:.1f} / {100 * row[h]['swapped']:.1f} / "
-                               f"{100 * row[h]['following']:.1f} %" for h in ("history", "masked"))
             print(f"| {vdir} | {kind} | {row['history']['windows']} ({row['episodes']}) | {cells} |", flush=True)
     compare_to_first(results)
     if args.out:
