@@ -325,6 +325,14 @@ class SimplerEnv(gym.Env):
 
         return (np.asarray(world, np.float64) - p) @ quat2mat(q)
 
+    def to_world(self, base: np.ndarray) -> np.ndarray:
+        """(N, 3) robot-base-frame points -> the world frame (the inverse of `to_base`)."""
+        pose = self.base.agent.robot.pose
+        p, q = _np(pose.p).reshape(3), _np(pose.q).reshape(4)
+        from transforms3d.quaternions import quat2mat
+
+        return np.asarray(base, np.float64).reshape(-1, 3) @ quat2mat(q).T + p
+
     def object_pose(self, model: str) -> tuple[np.ndarray, np.ndarray]:
         """(position (3,), wxyz quaternion (4,)) of an object in the world frame."""
         pose = self.base.objs[model].pose
@@ -370,14 +378,7 @@ class SimplerEnv(gym.Env):
 
     def image_keypoints(self, positions: np.ndarray | None = None) -> np.ndarray:
         """(4,) float32 image coordinates in [-1, 1] (x right, y down) of the `object_positions` points."""
-        if positions is None:
-            world = self.world_points()
-        else:
-            from transforms3d.quaternions import quat2mat
-
-            pose = self.base.agent.robot.pose
-            p, q = _np(pose.p).reshape(3), _np(pose.q).reshape(4)
-            world = np.asarray(positions, np.float64).reshape(2, 3) @ quat2mat(q).T + p
+        world = self.world_points() if positions is None else self.to_world(positions)
         return self.project(world).reshape(-1).astype(np.float32)
 
     def project(self, world: np.ndarray) -> np.ndarray:
@@ -398,7 +399,7 @@ class SimplerEnv(gym.Env):
 
         if model == "sink" and "sink" not in self.base.objs:  # the sink is a fixture of the stage, not an object
             p = _np(self.base.sink.pose.p).reshape(3).astype(np.float64)
-            return np.array([p[0], p[1], p[2] + 0.115])
+            return np.array([p[0], p[1], self._sink_top()])
         p, _ = self.object_pose(model)
         if MODELS[model][1] in FIXED_CATEGORIES:
             return np.array([p[0], p[1], self.object_top(model)])
@@ -415,21 +416,13 @@ class SimplerEnv(gym.Env):
         names = list(MODELS)
         present = [i for i, m in enumerate(names) if m in self.task.objects
                    or (m == "sink" and self.task.setting == "sink")]
-        world = np.stack([self.label_point(names[i]) for i in present] + [self._ee_world()])
+        world = np.stack([self.label_point(names[i]) for i in present] + [self.to_world(self.ee_pose()[0])[0]])
         out = np.zeros((len(names) + 1, 6), np.float32)
         rows = present + [len(names)]
         out[rows, 0] = 1.0
         out[rows, 1:3] = self.project(world)
         out[rows, 3:6] = self.to_base(world)
         return out
-
-    def _ee_world(self) -> np.ndarray:
-        """(3,) the end effector's position in the world frame."""
-        from transforms3d.quaternions import quat2mat
-
-        pose = self.base.agent.robot.pose
-        p, q = _np(pose.p).reshape(3), _np(pose.q).reshape(4)
-        return self.ee_pose()[0] @ quat2mat(q).T + p
 
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """(position (3,), wxyz quaternion (4,)) of the end effector in the base frame."""
@@ -475,8 +468,12 @@ class SimplerEnv(gym.Env):
         """Highest point (base frame z, m) of every object (but `exclude`) and fixture (the sink, in its setting)."""
         tops = [self.object_top(m) for m in self.task.objects if m != exclude]
         if self.task.setting == "sink":
-            tops.append(float(_np(self.base.sink.pose.p).reshape(3)[2]) + 0.115)  # SIMPLER's sink box is 11.5 cm high
+            tops.append(self._sink_top())
         return max(tops) - self.base_height
+
+    def _sink_top(self) -> float:
+        """World height of the top of SIMPLER's sink box (11.5 cm above its pose)."""
+        return float(_np(self.base.sink.pose.p).reshape(3)[2]) + 0.115
 
     def gripper_opening(self) -> float:
         q = _np(self.base.agent.robot.get_qpos()).reshape(-1)[-2:].mean()
