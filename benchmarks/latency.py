@@ -7,7 +7,9 @@ on the weights; `--verifier-preset` / `--ensemble` pick another, `--verifier-dir
              + scoring + selection (K·M candidates);
   pipeline   VerifiedPolicy.infer with the context encoded concurrently: total, critical-path verification
              cost (total - policy), and the share of the context encoding hidden behind the policy (overlap).
-Prints medians over repeats and the ratio critical-path verification cost / policy sampling at K×M = 40.
+Prints medians over repeats and the ratio critical-path verification cost / policy sampling at K×M = 40, and
+the action transformer's time with every position in its last layer (training) against the CLS position alone
+(inference: only the CLS output is read).
 
     .venv/bin/python benchmarks/latency.py [--device cuda] [--repeats 10] [--verifier-preset base --ensemble 1]
 """
@@ -144,6 +146,20 @@ def build_verifier(preset: str, members: int, folder: str) -> tuple[torch.nn.Mod
     return VerifierEnsemble(single.backbone, heads, config), name
 
 
+def readout_times(
+    verifier: torch.nn.Module, n: int, device: torch.device, repeats: int, warmup: int, stat
+) -> tuple[float, float]:
+    """(ms, ms) of one head's action transformer over n windows: every position in the last layer (the training
+    path) against the CLS position alone (what inference runs, `VerifierHead.encode_actions`)."""
+    head = verifier.heads[0] if hasattr(verifier, "heads") else verifier.head
+    spec, width = verifier.config.actions, verifier.config.width
+    x = torch.randn(n, 1 + spec.history + spec.chunk, width, device=device)
+    pad = torch.zeros(n, x.shape[1], dtype=torch.bool, device=device)
+    every = timed(lambda: head.action_encoder(x, pad), device, repeats, warmup, stat)
+    cls = timed(lambda: head.action_encoder(x, pad, keep=1), device, repeats, warmup, stat)
+    return every, cls
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cpu")
@@ -219,6 +235,8 @@ def main() -> None:
                 )
             )
 
+        every_ms, cls_ms = readout_times(verifier, 40, device, args.repeats, args.warmup, STATS[args.stat])
+
     print()
     print(
         f"isolated {args.stat}s (ms)                        | pipeline {args.stat}s (ms), context concurrent with policy"
@@ -242,6 +260,10 @@ def main() -> None:
         f"K×M = {k * m}: critical-path verification {med['verify_ms']:.2f} ms / policy sampling "
         f"{med['policy_ms']:.1f} ms = {ratio:.1%} (goal <= 10 %); sequential context+actions would add "
         f"{c + a:.1f} ms = {(c + a) / p:.1%}"
+    )
+    print(
+        f"action transformer at 40 windows: every position in the last layer {every_ms:.2f} ms, the CLS position "
+        f"alone (inference) {cls_ms:.2f} ms = {cls_ms / every_ms:.2f}x"
     )
 
 

@@ -326,3 +326,52 @@ def test_action_encoder_matches_torch_transformer_encoder_from_the_same_seed() -
     reference.train(), ours.train()  # the training path (no fast path), dropout 0
     torch.testing.assert_close(ours(x, src_key_padding_mask=pad), reference(x, src_key_padding_mask=pad),
                                rtol=1e-5, atol=1e-5)  # fmt: skip
+
+
+def test_encoder_keep_computes_the_leading_positions_of_the_full_stack() -> None:
+    """`keep` (the inference readout: the CLS position alone in the last layer) gives the leading rows of
+    nn.TransformerEncoder's output from the same weights, padding included; the other positions never matter."""
+    from cover.verifier import Encoder
+
+    torch.manual_seed(5)
+    layer = torch.nn.TransformerEncoderLayer(
+        32, 4, 128, 0.0, activation="gelu", batch_first=True, norm_first=True
+    )
+    reference = torch.nn.TransformerEncoder(layer, 2, norm=torch.nn.LayerNorm(32), enable_nested_tensor=False)
+    torch.manual_seed(5)
+    ours = Encoder(32, 4, 128, 0.0, layers=2)
+    reference.train(), ours.train()  # dropout 0: the reference's plain path
+    x = torch.randn(6, 9, 32, generator=torch.Generator().manual_seed(2))
+    pad = torch.zeros(6, 9, dtype=torch.bool)
+    pad[2, 5:], pad[4, 1:] = True, True
+    full = reference(x, src_key_padding_mask=pad)
+    for keep in (1, 3):
+        got = ours(x, src_key_padding_mask=pad, keep=keep)
+        assert got.shape == (6, keep, 32)
+        torch.testing.assert_close(got, full[:, :keep], rtol=1e-5, atol=1e-5)
+    one = Encoder(32, 4, 128, 0.0, layers=1).train()
+    torch.testing.assert_close(one(x, pad, keep=1), one(x, pad)[:, :1], rtol=1e-5, atol=1e-5)
+
+
+def test_inference_action_embedding_equals_the_training_path(verifier: Verifier) -> None:
+    """At inference the action encoder's last layer computes the CLS position alone; with dropout 0 the
+    training path (every position) gives the same embeddings, padding and all."""
+    g = torch.Generator().manual_seed(3)
+    spec = verifier.config.actions
+    h, c = (
+        torch.randn(5, spec.history, spec.dim, generator=g),
+        torch.randn(5, spec.chunk, spec.dim, generator=g),
+    )
+    hmask = torch.ones(5, spec.history, dtype=torch.bool)
+    hmask[1, :3] = False
+    head = verifier.head
+    with torch.no_grad():
+        head.eval()
+        fast = verifier.encode_actions(h, c, hmask)
+        head.train()
+        dropouts = [m for m in head.modules() if isinstance(m, torch.nn.Dropout)]
+        assert all(m.p == 0.0 for m in dropouts), "the fixture's verifier must have dropout 0 for this check"
+        full = verifier.encode_actions(h, c, hmask)
+        head.eval()
+    torch.testing.assert_close(fast, full, rtol=1e-5, atol=1e-5)
+    assert not torch.equal(fast[0], fast[1])  # the padded row is a different candidate, not a broadcast

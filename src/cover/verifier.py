@@ -235,9 +235,14 @@ class EncoderLayer(nn.Module):
         self.norm1, self.norm2 = nn.LayerNorm(width), nn.LayerNorm(width)
         self.dropout, self.dropout1, self.dropout2 = nn.Dropout(dropout), nn.Dropout(dropout), nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, pad: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, pad: torch.Tensor | None = None, keep: int | None = None) -> torch.Tensor:
+        """x (B, L, W), pad (B, L) bool True = padding -> (B, L, W); with `keep` only the first `keep` positions
+        are computed (they still attend over all L): (B, keep, W), the same values at a fraction of the cost."""
         h = self.norm1(x)
-        x = x + self.dropout1(self.self_attn(h, h, pad))
+        if keep is None:
+            x = x + self.dropout1(self.self_attn(h, h, pad))
+        else:
+            x = x[:, :keep] + self.dropout1(self.self_attn(h[:, :keep], h, pad))
         return x + self.dropout2(self.linear2(self.dropout(F.gelu(self.linear1(self.norm2(x))))))
 
 
@@ -251,10 +256,15 @@ class Encoder(nn.Module):
         self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(layers))
         self.norm = nn.LayerNorm(width)
 
-    def forward(self, x: torch.Tensor, src_key_padding_mask: torch.Tensor | None = None) -> torch.Tensor:
-        for layer in self.layers:
+    def forward(
+        self, x: torch.Tensor, src_key_padding_mask: torch.Tensor | None = None, keep: int | None = None
+    ) -> torch.Tensor:
+        """x (B, L, W) -> (B, L, W); `keep`: the last layer computes only the first `keep` positions, all a
+        readout of leading tokens needs (a CLS readout: keep = 1) -> (B, keep, W)."""
+        *layers, last = self.layers
+        for layer in layers:
             x = layer(x, src_key_padding_mask)
-        return self.norm(x)
+        return self.norm(last(x, src_key_padding_mask, keep))
 
 
 def checked_stats(
@@ -407,7 +417,11 @@ class VerifierHead(nn.Module):
         x = torch.cat([self.action_cls.expand(x.shape[0], -1, -1), x], dim=1)  # (B, 1+C+T, W)
         # padded steps are keys nobody may attend to, so their values never reach the CLS output
         pad = torch.cat([torch.zeros_like(valid[:, :1]), ~valid], dim=1)
-        x = self.action_encoder(x, src_key_padding_mask=pad)
+        # Only the CLS output is read, so at inference the last layer computes the CLS position alone: the K·M
+        # candidates' critical path (paper §4.5) drops by a third (`benchmarks/latency.py`), values equal up to
+        # float rounding (~1e-7). Training keeps every position: the recorded runs' checkpoints reproduce bit for bit.
+        keep = None if self.training else 1
+        x = self.action_encoder(x, src_key_padding_mask=pad, keep=keep)
         return F.normalize(self.action_out(x[:, 0]), dim=-1)
 
 
