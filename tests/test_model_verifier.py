@@ -305,9 +305,8 @@ def test_attention_matches_torch_multihead_attention_from_the_same_seed() -> Non
     torch.testing.assert_close(ours(q, moved, pad), ours(q, kv, pad))
 
 
-def test_action_encoder_matches_torch_transformer_encoder_from_the_same_seed() -> None:
-    """`Encoder` replaces nn.TransformerEncoder(pre-norm, GELU): same weights and names from one seed, same
-    outputs under a padding mask."""
+def encoder_and_reference() -> tuple[torch.nn.Module, torch.nn.Module]:
+    """(our `Encoder`, nn.TransformerEncoder) of width 32, 4 heads, 2 pre-norm GELU layers, built from one seed."""
     from cover.verifier import Encoder
 
     torch.manual_seed(5)
@@ -317,6 +316,13 @@ def test_action_encoder_matches_torch_transformer_encoder_from_the_same_seed() -
     reference = torch.nn.TransformerEncoder(layer, 2, norm=torch.nn.LayerNorm(32), enable_nested_tensor=False)
     torch.manual_seed(5)
     ours = Encoder(32, 4, 128, 0.0, layers=2)
+    return ours, reference
+
+
+def test_action_encoder_matches_torch_transformer_encoder_from_the_same_seed() -> None:
+    """`Encoder` replaces nn.TransformerEncoder(pre-norm, GELU): same weights and names from one seed, same
+    outputs under a padding mask."""
+    ours, reference = encoder_and_reference()
     ref_state, our_state = reference.state_dict(), ours.state_dict()
     assert sorted(ref_state) == sorted(our_state)
     assert all(torch.equal(ref_state[k], our_state[k]) for k in ref_state)
@@ -333,13 +339,7 @@ def test_encoder_keep_computes_the_leading_positions_of_the_full_stack() -> None
     nn.TransformerEncoder's output from the same weights, padding included; the other positions never matter."""
     from cover.verifier import Encoder
 
-    torch.manual_seed(5)
-    layer = torch.nn.TransformerEncoderLayer(
-        32, 4, 128, 0.0, activation="gelu", batch_first=True, norm_first=True
-    )
-    reference = torch.nn.TransformerEncoder(layer, 2, norm=torch.nn.LayerNorm(32), enable_nested_tensor=False)
-    torch.manual_seed(5)
-    ours = Encoder(32, 4, 128, 0.0, layers=2)
+    ours, reference = encoder_and_reference()
     reference.train(), ours.train()  # dropout 0: the reference's plain path
     x = torch.randn(6, 9, 32, generator=torch.Generator().manual_seed(2))
     pad = torch.zeros(6, 9, dtype=torch.bool)
