@@ -233,6 +233,40 @@ def test_driven_rollouts_execute_the_driver_and_record_the_expert_from_each_stat
         generate_dataset(tmp_path / "d", 1, driver=tmp_path / "driver", driver_share=0.0)
 
 
+def test_the_driver_samples_with_a_fixed_thread_count_whatever_the_caller_has():
+    """Driven episodes diverge from float rounding, which depends on torch's thread count: every driver call runs
+    with `DRIVER_THREADS` (the data workers inherit OMP_NUM_THREADS or the core count) and gives the caller's
+    count back, also when sampling fails."""
+    import torch
+
+    from cover.data.generate import DRIVER_THREADS, _driver_chunk
+
+    seen = []
+
+    class Spy:
+        def __init__(self, fail: bool = False) -> None:
+            self.fail = fail
+
+        def sample_chunks(self, images, states, instructions, generator=None):
+            seen.append(torch.get_num_threads())
+            if self.fail:
+                raise RuntimeError("sampling failed")
+            return torch.zeros(1, 4, 7)
+
+    obs = {"image": np.zeros((8, 8, 3), np.uint8), "state": np.zeros(7, np.float32)}
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert _driver_chunk(Spy(), obs, "put the carrot on the plate", 3).shape == (4, 7)
+        assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError, match="sampling failed"):
+            _driver_chunk(Spy(fail=True), obs, "put the carrot on the plate", 3)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [DRIVER_THREADS, DRIVER_THREADS] and DRIVER_THREADS == 1
+
+
 def test_driven_windows_take_the_history_from_what_ran_and_the_chunk_from_the_expert(tmp_path):
     """A driven LeRobot dataset round trip: windows' histories are the executed actions (right-aligned, masked
     before the start), their chunks the recorded expert chunk of the frame; a hand-made case for the cutting."""

@@ -114,17 +114,27 @@ def _driver(path: str) -> Any:
     return _DRIVERS[path]
 
 
+DRIVER_THREADS = 1  # torch threads of every driver call, whatever the process has (OMP_NUM_THREADS, workers)
+
+
 def _driver_chunk(policy: Any, obs: dict[str, Any], instruction: str, seed: int) -> np.ndarray:
-    """One sampled chunk (T, 7) of the driver policy from the current observation (seeded noise)."""
+    """One sampled chunk (T, 7) of the driver policy from the current observation (seeded noise), computed with
+    `DRIVER_THREADS` torch threads: float rounding depends on the thread count, and a driven rollout amplifies
+    it, so a fixed count is what makes the same seed give the same driven episodes on every run."""
     import torch
 
     gen = torch.Generator().manual_seed(seed)
-    chunk = policy.sample_chunks(
-        torch.from_numpy(np.ascontiguousarray(obs["image"]))[None],
-        torch.from_numpy(np.asarray(obs["state"], dtype=np.float32))[None],
-        [instruction],
-        generator=gen,
-    )
+    threads = torch.get_num_threads()
+    torch.set_num_threads(DRIVER_THREADS)
+    try:
+        chunk = policy.sample_chunks(
+            torch.from_numpy(np.ascontiguousarray(obs["image"]))[None],
+            torch.from_numpy(np.asarray(obs["state"], dtype=np.float32))[None],
+            [instruction],
+            generator=gen,
+        )
+    finally:
+        torch.set_num_threads(threads)
     return chunk[0].numpy().astype(np.float32)
 
 
