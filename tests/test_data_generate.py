@@ -267,6 +267,33 @@ def test_the_driver_samples_with_a_fixed_thread_count_whatever_the_caller_has():
     assert seen == [DRIVER_THREADS, DRIVER_THREADS] and DRIVER_THREADS == 1
 
 
+def test_data_workers_run_one_torch_thread_each(tmp_path, monkeypatch):
+    """With workers > 1 every worker process starts with one torch thread (the initializer), whatever torch's
+    default; two workers with one thread per core each oversubscribe two cores."""
+    import torch
+
+    import cover.data.generate as generate
+
+    made = {}
+
+    class Pool:
+        def __init__(self, workers, **kwargs):
+            made.update(kwargs, workers=workers)
+            raise RuntimeError("stop before rolling")
+
+    monkeypatch.setattr(generate, "ProcessPoolExecutor", Pool)
+    with pytest.raises(RuntimeError, match="stop before rolling"):
+        generate.generate_dataset(tmp_path / "d", 2, workers=2, image_size=32)
+    assert made["workers"] == 2 and made["initializer"] is generate._one_thread_worker
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        made["initializer"]()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_driven_windows_take_the_history_from_what_ran_and_the_chunk_from_the_expert(tmp_path):
     """A driven LeRobot dataset round trip: windows' histories are the executed actions (right-aligned, masked
     before the start), their chunks the recorded expert chunk of the frame; a hand-made case for the cutting."""

@@ -117,6 +117,14 @@ def _driver(path: str) -> Any:
 DRIVER_THREADS = 1  # torch threads of every driver call, whatever the process has (OMP_NUM_THREADS, workers)
 
 
+def _one_thread_worker() -> None:
+    """Data workers are one process per core: one torch thread each (ManiSkill's simulation and a driver policy
+    run torch; with torch's default, one thread per core in every worker, the workers oversubscribe the cores)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def _driver_chunk(policy: Any, obs: dict[str, Any], instruction: str, seed: int) -> np.ndarray:
     """One sampled chunk (T, 7) of the driver policy from the current observation (seeded noise), computed with
     `DRIVER_THREADS` torch threads: float rounding depends on the thread count, and a driven rollout amplifies
@@ -405,7 +413,8 @@ def generate_dataset(
     writer = LeRobotWriter(out, CONTROL_HZ, features, robot_type=robot, split=split, overwrite=overwrite)
     # not multiprocessing.Pool: its terminate() kills workers that may be midway through sending an episode back,
     # and its result thread then waits forever for the rest of that message (the demo hung there)
-    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) if workers > 1 else None
+    pool = (ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_one_thread_worker)
+            if workers > 1 else None)
     try:
         if suite == "simpler":
             from cover.sim.simpler.data import simpler_jobs, simpler_rollout
