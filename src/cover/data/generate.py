@@ -131,18 +131,16 @@ def _driver_chunk(policy: Any, obs: dict[str, Any], instruction: str, seed: int)
     it, so a fixed count is what makes the same seed give the same driven episodes on every run."""
     import torch
 
+    from cover.threads import torch_threads
+
     gen = torch.Generator().manual_seed(seed)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(DRIVER_THREADS)
-    try:
+    with torch_threads(DRIVER_THREADS):
         chunk = policy.sample_chunks(
             torch.from_numpy(np.ascontiguousarray(obs["image"]))[None],
             torch.from_numpy(np.asarray(obs["state"], dtype=np.float32))[None],
             [instruction],
             generator=gen,
         )
-    finally:
-        torch.set_num_threads(threads)
     return chunk[0].numpy().astype(np.float32)
 
 

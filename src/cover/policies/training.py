@@ -37,6 +37,7 @@ from cover.policies.flow import (
     pad_tokens,
     to_pixels,
 )
+from cover.threads import torch_threads
 
 logger = logging.getLogger(__name__)
 
@@ -368,14 +369,9 @@ def train_policy(
         raise ValueError("cannot train a policy on an empty WindowDataset")
     if data.states.ndim != 2:
         raise ValueError(f"WindowDataset.states must be (N, S), got {data.states.shape}")
-    threads = torch.get_num_threads()
-    if cfg.num_threads > 0:
-        # on a shared CPU, fewer intra-op threads than cores avoids oversubscription stalls
-        torch.set_num_threads(cfg.num_threads)
-    try:
+    # on a shared CPU, fewer intra-op threads than cores avoids oversubscription stalls (0 = the caller's count)
+    with torch_threads(cfg.num_threads):
         return _train(cfg, data, Path(out_dir), rephrase_bank, text_encoder, progress)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _train(

@@ -25,6 +25,7 @@ from typing import Any
 from cover.eval.demo_config import DemoConfig
 from cover.eval.manifest import DemoState, policy_windows, save_manifest
 from cover.eval.progress import Hooks, ticker
+from cover.threads import torch_threads
 from cover.types import DEFAULT_CHUNK, DEFAULT_HISTORY
 
 DAGGER_SEED = 30_000  # DAgger round r generates its episodes with seed + DAGGER_SEED + r
@@ -165,12 +166,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     dagger = None
     if cfg.policy_dagger_rounds:
         # a driver trains alone: on the cores the two policies share later (a fixed count, so fixed weights)
-        threads = torch.get_num_threads()
-        torch.set_num_threads(threads * max(1, cfg.policy_workers))
-        try:
+        with torch_threads(torch.get_num_threads() * max(1, cfg.policy_workers)):
             dagger = _dagger(cfg, state, hooks, train_config(cfg, torch.get_num_threads()))
-        finally:
-            torch.set_num_threads(threads)
         train = policy_windows(state)
         train_paths.append(dagger["file"])  # each process joins the two files: no third copy on disk
         dagger["policy_data"] = train_paths

@@ -11,6 +11,7 @@ import numpy as np
 from cover.eval.demo_config import DemoConfig
 from cover.eval.manifest import DemoState, save_manifest
 from cover.eval.progress import Hooks
+from cover.threads import torch_threads
 
 
 def verifier_train_config(cfg: DemoConfig, **overrides: Any) -> Any:
@@ -161,9 +162,8 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         tcfg = with_state(tcfg, train)
     import torch
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.verifier_threads or threads)  # the only job running: fixed, recorded count
-    try:
+    with torch_threads(cfg.verifier_threads):  # the only job running: fixed, recorded count (0 = the demo's)
+        threads = torch.get_num_threads()
         samples = policy_samples_for(cfg, state, train, hooks)
         train, samples, visited = with_visited(cfg, state, train, val, samples, hooks)
         folder = state.out / "verifier"
@@ -171,8 +171,6 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         result = train_verifier(
             tcfg, train, val, state.bank, folder, on_step=lambda info: advance(1), policy_samples=samples
         )
-    finally:
-        torch.set_num_threads(threads)
     state.manifest["verifier"] = {
         "dir": result.verifier_dir,
         "training": result.to_dict(),
@@ -188,7 +186,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "dagger_windows": int(state.dagger.template_mask(state.train.tasks).sum()) if cfg.verifier_dagger else 0,
         "train_windows": len(train),
         "val_windows": len(val),
-        "threads": cfg.verifier_threads or threads,
+        "threads": threads,
         **({"visited": visited} if visited else {}),
     }
     save_manifest(state)
