@@ -13,10 +13,12 @@ sampling time that scales with the number of candidates is arithmetic no batchin
     .venv/bin/python benchmarks/closed_loop_lockstep.py --episodes 5 --repeats 2
     .venv/bin/python benchmarks/closed_loop_lockstep.py --flow-steps 0 5 3  # also fewer Euler steps (0 = own)
     .venv/bin/python benchmarks/closed_loop_lockstep.py --flow-steps 0 5 --precision fp32 bf16  # and bf16 sampling
+    .venv/bin/python benchmarks/closed_loop_lockstep.py --camera every chunk  # rendering every step vs chunk ends
 
-With several settings (`--flow-steps` x `--precision`) each row is also compared with the first setting's
-one-by-one rate (today's loop): fewer flow steps and bf16 are cheaper samples, and `cover eval closed-loop
---flow-steps N --bf16` measures what they cost in success. In fp32 a lockstep batch can round differently from
+With several settings (`--flow-steps` x `--precision` x `--camera`) each row is also compared with the first setting's
+one-by-one rate (with `--camera every chunk`, the loop before the camera switch): fewer flow steps and bf16 are
+cheaper samples, and `cover eval closed-loop --flow-steps N --bf16` measures what they cost in success; the
+camera at chunk ends only skips frames no decision reads, so it costs nothing. In fp32 a lockstep batch can round differently from
 one episode's (the last lines print by how much, per setting), so "episodes differing" counts how often that
 changed an outcome.
 """
@@ -84,17 +86,33 @@ class _InMemoryAgents:
         return VerifiedPolicy(self.policy, self.verifier if mode != "base" else None, cfg, rephrase_source=source)
 
 
+class _EveryFrame:
+    """An env behind an object without `observe_images`: the harness cannot turn its camera off inside a chunk,
+    so it renders every step, as the loop did before `cover.eval.closed_loop.image_switch`."""
+
+    def __init__(self, env: Any) -> None:
+        self.inner = env
+
+    def reset(self, **kwargs: Any) -> Any:
+        return self.inner.reset(**kwargs)
+
+    def step(self, action: Any) -> Any:
+        return self.inner.step(action)
+
+
 class _BuiltEnvs:
-    """Environments made before the clock starts (a worker keeps its environments across a task's cells)."""
+    """Environments made before the clock starts (a worker keeps its environments across a task's cells).
+    `every_frame`: hand them out behind `_EveryFrame`."""
 
     def __init__(self, task: str, n: int) -> None:
         self.envs = [SimEnvFactory().make(task) for _ in range(n)]
         self.next = 0
+        self.every_frame = False
 
     def make(self, task: str) -> Any:
         env = self.envs[self.next % len(self.envs)]
         self.next += 1
-        return env
+        return _EveryFrame(env) if self.every_frame else env
 
 
 class _SamplingTimer:
@@ -180,6 +198,9 @@ def main() -> None:
                     help="Euler steps the policy samples with, one pass per value (0 = the checkpoint's own)")
     ap.add_argument("--precision", nargs="+", choices=["fp32", "bf16"], default=["fp32"],
                     help="sampling precision, one pass per value and flow-step setting (bf16: FlowPolicy.sampling_bf16)")
+    ap.add_argument("--camera", nargs="+", choices=["every", "chunk"], default=["chunk"],
+                    help="render every step ('every', the loop before the camera switch) or only each chunk's last "
+                         "step ('chunk', the harness's default), one pass per value")
     args = ap.parse_args()
     torch.set_num_threads(1)
     policy, verifier, what = _models()
@@ -191,7 +212,8 @@ def main() -> None:
     envs = _BuiltEnvs(args.task, args.episodes)
     seq_decision_s: dict[str, float] = {}
     own_steps = policy.config.num_steps
-    settings = [(steps, precision) for precision in args.precision for steps in args.flow_steps]
+    settings = [(steps, precision, camera) for camera in args.camera for precision in args.precision
+                for steps in args.flow_steps]
     # (row, setting index, lockstep) -> per-repeat rollouts/s, decisions/s, sampling share; outcomes per episode
     rates: dict[tuple[str, int, bool], list[float]] = {}
     decisions: dict[tuple[str, int, bool], list[float]] = {}
@@ -202,15 +224,16 @@ def main() -> None:
         # alike and each repeat's ratios compare runs made minutes apart at most
         for r in range(args.repeats):
             for row in args.rows:
-                for i, (steps, precision) in enumerate(settings):
+                for i, (steps, precision, camera) in enumerate(settings):
                     policy.config = policy.config.replace(num_steps=steps or own_steps)
                     policy.sampling_bf16 = precision == "bf16"
+                    envs.every_frame = camera == "every"
                     seen = {}
                     for lockstep in (False, True):
                         cfg = ClosedLoopConfig(rows=(row,), tasks=(args.task,), episodes=args.episodes, seeds=(0,),
                                                workers=0, videos_per_cell=0, max_chunks=args.max_chunks,
                                                lockstep=lockstep)
-                        out = Path(tmp) / f"{row}-{r}-{lockstep}-{steps}-{precision}"
+                        out = Path(tmp) / f"{row}-{r}-{lockstep}-{steps}-{precision}-{camera}"
                         envs.next = 0
                         sampling.reset()
                         t0 = time.perf_counter()
@@ -225,9 +248,10 @@ def main() -> None:
                     mismatched[(row, i)] = mismatched.get((row, i), 0) + sum(
                         a != b for a, b in zip(seen[False], seen[True])
                     )
-    for i, (steps, precision) in enumerate(settings):
+    envs.every_frame = False
+    for i, (steps, precision, camera) in enumerate(settings):
         print(f"-- {steps or own_steps} flow steps" + (" (the checkpoint's own)" if not steps else "")
-              + f", {precision} sampling")
+              + f", {precision} sampling, camera {'every step' if camera == 'every' else 'at chunk ends'}")
         for row in args.rows:
             seq, lock = statistics.median(rates[(row, i, False)]), statistics.median(rates[(row, i, True)])
             if i == 0:
@@ -252,7 +276,7 @@ def main() -> None:
           f"({gflop / sec_1:.1f} GFLOP/s); {args.episodes} episodes' {rows * args.episodes} candidates in one call: "
           f"{1e3 * sec_n:.1f} ms = {1e3 * sec_n / args.episodes:.1f} ms per episode "
           f"({sec_1 * args.episodes / sec_n:.2f}x)")
-    for steps, precision in settings:
+    for steps, precision in dict.fromkeys((steps, precision) for steps, precision, _ in settings):
         policy.config = policy.config.replace(num_steps=steps or own_steps)
         policy.sampling_bf16 = precision == "bf16"
         print(f"lockstep vs one-by-one chunks, {steps or own_steps} flow steps, {precision}: max |difference| "

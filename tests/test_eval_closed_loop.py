@@ -601,3 +601,68 @@ def test_pair_runs_pairs_two_runs_over_their_shared_layouts(tmp_path, capsys):
     assert json.loads((tmp_path / "pair.json").read_text())["shared"] == {id_task: 4, ood_task: 2}
     with pytest.raises(SystemExit, match="no episodes.jsonl"):
         pair(["--a", str(tmp_path), "--b", str(tmp_path / "b")])
+
+
+class _SeeingAgent(_ScriptAgent):
+    """The scripted expert that also keeps every image it is handed."""
+
+    def __init__(self, env, task):
+        super().__init__(env, task)
+        self.seen: list[np.ndarray] = []
+
+    def infer(self, obs):
+        self.seen.append(np.array(obs["observation/image"]))
+        return super().infer(obs)
+
+
+class _NoSwitch:
+    """The same env behind an object without `observe_images`: the harness cannot turn its camera off."""
+
+    def __init__(self, env):
+        self.inner = env
+
+    def reset(self, **kw):
+        return self.inner.reset(**kw)
+
+    def step(self, action):
+        return self.inner.step(action)
+
+
+def test_inside_a_chunk_the_camera_is_off_and_the_rollout_and_decisions_are_unchanged(monkeypatch):
+    """The harness renders one frame per chunk (the one the next decision reads) instead of one per step. An env
+    it cannot switch renders every step; both give the same steps, success and the same images at every
+    decision; the env's camera is back on afterwards; a recorded episode keeps every frame."""
+    from cover.eval.closed_loop import image_switch, run_episodes
+    from cover.sim.env import TabletopEnv
+    from cover.sim.tasks import get_task
+
+    renders = {"n": 0}
+    real = TabletopEnv._render_image
+
+    def counting(self):
+        renders["n"] += 1
+        return real(self)
+
+    monkeypatch.setattr(TabletopEnv, "_render_image", counting)
+    task = get_task("carrot_on_plate")
+    runs = {}
+    for name in ("switched", "plain", "recorded"):
+        env = TabletopEnv("carrot_on_plate", image_size=32)
+        agent = _SeeingAgent(env, task)
+        renders["n"] = 0
+        try:
+            target = _NoSwitch(env) if name == "plain" else env
+            (r,) = run_episodes([agent], [target], task.instruction, [3], max_chunks=6,
+                                keep_frames=[name == "recorded"])
+            assert env.observe_images and image_switch(env) is env
+        finally:
+            env.close()
+        runs[name] = (r, agent.seen, renders["n"])
+    (a, seen_a, n_a), (b, seen_b, n_b), (c, _, n_c) = runs["switched"], runs["plain"], runs["recorded"]
+    assert (a.success, a.steps, a.decisions) == (b.success, b.steps, b.decisions) == (c.success, c.steps, c.decisions)
+    assert a.success and a.decisions == 5 and a.steps == 18  # the expert succeeds on the 5th chunk's 2nd step
+    assert len(seen_a) == len(seen_b) == 5 and all(np.array_equal(x, y) for x, y in zip(seen_a, seen_b))
+    assert all(x.std() > 5 for x in seen_a)  # every decision saw a rendered frame
+    assert n_b == n_c == 1 + 18  # reset + every step
+    assert n_a == 1 + 4  # reset + the last step of each of the 4 chunks a decision followed
+    assert len(c.frames) == 19 and all(f.std() > 5 for f in c.frames)

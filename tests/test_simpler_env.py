@@ -78,6 +78,36 @@ def test_scripted_expert_succeeds_on_a_fixed_episode(env):
     assert env.success
 
 
+def test_steps_with_the_camera_off_give_the_same_states_success_and_next_frame(env):
+    """`observe_images = False` (the closed loop's steps inside a chunk) skips ManiSkill's camera pass: the image is
+    blank, while the states, the success, the step count and the first frame rendered afterwards are those of the
+    same episode stepped with the camera on."""
+    from cover.sim.simpler.expert import SimplerExpert
+
+    runs = []
+    for camera_inside in (True, False):
+        env.reset(seed=5)
+        expert, states, successes, frames = SimplerExpert(), [], [], []
+        try:
+            for t in range(24):
+                env.observe_images = camera_inside or t % 4 == 3
+                obs, _, _, _, info = env.step(expert.act(env))
+                states.append(obs["state"])
+                successes.append(info["success"])
+                if t % 4 == 3:
+                    frames.append(obs["image"])
+                elif not camera_inside:
+                    assert not obs["image"].any()
+        finally:
+            env.observe_images = True
+        runs.append((np.stack(states), successes, np.stack(frames), env.elapsed_steps))
+    (s_on, ok_on, f_on, n_on), (s_off, ok_off, f_off, n_off) = runs
+    np.testing.assert_array_equal(s_on, s_off)
+    assert ok_on == ok_off and n_on == n_off == 24
+    np.testing.assert_array_equal(f_on, f_off)
+    assert f_on.std() > 10
+
+
 def test_expert_closes_the_gripper_before_lifting_a_spoon_on_the_table(asset_root):
     """Spoon config 13: the descent stops with the fingertips on the table while the controller's target runs on
     below it; pressing there jammed the fingers open through the close, and the lift then pinched only the spoon's

@@ -248,6 +248,17 @@ def reference_chunk(env: Any, steps: int) -> np.ndarray:
     return expert_chunk(env.unwrapped, steps)
 
 
+def image_switch(env: Any) -> Any | None:
+    """The env (or the env a gymnasium wrapper holds) with an `observe_images` flag, or None where it has none.
+
+    The closed loop reads an observation's image only at a chunk boundary, so inside a chunk it turns the camera
+    off: the physics, states and successes are the same, and a 4-step chunk renders one frame instead of four."""
+    for e in (env, getattr(env, "unwrapped", None)):
+        if e is not None and hasattr(e, "observe_images"):
+            return e
+    return None
+
+
 def run_episodes(
     agents: Sequence[Agent],
     envs: Sequence[Any],
@@ -290,16 +301,24 @@ def run_episodes(
             if chunk.get("k") is not None:
                 r.rephrases.append(int(chunk["k"]))
             done = False
-            for action in np.asarray(chunk[ACTIONS_KEY]):
-                obs[i], _, terminated, truncated, info = envs[i].step(action)
-                r.steps += 1
-                r.observe(info)
-                if record[i]:
-                    r.frames.append(obs[i]["image"])
-                r.success = r.success or bool(info.get("success", False))
-                if terminated or truncated or r.success:
-                    done = True
-                    break
+            actions = np.asarray(chunk[ACTIONS_KEY])
+            switch = None if record[i] else image_switch(envs[i])
+            try:
+                for j, action in enumerate(actions):
+                    if switch is not None:  # only the chunk's last observation is read (by the next decision)
+                        switch.observe_images = j == len(actions) - 1
+                    obs[i], _, terminated, truncated, info = envs[i].step(action)
+                    r.steps += 1
+                    r.observe(info)
+                    if record[i]:
+                        r.frames.append(obs[i]["image"])
+                    r.success = r.success or bool(info.get("success", False))
+                    if terminated or truncated or r.success:
+                        done = True
+                        break
+            finally:
+                if switch is not None:
+                    switch.observe_images = True
             if not (done or (max_chunks and r.decisions >= max_chunks)):
                 still.append(i)
         running = still

@@ -186,6 +186,9 @@ class TabletopEnv(gym.Env):
         self._steps = 0
         self._success = False
         self._closed_near: str | None = None
+        # False: observations carry no camera image (all zeros) until it is set back; the closed loop turns it
+        # off for the steps inside a chunk, whose images no decision reads (`cover.eval.closed_loop.image_switch`)
+        self.observe_images = True
 
     # ---- gymnasium API ----
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -417,7 +420,8 @@ class TabletopEnv(gym.Env):
 
     def _observation(self) -> dict[str, np.ndarray]:
         s = self.config.image_size
-        image = self._render_image() if self.config.render_observations else np.zeros((s, s, 3), np.uint8)
+        render = self.config.render_observations and self.observe_images
+        image = self._render_image() if render else np.zeros((s, s, 3), np.uint8)
         state = np.concatenate([self.ee_pos, self.ee_rpy, [self.opening]]).astype(np.float32)
         return {"image": image, "state": state}
 

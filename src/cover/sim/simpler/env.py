@@ -193,6 +193,9 @@ class SimplerEnv(gym.Env):
         self._frame: np.ndarray | None = None
         self._commanded_open = True  # the last gripper command (episodes start open)
         self._closed_near: str | None = None
+        # False: steps skip ManiSkill's camera pass and observations carry no image (all zeros) until it is set
+        # back; the closed loop turns it off inside a chunk (`cover.eval.closed_loop.image_switch`)
+        self.observe_images = True
         self._grasped_at_restore: dict[str, bool] | None = None  # contact-derived grasps a `restore` carries over
         self.episode_id = 0
 
@@ -250,7 +253,12 @@ class SimplerEnv(gym.Env):
         self._closed_near = self.nearest_movable() if self._commanded_open and not opening else None
         self._commanded_open = bool(opening)
         self._grasped_at_restore = None
-        obs, _, _, _, info = self.ms.step(ms_action)
+        if self.observe_images:
+            obs, _, _, _, info = self.ms.step(ms_action)
+        else:  # ManiSkill's step without its observation and reward: the same action, step count and evaluation
+            self.base._step_action(ms_action)
+            self.base._elapsed_steps += 1
+            obs, info = None, self.base.get_info()
         self._steps += 1
         self._success = bool(_np(info["success"]).reshape(-1)[0])
         terminated = self._success and cfg.terminate_on_success
@@ -517,9 +525,9 @@ class SimplerEnv(gym.Env):
         gripper = 1.0 if a[6] >= GRIPPER_OPEN_FROM else -1.0
         return np.concatenate([dpos, _rpy_to_axangle(drot), [gripper]]).astype(np.float32)
 
-    def _observation(self, obs: dict[str, Any]) -> dict[str, np.ndarray]:
+    def _observation(self, obs: dict[str, Any] | None) -> dict[str, np.ndarray]:
         s = self.config.image_size
-        if self.config.render_observations:
+        if self.config.render_observations and obs is not None:
             frame = _np(obs["sensor_data"][CAMERA]["rgb"])[0].astype(np.uint8)
             from PIL import Image
 
