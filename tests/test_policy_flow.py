@@ -9,6 +9,7 @@ import zlib
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from cover.data.windows import ActionStats, WindowDataset
 from cover.policies.base import ChunkPolicy
@@ -19,6 +20,7 @@ from cover.policies.flow import (
     PolicyConfig,
     contiguous_group,
     flow_interpolate,
+    timestep_embedding,
 )
 
 TASKS = ["put the red block on the left", "put the blue block on the right"]
@@ -215,6 +217,32 @@ def test_shared_context_velocity_equals_the_expanded_context() -> None:
             reference = net.velocity(x, tau, expanded)
             torch.testing.assert_close(net.velocity(x, tau, ctx, index), reference, atol=1e-5, rtol=1e-5)
             assert reference.abs().mean() > 1e-2  # the velocity depends on the context at all
+
+
+def test_broadcast_modulation_is_bit_identical_to_gathering_it_per_row() -> None:
+    """Sampling broadcasts each context's adaLN modulation over its run of candidate rows. Against a reference
+    that gathers it to every row first (the blocks' per-row path, reached with an index that is not the
+    kv index object, and the final layer's gather written out here), the velocity is equal bit for bit."""
+    policy = make_policy()
+    _train_a_little(policy)
+    net = policy.net.eval()
+    images, states = _obs(4, seed=3)
+    tokens, mask = policy.text.batch([TASKS[0], TASKS[1], TASKS[1], TASKS[0]], "cpu")
+    with torch.no_grad():
+        ctx = net.encode_context(images.permute(0, 3, 1, 2).float() / 127.5 - 1, states, tokens, mask)
+        x = torch.randn(20, 4, 7, generator=torch.Generator().manual_seed(4))
+        index = torch.arange(4).repeat_interleave(5)
+        tau = torch.full((20,), 0.4)
+        got = net.velocity(x, tau, ctx, index)
+
+        cond = ctx.cond + net.time_mlp(timestep_embedding(tau[:1], net.config.width))
+        h = net.action_in(x) + net.chunk_pos
+        for block, (k, v) in zip(net.blocks, ctx.kv):
+            h = block(h, cond, k, v, cond_index=index, kv_index=index.clone(), group=5)  # per-row modulation
+        scale, shift = net.final_mod(F.silu(cond))[index][:, None, :].chunk(2, dim=-1)
+        reference = net.action_out(net.final_norm(h) * (1 + scale) + shift)
+    assert torch.equal(got, reference)
+    assert reference.abs().mean() > 1e-2
 
 
 def test_contiguous_group_recognises_only_equal_contiguous_runs() -> None:

@@ -323,13 +323,20 @@ class ExpertBlock(nn.Module):
         `group` per context — and cross-attention then runs per context over all its rows' queries, without
         copying keys and values per row. All three leave the result unchanged."""
         mods = self.modulation(F.silu(cond))
-        if cond_index is not None:
-            mods = mods[cond_index]
-        mods = mods[:, None, :].chunk(9, dim=-1)
-        h = self.norm1(x) * (1 + mods[0]) + mods[1]
+        if group and cond_index is not None and cond_index is kv_index:
+            # rows in runs of `group` per context: broadcast each context's modulation over its run, on views
+            # (Bc, G, T, D) of the rows; the same products and sums as gathering it per row, without the copy
+            mods = mods[:, None, None, :].chunk(9, dim=-1)
+            runs, rows = (lambda t: t.view(-1, group, *t.shape[1:])), (lambda t: t.view(-1, *t.shape[2:]))
+        else:
+            if cond_index is not None:
+                mods = mods[cond_index]
+            mods = mods[:, None, :].chunk(9, dim=-1)
+            runs = rows = _same
+        h = rows(runs(self.norm1(x)) * (1 + mods[0]) + mods[1])
         q, kk, vv = (self._split(t) for t in self.qkv(h).chunk(3, dim=-1))
-        x = x + mods[2] * self.proj(self._merge(F.scaled_dot_product_attention(q, kk, vv)))
-        h = self.norm2(x) * (1 + mods[3]) + mods[4]
+        x = x + rows(mods[2] * runs(self.proj(self._merge(F.scaled_dot_product_attention(q, kk, vv)))))
+        h = rows(runs(self.norm2(x)) * (1 + mods[3]) + mods[4])
         q = self._split(self.cross_q(h))  # (N, H, T, dh)
         if group:
             n, heads, t, dh = q.shape
@@ -340,9 +347,13 @@ class ExpertBlock(nn.Module):
             if kv_index is not None:
                 k, v = k[kv_index], v[kv_index]
             attn = F.scaled_dot_product_attention(q, k, v)
-        x = x + mods[5] * self.cross_proj(self._merge(attn))
-        h = self.norm3(x) * (1 + mods[6]) + mods[7]
-        return x + mods[8] * self.mlp(h)
+        x = x + rows(mods[5] * runs(self.cross_proj(self._merge(attn))))
+        h = rows(runs(self.norm3(x)) * (1 + mods[6]) + mods[7])
+        return x + rows(mods[8] * runs(self.mlp(h)))
+
+
+def _same(t: torch.Tensor) -> torch.Tensor:
+    return t
 
 
 def contiguous_group(index: torch.Tensor, rows: int) -> int:
@@ -507,6 +518,10 @@ class FlowNet(nn.Module):
         for block, (k, v) in zip(self.blocks, kv):
             h = block(h, cond, k, v, cond_index=cond_index, kv_index=kv_index, group=group)
         final = self.final_mod(F.silu(cond))
+        if group and cond_index is not None:  # broadcast over each context's run of rows, as in ExpertBlock
+            scale, shift = final[:, None, None, :].chunk(2, dim=-1)
+            out = self.final_norm(h).view(-1, group, *h.shape[1:]) * (1 + scale) + shift
+            return self.action_out(out.view(h.shape))
         if cond_index is not None:
             final = final[cond_index]
         scale, shift = final[:, None, :].chunk(2, dim=-1)
