@@ -2,8 +2,9 @@
 
 Measures, per task:
   * env steps/s with the observation rendered at the policy's resolution (128 px from a 160 × 120 camera frame,
-    the real background overlay), driven by the scripted expert; medians over repeats (`render_observations=False`
-    only skips the resize: ManiSkill renders the camera either way, so no "blind" rate is reported);
+    the real background overlay), driven by the scripted expert: the camera on every step, the camera on only at
+    the end of each 4-step chunk (the closed loop's `observe_images` switch), and never (blind steps, as the
+    expert statistics run); medians over repeats, the three interleaved within each repeat;
   * scripted-expert success over all of SIMPLER's episode configurations (goal >= 90 % each), in order, in one
     process.
 
@@ -29,30 +30,38 @@ TASKS = ("simpler/carrot_on_plate", "simpler/spoon_on_towel", "simpler/stack_gre
          "simpler/eggplant_in_basket")
 
 
-def steps_per_s(task: str, config, steps: int, repeats: int) -> float:
-    """Median env steps/s over `repeats` runs of `steps` expert-driven steps (resets not timed)."""
+CAMERA_EVERY = {"every step": 1, "chunk ends": 4, "blind": 0}  # the camera is on at every n-th step (0: never)
+
+
+def steps_per_s(task: str, config, steps: int, repeats: int) -> dict[str, float]:
+    """Median env steps/s per `CAMERA_EVERY` mode over `repeats` runs of `steps` expert-driven steps each (resets
+    not timed), the modes interleaved inside each repeat on the same episodes."""
     from cover.sim.simpler.env import SimplerEnv
     from cover.sim.simpler.expert import SimplerExpert
 
     env = SimplerEnv(task, config)
     try:
-        rates = []
+        rates: dict[str, list[float]] = {mode: [] for mode in CAMERA_EVERY}
         for r in range(repeats):
-            expert, episode = SimplerExpert(), r * 1000
-            env.reset(seed=episode, options={"episode_id": episode})
-            elapsed, done = 0.0, 0
-            while done < steps:
-                action = expert.act(env)
-                t0 = time.perf_counter()
-                _, _, terminated, truncated, _ = env.step(action)
-                elapsed += time.perf_counter() - t0
-                done += 1
-                if terminated or truncated:
-                    episode += 1
-                    env.reset(seed=episode, options={"episode_id": episode})
-                    expert.reset()
-            rates.append(steps / elapsed)
-        return statistics.median(rates)
+            for mode, every in CAMERA_EVERY.items():
+                expert, episode = SimplerExpert(), r * 1000
+                env.reset(seed=episode, options={"episode_id": episode})
+                elapsed, done = 0.0, 0
+                while done < steps:
+                    action = expert.act(env)
+                    env.observe_images = every > 0 and done % every == every - 1
+                    t0 = time.perf_counter()
+                    _, _, terminated, truncated, _ = env.step(action)
+                    elapsed += time.perf_counter() - t0
+                    done += 1
+                    if terminated or truncated:
+                        episode += 1
+                        env.observe_images = True
+                        env.reset(seed=episode, options={"episode_id": episode})
+                        expert.reset()
+                env.observe_images = True
+                rates[mode].append(steps / elapsed)
+        return {mode: statistics.median(v) for mode, v in rates.items()}
     finally:
         env.close()
 
@@ -86,12 +95,14 @@ def main() -> None:
         }
         rows.append(row)
         print(row, flush=True)
-    print(f"\n| task | steps/s rendered at {args.image_size} px | expert success (all configs) "
-          "| vs goal 90 % | failed configs | expert wall s |")
-    print("|---|---|---|---|---|---|")
+    print(f"\n| task | steps/s, camera every step at {args.image_size} px | at chunk ends (×) | blind (×) "
+          "| expert success (all configs) | vs goal 90 % | failed configs | expert wall s |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['task']} | {r['rendered']:.1f} | {r['success']} ({100 * r['rate']:.1f} %) "
-              f"| {r['rate'] / 0.9:.2f}× | {r['failed']} | {r['expert_s']:.0f} |")
+        every, ends, blind = (r["rendered"][m] for m in CAMERA_EVERY)
+        print(f"| {r['task']} | {every:.1f} | {ends:.1f} ({ends / every:.2f}×) | {blind:.1f} ({blind / every:.2f}×) "
+              f"| {r['success']} ({100 * r['rate']:.1f} %) | {r['rate'] / 0.9:.2f}× | {r['failed']} "
+              f"| {r['expert_s']:.0f} |")
 
 
 if __name__ == "__main__":

@@ -253,7 +253,7 @@ class SimplerEnv(gym.Env):
         self._closed_near = self.nearest_movable() if self._commanded_open and not opening else None
         self._commanded_open = bool(opening)
         self._grasped_at_restore = None
-        if self.observe_images:
+        if self.observe_images and cfg.render_observations:
             obs, _, _, _, info = self.ms.step(ms_action)
         else:  # ManiSkill's step without its observation and reward: the same action, step count and evaluation
             self.base._step_action(ms_action)
