@@ -196,16 +196,22 @@ def test_several_observations_in_one_call_match_single_calls(layout: str) -> Non
         torch.testing.assert_close(out[i], single[0], atol=1e-5, rtol=1e-5)
 
 
-def test_shared_context_velocity_equals_the_expanded_context() -> None:
-    """velocity(x, τ, context, index) against a naive reference that first copies the context to every row:
-    grouped rows with one τ (sampling), with a τ per row (training), and an ungrouped index."""
+def _trained_net_and_contexts(texts: list[str], seed: int) -> tuple[torch.nn.Module, Context]:
+    """An eval-mode net with non-zero outputs and its contexts of len(texts) random observations."""
     policy = make_policy()
     _train_a_little(policy)
     net = policy.net.eval()
-    images, states = _obs(4, seed=2)
-    tokens, mask = policy.text.batch([TASKS[0], TASKS[1], TASKS[0], TASKS[1]], "cpu")
+    images, states = _obs(len(texts), seed=seed)
+    tokens, mask = policy.text.batch(texts, "cpu")
     with torch.no_grad():
-        ctx = net.encode_context(images.permute(0, 3, 1, 2).float() / 127.5 - 1, states, tokens, mask)
+        return net, net.encode_context(images.permute(0, 3, 1, 2).float() / 127.5 - 1, states, tokens, mask)
+
+
+def test_shared_context_velocity_equals_the_expanded_context() -> None:
+    """velocity(x, τ, context, index) against a naive reference that first copies the context to every row:
+    grouped rows with one τ (sampling), with a τ per row (training), and an ungrouped index."""
+    net, ctx = _trained_net_and_contexts([TASKS[0], TASKS[1], TASKS[0], TASKS[1]], seed=2)
+    with torch.no_grad():
         x = torch.randn(12, 4, 7, generator=torch.Generator().manual_seed(1))
         grouped = torch.arange(4).repeat_interleave(3)
         for index, tau in (
@@ -223,13 +229,8 @@ def test_broadcast_modulation_is_bit_identical_to_gathering_it_per_row() -> None
     """Sampling broadcasts each context's adaLN modulation over its run of candidate rows. Against a reference
     that gathers it to every row first (the blocks' per-row path, reached with an index that is not the
     kv index object, and the final layer's gather written out here), the velocity is equal bit for bit."""
-    policy = make_policy()
-    _train_a_little(policy)
-    net = policy.net.eval()
-    images, states = _obs(4, seed=3)
-    tokens, mask = policy.text.batch([TASKS[0], TASKS[1], TASKS[1], TASKS[0]], "cpu")
+    net, ctx = _trained_net_and_contexts([TASKS[0], TASKS[1], TASKS[1], TASKS[0]], seed=3)
     with torch.no_grad():
-        ctx = net.encode_context(images.permute(0, 3, 1, 2).float() / 127.5 - 1, states, tokens, mask)
         x = torch.randn(20, 4, 7, generator=torch.Generator().manual_seed(4))
         index = torch.arange(4).repeat_interleave(5)
         tau = torch.full((20,), 0.4)
