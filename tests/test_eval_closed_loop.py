@@ -252,8 +252,9 @@ def test_oracle_rephrase_table_by_hand():
 
 
 def test_diagnostic_rows_run_end_to_end_in_the_simulator(tmp_path, one_torch_thread):
-    """CoverAgents builds the oracle and rephrase_<k> rows and they run in lockstep over the MuJoCo suite (the
-    oracle through the harness's privileged hook); rephrase_2 keeps rephrase 2 at every decision."""
+    """CoverAgents builds the oracle, rephrase_<k> and base+consistency rows and they run in lockstep over the
+    MuJoCo suite (the oracle through the harness's privileged hook); rephrase_2 keeps rephrase 2 at every
+    decision; base+consistency runs without a verifier."""
     pytest.importorskip("mujoco")
     import torch
 
@@ -285,12 +286,17 @@ def test_diagnostic_rows_run_end_to_end_in_the_simulator(tmp_path, one_torch_thr
     assert template._source.rephrase_set("place the orange carrot onto the plate", 2)[1] == "put carrot on plate"
     readings = agents.build("base+cover_template", "carrot_on_plate", ins, 0)
     assert readings.config.mode == "cover" and readings._source.rephrase_set(ins, 3) == [ins, ins]  # no other reading
-    closed = ClosedLoopConfig(rows=("oracle", "rephrase_2"), tasks=("carrot_on_plate",), episodes=2, seeds=(0,),
+    consistency = agents.build("base+consistency", "carrot_on_plate", ins, 0)
+    assert consistency.verifier is None and consistency.config.mode == "consistency"
+    rows = ("oracle", "rephrase_2", "base+consistency")
+    closed = ClosedLoopConfig(rows=rows, tasks=("carrot_on_plate",), episodes=2, seeds=(0,),
                               workers=0, videos_per_cell=0, max_chunks=2)
     results = run_closed_loop(closed, agents, {"carrot_on_plate": [ins]}, tmp_path / "out")
-    assert set(results["rows"]) == {"oracle", "rephrase_2"}
+    assert set(results["rows"]) == set(rows)
     episodes = load_episodes(tmp_path / "out/episodes.jsonl")
-    assert {e.row for e in episodes} == {"oracle", "rephrase_2"} and all(e.decisions == 2 for e in episodes)
+    assert {e.row for e in episodes} == set(rows) and all(e.decisions == 2 for e in episodes)
+    # the verifier-free row chooses among cover's phrasings, by scores of its own (negative mean RMSEs)
+    assert all(set(e.rephrases) <= {0, 1, 2} and max(e.scores) < 0 for e in episodes if e.row == "base+consistency")
     assert all(e.rephrases == [2, 2] for e in episodes if e.row == "rephrase_2")
     assert all(len(e.rephrases) == 2 and set(e.rephrases) <= {0, 1, 2} for e in episodes if e.row == "oracle")
 

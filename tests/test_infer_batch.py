@@ -41,7 +41,8 @@ def agents(policy, verifier, mode: str, n: int, **options) -> list[VerifiedPolic
     return out
 
 
-CASES = [(m, {}) for m in ("base", "random_rephrase", "gaussian", "cover", "flat", "softmax", "gated")] + [
+CASES = [(m, {}) for m in ("base", "random_rephrase", "gaussian", "cover", "flat", "softmax", "gated",
+                            "consistency")] + [
     ("cover", {"score_text": "rephrases"}),
     ("cover", {"rephrase_margin": 0.5}),
     ("cover", {"rephrase_memory": True}),

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from cover.inference.selection import (
+    agreement_scores,
     gated,
     reference_rmse,
     rephrase_scores,
@@ -161,3 +162,21 @@ def test_reference_rmse_rejects_chunks_that_are_not_n_t_a(chunks, reference):
 def test_softmax_on_a_single_rephrase_takes_its_best_sample():
     g = torch.Generator().manual_seed(0)
     assert select_softmax(torch.tensor([[0.1, 0.7, 0.3]]), 1.0, generator=g) == (0, 1)
+
+
+def test_agreement_scores_by_hand_pick_the_tightest_phrasing_and_its_medoid():
+    """K = 2 phrasings x M = 3 one-number chunks: phrasing 0 at 0, 0.1, 1.0 (spread), phrasing 1 at 0.5, 0.6, 0.7.
+    s_{k,j} = -(mean |difference| to the other two), computed here by hand."""
+    chunks = torch.tensor([0.0, 0.1, 1.0, 0.5, 0.6, 0.7]).reshape(6, 1, 1)
+    want = -torch.tensor([[(0.1 + 1.0) / 2, (0.1 + 0.9) / 2, (1.0 + 0.9) / 2],
+                          [(0.1 + 0.2) / 2, (0.1 + 0.1) / 2, (0.2 + 0.1) / 2]], dtype=torch.float64)
+    got = agreement_scores(chunks, 3)
+    torch.testing.assert_close(got, want)
+    assert select_hierarchical(got) == (1, 1)  # the tighter phrasing, its middle sample
+    # RMSE over every step and dimension: a chunk of two steps, one dimension apart by 2 on one step
+    two = torch.zeros(2, 2, 1)
+    two[1, 0, 0] = 2.0
+    torch.testing.assert_close(agreement_scores(two, 2), -torch.full((1, 2), 2.0 ** 0.5, dtype=torch.float64))
+    assert not agreement_scores(torch.randn(4, 2, 3), 1).any()  # M = 1: no evidence
+    with pytest.raises(ValueError, match="multiple of M = 3"):
+        agreement_scores(torch.zeros(4, 2, 3), 3)

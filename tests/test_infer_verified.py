@@ -664,3 +664,39 @@ def test_chunk_choice_policy_keeps_alg2s_phrasing_and_runs_its_first_sample_unra
         VerifyConfig(mode="flat", chunk_choice="policy")
     with pytest.raises(ValueError, match="chunk_choice must be one of"):
         VerifyConfig(chunk_choice="best")
+
+
+class _SpreadPolicy(_ScaledPolicy):
+    """_ScaledPolicy whose samples spread by a per-phrasing factor: phrasing 2 is the one the policy agrees on."""
+
+    spread = {r: s for r, s in zip(REPHRASES, (1.0, 0.6, 0.05, 2.0))}
+
+    def sample_chunks(self, images, states, instructions, noise=None, generator=None):
+        out = super().sample_chunks(images, states, instructions, noise=noise)
+        levels = torch.tensor([LEVELS.get(t, 0.0) for t in instructions])[:, None, None]
+        factor = torch.tensor([self.spread[t] for t in instructions])[:, None, None]
+        out = levels + factor * (out - levels)
+        self.calls[-1]["out"] = out.clone()
+        return out
+
+
+def test_consistency_runs_without_a_verifier_and_executes_the_medoid_of_the_most_agreeing_phrasing():
+    """Mode "consistency" against a naive reference: per phrasing the mean normalised RMSE of each sample to the
+    others, the phrasing with the smallest mean, then its sample with the smallest."""
+    policy = _SpreadPolicy(scale=1.0)
+    config = VerifyConfig(mode="consistency", num_rephrases=4, num_samples=3, seed=4)
+    agent = VerifiedPolicy(policy, None, config, rephrase_source=FixedRephrases(REPHRASES[1:]))
+    agent.reset()
+    out = agent.infer(obs())
+    c = policy.calls[0]["out"].numpy() / np.array([10.0, 0.1])  # (12, 3, 2) in normalised units
+    naive = np.array([[np.mean([np.sqrt(np.mean((c[3 * k + j] - c[3 * k + i]) ** 2)) for i in range(3) if i != j])
+                       for j in range(3)] for k in range(4)])
+    k = int(np.argmin(naive.mean(1)))
+    assert k == 2 and (out["k"], out["j"]) == (k, int(np.argmin(naive[k]))) and out["rephrase"] == REPHRASES[2]
+    np.testing.assert_array_equal(out["actions"], policy.calls[0]["out"].numpy()[3 * k + out["j"]])
+    np.testing.assert_allclose(out["scores"], -naive, rtol=1e-5)
+    assert policy.calls[0]["n"] == 12 and out["timing"]["policy_ms"] > 0
+    with pytest.raises(TypeError, match="mode 'consistency' needs a policy with normalize_actions"):
+        plain = VerifiedPolicy(FakePolicy(), None, config, rephrase_source=FixedRephrases(REPHRASES[1:]))
+        plain.reset()
+        plain.infer(obs())

@@ -62,6 +62,7 @@ ROW_SPECS: dict[str, tuple[str, str]] = {  # row -> (policy name in the manifest
     "base+cover_phrasing": ("base", "cover"),  # k* by S_k (Alg. 2), then k*'s first sample, unranked
     "base+template": ("base", "random_rephrase"),  # the instruction's reading in the policy's template wording
     "base+cover_template": ("base", "cover"),  # Alg. 2 over the template wordings of the readings
+    "base+consistency": ("base", "consistency"),  # no verifier: the medoid of the phrasing whose samples agree most
 }
 MARGIN_Z = 1.645  # one-sided 95 % normal quantile; fixed in advance, not tuned on any evaluation set
 BOOT_SAMPLES = 20  # M of base+cover_boot_wide's one verified decision (4 × the paper's M = 5); fixed in advance
@@ -162,7 +163,8 @@ class CoverAgents:
         _, mode, index = row_spec(row)
         source = None
         k = self.num_rephrases
-        same_set_as_cover = mode in ("cover", "oracle") or index >= 0  # the diagnostic rows use cover's rephrases
+        # the diagnostic rows and the verifier-free choice use cover's rephrases
+        same_set_as_cover = mode in ("cover", "oracle", "consistency") or index >= 0
         if mode == "random_rephrase" and index < 0 and instruction in self.random_rephrase:
             source, k = FixedRephrases({instruction: [self.random_rephrase[instruction]]}), 2
         elif same_set_as_cover and instruction in self.fixed_rephrases:

@@ -50,6 +50,7 @@ ROW_LABELS = {
     "base+template": "base prompted with the instruction's reading in its template wording",
     "base+cover_template": "base + CoVer over the template wordings of the readings",
     "base_rephrase+cover": "base (rephrase) + CoVer",
+    "base+consistency": "base + self-consistency (no verifier: the most agreeing phrasing's medoid)",
     "oracle": "*diagnostic* oracle: candidate nearest the expert",  # rows of cover.eval.diagnostics
     "oracle_normalised": "*diagnostic* oracle, distance in normalised action units",
 }

@@ -153,3 +153,18 @@ def reference_rmse(chunks: torch.Tensor, reference: torch.Tensor) -> torch.Tenso
         raise ValueError("the reference chunk contains NaN or inf")
     t = min(cand.shape[1], ref.shape[0])
     return (cand[:, :t] - ref[None, :t]).pow(2).mean(dim=(1, 2)).sqrt()
+
+
+def agreement_scores(chunks: torch.Tensor, samples: int) -> torch.Tensor:
+    """The policy's own agreement, a verifier-free score: (K·M, T, A) candidates, K phrasings × M samples in
+    rows k·M + j -> (K, M) float64, s_{k,j} = −(mean RMSE of sample j to the other samples of phrasing k).
+
+    With `select_hierarchical` this is self-consistency: k* is the phrasing whose samples agree most (the
+    smallest mean pairwise RMSE), j* its medoid. Pass the chunks in the units the distance should weigh alike
+    (the flow policy's normalised units); M = 1 gives all zeros (no evidence, k* = 0)."""
+    cand = _tensor(chunks).detach().to("cpu", torch.float64)
+    if cand.ndim != 3 or samples < 1 or cand.shape[0] % samples or cand.shape[0] < 1:
+        raise ValueError(f"need chunks (K·M, T, A) with K·M a multiple of M = {samples}, got {tuple(cand.shape)}")
+    grid = cand.reshape(cand.shape[0] // samples, samples, -1)  # (K, M, T·A)
+    rmse = (grid[:, :, None] - grid[:, None, :]).pow(2).mean(-1).sqrt()  # (K, M, M), zero diagonal
+    return -rmse.sum(-1) / max(samples - 1, 1)

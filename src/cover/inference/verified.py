@@ -11,6 +11,10 @@ Baselines share the same path: "flat" best-of-N, "gated" (the reference evaluati
 "softmax" over rephrases, "random_rephrase" (π0 + Rand. Reph.: one fixed rephrase, no verifier),
 "gaussian" (RoboMonkey-style perturbation, appendix "Baselines") and "base" (the policy alone).
 
+"consistency" is self-consistency, a verifier-free baseline: of the same K×M candidates it executes the medoid
+of the phrasing whose M samples agree most (`selection.agreement_scores`, in the policy's normalised units); it
+asks whether the verifier chooses better than the policy's own agreement.
+
 "oracle" is a *diagnostic*, never a deployable mode: among exactly the K×M candidates "cover" would see
 (same rephrases, same seeded noise) it executes the one nearest (RMSE) to a privileged reference chunk the
 harness puts into the observation under `EXPERT_CHUNK_KEY` (the scripted expert's chunk from the simulator
@@ -33,6 +37,7 @@ import torch
 
 from cover.inference.monitor import ScoreMonitor
 from cover.inference.selection import (
+    agreement_scores,
     gated,
     reference_rmse,
     select_accumulated,
@@ -48,7 +53,7 @@ from cover.verifier import encode_context_at, reads_state
 
 logger = logging.getLogger(__name__)
 
-Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian", "base", "oracle"]
+Mode = Literal["cover", "flat", "gated", "softmax", "random_rephrase", "gaussian", "base", "oracle", "consistency"]
 MODES: tuple[str, ...] = get_args(Mode)
 ScoreText = Literal["instruction", "rephrases"]
 ActionHistory = Literal["executed", "none"]
@@ -320,14 +325,17 @@ class VerifiedPolicy:
             out = self._unverified(images, states, self.rephrases[self._random_k], self._random_k, None)
         elif mode == "gaussian":
             out = self._gaussian(images, states, prompt)
-        elif mode == "oracle":
+        elif mode in ("oracle", "consistency"):  # K×M candidates, chosen without the verifier
             instructions = [r for r in self.rephrases for _ in range(self.config.num_samples)]
             start = time.perf_counter()
             n = len(instructions)
-            chunks = self.policy.sample_chunks(
+            chunks = torch.as_tensor(self.policy.sample_chunks(
                 images.expand(n, -1, -1, -1), states.expand(n, -1), instructions, noise=self._noise(n)
-            )
-            out = self._oracle(torch.as_tensor(chunks).float(), obs, start, time.perf_counter())
+            )).float()
+            if mode == "oracle":
+                out = self._oracle(chunks, obs, start, time.perf_counter())
+            else:
+                out = self._agreement(chunks, start, time.perf_counter())
         elif self._booted():
             out = self._unverified(images, states, self.rephrases[self._committed], self._committed, None)
         else:
@@ -593,13 +601,9 @@ class VerifiedPolicy:
         t0 = time.perf_counter()
         reference = torch.as_tensor(np.ascontiguousarray(obs[EXPERT_CHUNK_KEY], dtype=np.float32))
         if self.config.oracle_distance == "normalised":
-            normalize = getattr(self.policy, "normalize_actions", None)
-            if normalize is None:
-                raise TypeError(f"oracle_distance 'normalised' needs a policy with normalize_actions (its action "
-                                f"statistics); {type(self.policy).__name__} has none: use 'env'")
-            dev = getattr(self.policy, "device", torch.device("cpu"))  # the action statistics live there
-            chunks_for_distance = normalize(chunks.to(dev)).cpu()
-            reference = normalize(reference.to(dev)).cpu()
+            what = "oracle_distance 'normalised' (else use 'env')"
+            chunks_for_distance = self._normalised(chunks, what)
+            reference = self._normalised(reference, what)
         else:
             chunks_for_distance = chunks
         rmse = reference_rmse(chunks_for_distance, reference).reshape(len(self.rephrases), -1)  # (K, M)
@@ -610,6 +614,29 @@ class VerifiedPolicy:
         out = self._finish(chunks[k * rmse.shape[1] + j], self.rephrases[k], k, j, torch.zeros(0), timing)
         out["rmse"] = rmse.numpy().astype(np.float32)
         return out
+
+    def _normalised(self, chunks: torch.Tensor, what: str) -> torch.Tensor:
+        """Chunks in the policy's normalised action units (each dimension divided by its training std)."""
+        normalize = getattr(self.policy, "normalize_actions", None)
+        if normalize is None:
+            raise TypeError(f"{what} needs a policy with normalize_actions (its action statistics); "
+                            f"{type(self.policy).__name__} has none")
+        dev = getattr(self.policy, "device", torch.device("cpu"))  # the action statistics live there
+        return normalize(chunks.to(dev)).cpu()
+
+    def _agreement(
+        self, chunks: torch.Tensor, start: float, policy_end: float, extra: dict[str, float] | None = None
+    ) -> dict[str, Any]:
+        """Mode "consistency": of the (K·M, T, A) candidates, the medoid of the phrasing whose samples agree
+        most. Timing as for the oracle: the agreement counts as verification (`actions_ms`)."""
+        t0 = time.perf_counter()
+        m = self.config.num_samples
+        grid = agreement_scores(self._normalised(chunks, "mode 'consistency'"), m).float()  # (K, M)
+        k, j = select_hierarchical(grid)
+        timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0,
+                  "actions_ms": 1e3 * (time.perf_counter() - t0), "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0,
+                  **(extra or {}), "_start": start}
+        return self._finish(chunks[k * m + j], self.rephrases[k], k, j, grid, timing)
 
     def _gaussian_draws(self, samples: torch.Tensor) -> torch.Tensor:
         """(F, T, A) policy samples -> (N, T, A) draws of the per-step/dim Gaussian fitted to them."""
@@ -693,6 +720,9 @@ def infer_batch(agents: Sequence[VerifiedPolicy], observations: Sequence[dict[st
     if mode == "oracle":
         return [a._end(a._oracle(c, obs, start, policy_end, {"batch": float(len(agents))}))
                 for a, c, obs in zip(agents, per_agent, observations)]
+    if mode == "consistency":
+        return [a._end(a._agreement(c, start, policy_end, {"batch": float(len(agents))}))
+                for a, c in zip(agents, per_agent)]
     outs: list[dict[str, Any] | None] = [
         a._finish(c[0], r[0], k, 0, torch.zeros(0), {**timing, "_start": start}) if one else None
         for a, c, r, one, k in zip(agents, per_agent, rows, plain, fixed_k)
