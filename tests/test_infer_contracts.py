@@ -316,8 +316,8 @@ def test_config_rejects_values_past_its_bounds(cfg):
 
 def test_num_candidates_is_what_one_chunk_boundary_samples():
     sizes = {"num_rephrases": 3, "num_samples": 2, "gaussian_fit_samples": 4}
-    expected = {"cover": 6, "flat": 6, "gated": 6, "softmax": 6, "oracle": 6, "gaussian": 4, "base": 1,
-                "random_rephrase": 1}
+    expected = {"cover": 6, "flat": 6, "gated": 6, "softmax": 6, "oracle": 6, "consistency": 6, "gaussian": 4,
+                "base": 1, "random_rephrase": 1}
     assert {m: VerifyConfig(mode=m, **sizes).num_candidates for m in MODES} == expected
 
 

@@ -680,6 +680,12 @@ class _SpreadPolicy(_ScaledPolicy):
         return out
 
 
+def _naive_disagreement(c: np.ndarray, k: int = 4, m: int = 3) -> np.ndarray:
+    """(K·M, T, A) -> (K, M): each sample's mean RMSE to the other samples of its phrasing, loop by loop."""
+    return np.array([[np.mean([np.sqrt(np.mean((c[m * r + j] - c[m * r + i]) ** 2)) for i in range(m) if i != j])
+                      for j in range(m)] for r in range(k)])
+
+
 def test_consistency_runs_without_a_verifier_and_executes_the_medoid_of_the_most_agreeing_phrasing():
     """Mode "consistency" against a naive reference: per phrasing the mean normalised RMSE of each sample to the
     others, the phrasing with the smallest mean, then its sample with the smallest."""
@@ -689,14 +695,19 @@ def test_consistency_runs_without_a_verifier_and_executes_the_medoid_of_the_most
     agent.reset()
     out = agent.infer(obs())
     c = policy.calls[0]["out"].numpy() / np.array([10.0, 0.1])  # (12, 3, 2) in normalised units
-    naive = np.array([[np.mean([np.sqrt(np.mean((c[3 * k + j] - c[3 * k + i]) ** 2)) for i in range(3) if i != j])
-                       for j in range(3)] for k in range(4)])
+    naive = _naive_disagreement(c)
     k = int(np.argmin(naive.mean(1)))
     assert k == 2 and (out["k"], out["j"]) == (k, int(np.argmin(naive[k]))) and out["rephrase"] == REPHRASES[2]
     np.testing.assert_array_equal(out["actions"], policy.calls[0]["out"].numpy()[3 * k + out["j"]])
     np.testing.assert_allclose(out["scores"], -naive, rtol=1e-5)
     assert policy.calls[0]["n"] == 12 and out["timing"]["policy_ms"] > 0
-    with pytest.raises(TypeError, match="mode 'consistency' needs a policy with normalize_actions"):
-        plain = VerifiedPolicy(FakePolicy(), None, config, rephrase_source=FixedRephrases(REPHRASES[1:]))
-        plain.reset()
-        plain.infer(obs())
+    # a policy without action statistics: each dimension divided by its std over the decision's candidates
+    plain_policy = FakePolicy()
+    plain = VerifiedPolicy(plain_policy, None, config, rephrase_source=FixedRephrases(REPHRASES[1:]))
+    plain.reset()
+    got = plain.infer(obs())
+    raw = plain_policy.calls[0]["out"].numpy()
+    c = raw / raw.std(axis=(0, 1), ddof=1, keepdims=True)
+    naive = _naive_disagreement(c)
+    np.testing.assert_allclose(got["scores"], -naive, rtol=1e-5)
+    assert (got["k"], got["j"]) == (int(np.argmin(naive.mean(1))), int(np.argmin(naive[np.argmin(naive.mean(1))])))

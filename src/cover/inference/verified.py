@@ -12,8 +12,9 @@ Baselines share the same path: "flat" best-of-N, "gated" (the reference evaluati
 "gaussian" (RoboMonkey-style perturbation, appendix "Baselines") and "base" (the policy alone).
 
 "consistency" is self-consistency, a verifier-free baseline: of the same K×M candidates it executes the medoid
-of the phrasing whose M samples agree most (`selection.agreement_scores`, in the policy's normalised units); it
-asks whether the verifier chooses better than the policy's own agreement.
+of the phrasing whose M samples agree most (`selection.agreement_scores`, in the policy's normalised units, or
+for a policy without action statistics each dimension divided by its std over the candidates); it asks whether
+the verifier chooses better than the policy's own agreement.
 
 "oracle" is a *diagnostic*, never a deployable mode: among exactly the K×M candidates "cover" would see
 (same rephrases, same seeded noise) it executes the one nearest (RMSE) to a privileged reference chunk the
@@ -631,7 +632,11 @@ class VerifiedPolicy:
         most. Timing as for the oracle: the agreement counts as verification (`actions_ms`)."""
         t0 = time.perf_counter()
         m = self.config.num_samples
-        grid = agreement_scores(self._normalised(chunks, "mode 'consistency'"), m).float()  # (K, M)
+        if getattr(self.policy, "normalize_actions", None) is not None:
+            units = self._normalised(chunks, "mode 'consistency'")
+        else:  # a policy without action statistics: each dimension by its spread over this decision's candidates
+            units = chunks / chunks.std(dim=(0, 1), keepdim=True).clamp_min(1e-6)
+        grid = agreement_scores(units, m).float()  # (K, M)
         k, j = select_hierarchical(grid)
         timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0,
                   "actions_ms": 1e3 * (time.perf_counter() - t0), "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0,
