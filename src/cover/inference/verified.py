@@ -609,9 +609,7 @@ class VerifiedPolicy:
             chunks_for_distance = chunks
         rmse = reference_rmse(chunks_for_distance, reference).reshape(len(self.rephrases), -1)  # (K, M)
         k, j = select_flat(-rmse)  # nearest; ties to the lowest index
-        timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0,
-                  "actions_ms": 1e3 * (time.perf_counter() - t0), "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0,
-                  **(extra or {}), "_start": start}
+        timing = _chosen_without_verifier(start, policy_end, t0, extra)
         out = self._finish(chunks[k * rmse.shape[1] + j], self.rephrases[k], k, j, torch.zeros(0), timing)
         out["rmse"] = rmse.numpy().astype(np.float32)
         return out
@@ -638,9 +636,7 @@ class VerifiedPolicy:
             units = chunks / chunks.std(dim=(0, 1), keepdim=True).clamp_min(1e-6)
         grid = agreement_scores(units, m).float()  # (K, M)
         k, j = select_hierarchical(grid)
-        timing = {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0,
-                  "actions_ms": 1e3 * (time.perf_counter() - t0), "overlap_ms": 0.0, "overlap": 0.0, "wait_ms": 0.0,
-                  **(extra or {}), "_start": start}
+        timing = _chosen_without_verifier(start, policy_end, t0, extra)
         return self._finish(chunks[k * m + j], self.rephrases[k], k, j, grid, timing)
 
     def _gaussian_draws(self, samples: torch.Tensor) -> torch.Tensor:
@@ -663,6 +659,16 @@ class VerifiedPolicy:
         k, j = select_flat(grid)
         timing["actions_ms"] = 1e3 * (time.perf_counter() - t0)
         return self._finish(candidates[j], prompt, k, j, grid, timing)
+
+
+def _chosen_without_verifier(
+    start: float, policy_end: float, choice_start: float, extra: dict[str, float] | None
+) -> dict[str, float]:
+    """Timing of a decision chosen among the candidates without the verifier (modes "oracle", "consistency"):
+    the policy call up to `policy_end`, the choice since `choice_start` as verification (`actions_ms`)."""
+    return {"policy_ms": 1e3 * (policy_end - start), "context_ms": 0.0,
+            "actions_ms": 1e3 * (time.perf_counter() - choice_start), "overlap_ms": 0.0, "overlap": 0.0,
+            "wait_ms": 0.0, **(extra or {}), "_start": start}
 
 
 # ----------------------------------------------------------------------------------------------- lockstep
