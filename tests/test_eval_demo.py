@@ -223,13 +223,21 @@ def _weights(folder):
 
 
 def test_quick_preset_twice_with_the_same_seed_is_bit_identical(tmp_path):
-    """`make demo-quick` (about 90 s here) twice with the same seed and thread count: identical policy and
-    verifier weights, per-episode closed-loop results, offline, scaling and compute JSON."""
-    from cover.eval.demo import main
+    """`make demo-quick` (about 2 min here) twice with the same seed and thread count, both at once, so each run
+    shares the cores with the other: identical policy and verifier weights, per-episode closed-loop results,
+    offline, scaling and compute JSON. Results must not depend on how busy the machine is."""
+    import subprocess
+    import sys
 
     a, b = tmp_path / "quick", tmp_path / "quick_again"
-    main(["--preset", "quick", "--out", str(a)])
-    main(["--preset", "quick", "--out", str(b)])
+    runs = [
+        subprocess.Popen([sys.executable, "-m", "cover", "demo", "--preset", "quick", "--out", str(d)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for d in (a, b)
+    ]
+    for run in runs:
+        printed, _ = run.communicate(timeout=900)
+        assert run.returncode == 0, printed[-3000:]
     assert json.loads((a / "manifest.json").read_text())["preset"] == "quick"
     _assert_same_run(a, b)
 
