@@ -173,11 +173,23 @@ class _SeededPolicy:
         return out
 
 
-def test_collect_records_what_cover_sees_against_an_independent_replay(tmp_path):
+def test_collect_records_what_cover_sees_against_an_independent_replay(tmp_path, monkeypatch):
+    from cover.sim.env import TabletopEnv
+
+    renders = {"n": 0}
+    real = TabletopEnv._render_image
+
+    def counting(self):
+        renders["n"] += 1
+        return real(self)
+
+    monkeypatch.setattr(TabletopEnv, "_render_image", counting)
     instruction = "put the carrot on the plate"
     rephrases = {instruction: ["place the carrot onto the plate"]}
     cfg = VisitedConfig(episodes=1, num_rephrases=2, num_samples=2, max_chunks=2, history=6)
     v = collect_visited(_SeededPolicy(), {"carrot_on_plate": instruction}, rephrases, cfg)
+    # the camera is off inside a chunk: reset + the last step of each of the 2 chunks, not every one of 8 steps
+    assert renders["n"] == 1 + 2
     assert len(v) == 2 and v.candidates.shape == (2, 4, 4, 7) and v.instructions == [instruction] * 2
     assert not v.history_mask[0].any()
     # the second decision's history is the first decision's executed chunk: candidate 0 (instruction, sample 0)
@@ -190,9 +202,12 @@ def test_collect_records_what_cover_sees_against_an_independent_replay(tmp_path)
     np.testing.assert_allclose(v.references[0], expert_chunk(env.unwrapped, 4), rtol=1e-6)
     np.testing.assert_allclose(v.rmse[0], reference_rmse(torch.as_tensor(v.candidates[0]),
                                                          expert_chunk(env.unwrapped, 4)).numpy(), rtol=1e-6)
+    np.testing.assert_array_equal(v.images[0], first["image"])
     for action in v.candidates[0, 0]:
-        second, *_ = env.step(action)
+        second, *_ = env.step(action)  # this env renders every step
     np.testing.assert_array_equal(v.states[1], second["state"])
+    np.testing.assert_array_equal(v.images[1], second["image"])  # the frame decision 1 read, rendered all the same
+    assert v.images[1].std() > 5
     np.testing.assert_allclose(v.rmse[1], reference_rmse(torch.as_tensor(v.candidates[1]),
                                                          expert_chunk(env.unwrapped, 4)).numpy(), rtol=1e-6)
     env.close()
