@@ -43,7 +43,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from cover.eval.agents import ROW_SPECS, redteam_plan  # noqa: E402
-from cover.eval.closed_loop import ClosedLoopConfig, SimEnvFactory, load_episodes, run_closed_loop  # noqa: E402
+from cover.eval.closed_loop import (  # noqa: E402
+    ClosedLoopConfig,
+    EveryFrame,
+    SimEnvFactory,
+    load_episodes,
+    run_closed_loop,
+)
 from cover.inference.verified import VerifiedPolicy, VerifyConfig  # noqa: E402
 from cover.rephrase.boot import FixedRephrases  # noqa: E402
 
@@ -86,23 +92,9 @@ class _InMemoryAgents:
         return VerifiedPolicy(self.policy, self.verifier if mode != "base" else None, cfg, rephrase_source=source)
 
 
-class _EveryFrame:
-    """An env behind an object without `observe_images`: the harness cannot turn its camera off inside a chunk,
-    so it renders every step, as the loop did before `cover.eval.closed_loop.image_switch`."""
-
-    def __init__(self, env: Any) -> None:
-        self.inner = env
-
-    def reset(self, **kwargs: Any) -> Any:
-        return self.inner.reset(**kwargs)
-
-    def step(self, action: Any) -> Any:
-        return self.inner.step(action)
-
-
 class _BuiltEnvs:
     """Environments made before the clock starts (a worker keeps its environments across a task's cells).
-    `every_frame`: hand them out behind `_EveryFrame`."""
+    `every_frame`: hand them out behind `EveryFrame`."""
 
     def __init__(self, task: str, n: int) -> None:
         self.envs = [SimEnvFactory().make(task) for _ in range(n)]
@@ -112,7 +104,7 @@ class _BuiltEnvs:
     def make(self, task: str) -> Any:
         env = self.envs[self.next % len(self.envs)]
         self.next += 1
-        return _EveryFrame(env) if self.every_frame else env
+        return EveryFrame(env) if self.every_frame else env
 
 
 class _SamplingTimer:

@@ -621,24 +621,11 @@ class _SeeingAgent(_ScriptAgent):
         return super().infer(obs)
 
 
-class _NoSwitch:
-    """The same env behind an object without `observe_images`: the harness cannot turn its camera off."""
-
-    def __init__(self, env):
-        self.inner = env
-
-    def reset(self, **kw):
-        return self.inner.reset(**kw)
-
-    def step(self, action):
-        return self.inner.step(action)
-
-
 def test_inside_a_chunk_the_camera_is_off_and_the_rollout_and_decisions_are_unchanged(monkeypatch):
     """The harness renders one frame per chunk (the one the next decision reads) instead of one per step. An env
     it cannot switch renders every step; both give the same steps, success and the same images at every
     decision; the env's camera is back on afterwards; a recorded episode keeps every frame."""
-    from cover.eval.closed_loop import image_switch, run_episodes
+    from cover.eval.closed_loop import EveryFrame, image_switch, run_episodes
     from cover.sim.env import TabletopEnv
     from cover.sim.tasks import get_task
 
@@ -657,7 +644,7 @@ def test_inside_a_chunk_the_camera_is_off_and_the_rollout_and_decisions_are_unch
         agent = _SeeingAgent(env, task)
         renders["n"] = 0
         try:
-            target = _NoSwitch(env) if name == "plain" else env
+            target = EveryFrame(env) if name == "plain" else env
             (r,) = run_episodes([agent], [target], task.instruction, [3], max_chunks=6,
                                 keep_frames=[name == "recorded"])
             assert env.observe_images and image_switch(env) is env

@@ -259,6 +259,21 @@ def image_switch(env: Any) -> Any | None:
     return None
 
 
+class EveryFrame:
+    """An env behind an object without `observe_images`: `image_switch` finds no flag, so the harness renders
+    every step, as the loop did before the switch (the reference `benchmarks/closed_loop_lockstep.py --camera
+    every` and the tests compare against)."""
+
+    def __init__(self, env: Any) -> None:
+        self.inner = env
+
+    def reset(self, **kwargs: Any) -> Any:
+        return self.inner.reset(**kwargs)
+
+    def step(self, action: Any) -> Any:
+        return self.inner.step(action)
+
+
 def run_episodes(
     agents: Sequence[Agent],
     envs: Sequence[Any],
