@@ -247,3 +247,25 @@ def test_add_visited_drops_the_validation_templates_and_takes_trains_sizes():
     assert joined.histories.shape[1:] == (2, 2) and js.shape == (7, 2, 3, 2)
     plain, none, added = add_visited(expert, None, None, [_visited()])
     assert added == 4 and none is None and len(plain) == 7  # no validation: every decision stays
+
+
+def test_a_collection_job_run_in_this_process_gives_the_callers_thread_count_back(monkeypatch):
+    """With one worker the demo runs its collection jobs in its own process: each at one torch thread, and the
+    thread count the demo fixed for its later stages is back afterwards."""
+    import cover.eval.visited as visited_module
+    from cover.eval.stages.verifier import _collect_job
+    from cover.policies.flow import FlowPolicy
+
+    seen = []
+    monkeypatch.setattr(FlowPolicy, "from_pretrained", classmethod(lambda cls, path: path))
+    monkeypatch.setattr(visited_module, "collect_training_visited",
+                        lambda policy, bank, cfg, first: seen.append((policy, cfg.episodes, first,
+                                                                      torch.get_num_threads())) or "states")
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert _collect_job(("policy_dir", {}, VisitedConfig(episodes=50), 25, 7)) == "states"
+        assert seen == [("policy_dir", 7, 25, 1)]
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

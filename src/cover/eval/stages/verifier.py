@@ -92,15 +92,13 @@ VISITED_JOB = 25  # training-mix rollouts per collection job
 
 def _collect_job(job: tuple[str, dict[str, list[str]], Any, int, int]) -> Any:
     """One collection job in a worker process: rollouts first .. first + count - 1 (`collect_training_visited`)."""
-    import torch
-
     from cover.eval.visited import collect_training_visited
     from cover.policies.flow import FlowPolicy
 
-    torch.set_num_threads(1)
     policy_dir, bank, vcfg, first, count = job
-    policy = FlowPolicy.from_pretrained(policy_dir)
-    return collect_training_visited(policy, bank, dataclasses.replace(vcfg, episodes=count), first=first)
+    with torch_threads(1):  # one per worker; run in this process (one worker), the caller's count comes back
+        policy = FlowPolicy.from_pretrained(policy_dir)
+        return collect_training_visited(policy, bank, dataclasses.replace(vcfg, episodes=count), first=first)
 
 
 def collect_training_states(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> Any:
