@@ -24,6 +24,23 @@ one_torch_thread_per_module = pytest.fixture(scope="module")(_single_torch_threa
 one_torch_thread = pytest.fixture(_single_torch_thread)
 
 
+@pytest.fixture
+def tabletop_renders(monkeypatch):
+    """{"n": frames the embedded suite's TabletopEnv rendered since the count was last set}; reset it with
+    `renders["n"] = 0`."""
+    from cover.sim.env import TabletopEnv
+
+    renders = {"n": 0}
+    real = TabletopEnv._render_image
+
+    def counting(self):
+        renders["n"] += 1
+        return real(self)
+
+    monkeypatch.setattr(TabletopEnv, "_render_image", counting)
+    return renders
+
+
 @pytest.fixture(scope="module")
 def tiny_models():
     """A random-init "tiny" FlowPolicy (identity statistics) and a "debug" Verifier in eval mode."""

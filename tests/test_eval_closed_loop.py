@@ -621,7 +621,7 @@ class _SeeingAgent(_ScriptAgent):
         return super().infer(obs)
 
 
-def test_inside_a_chunk_the_camera_is_off_and_the_rollout_and_decisions_are_unchanged(monkeypatch):
+def test_inside_a_chunk_the_camera_is_off_and_the_rollout_and_decisions_are_unchanged(tabletop_renders):
     """The harness renders one frame per chunk (the one the next decision reads) instead of one per step. An env
     it cannot switch renders every step; both give the same steps, success and the same images at every
     decision; the env's camera is back on afterwards; a recorded episode keeps every frame."""
@@ -629,14 +629,7 @@ def test_inside_a_chunk_the_camera_is_off_and_the_rollout_and_decisions_are_unch
     from cover.sim.env import TabletopEnv
     from cover.sim.tasks import get_task
 
-    renders = {"n": 0}
-    real = TabletopEnv._render_image
-
-    def counting(self):
-        renders["n"] += 1
-        return real(self)
-
-    monkeypatch.setattr(TabletopEnv, "_render_image", counting)
+    renders = tabletop_renders
     task = get_task("carrot_on_plate")
     runs = {}
     for name in ("switched", "plain", "recorded"):

@@ -173,17 +173,8 @@ class _SeededPolicy:
         return out
 
 
-def test_collect_records_what_cover_sees_against_an_independent_replay(tmp_path, monkeypatch):
-    from cover.sim.env import TabletopEnv
-
-    renders = {"n": 0}
-    real = TabletopEnv._render_image
-
-    def counting(self):
-        renders["n"] += 1
-        return real(self)
-
-    monkeypatch.setattr(TabletopEnv, "_render_image", counting)
+def test_collect_records_what_cover_sees_against_an_independent_replay(tmp_path, tabletop_renders):
+    renders = tabletop_renders
     instruction = "put the carrot on the plate"
     rephrases = {instruction: ["place the carrot onto the plate"]}
     cfg = VisitedConfig(episodes=1, num_rephrases=2, num_samples=2, max_chunks=2, history=6)
