@@ -17,13 +17,14 @@ suite's `cover.sim.expert.expert_chunk` or SIMPLER's `cover.sim.simpler.expert.i
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -259,6 +260,24 @@ def image_switch(env: Any) -> Any | None:
     return None
 
 
+@contextlib.contextmanager
+def chunk_camera(env: Any, steps: int, every_step: bool = False) -> Iterator[Callable[[int], None]]:
+    """For the `steps` actions of one chunk: yields `before(j)`, to call before step j, which turns the env's
+    camera (`image_switch`) on for the chunk's last step only; on exit, also on an early stop or an error, the
+    camera is back on. `every_step` (a recorded episode) or an env without the flag: every step renders."""
+    switch = None if every_step else image_switch(env)
+
+    def before(j: int) -> None:
+        if switch is not None:  # only the chunk's last observation is read (by the next decision)
+            switch.observe_images = j == steps - 1
+
+    try:
+        yield before
+    finally:
+        if switch is not None:
+            switch.observe_images = True
+
+
 class EveryFrame:
     """An env behind an object without `observe_images`: `image_switch` finds no flag, so the harness renders
     every step, as the loop did before the switch (the reference `benchmarks/closed_loop_lockstep.py --camera
@@ -317,11 +336,9 @@ def run_episodes(
                 r.rephrases.append(int(chunk["k"]))
             done = False
             actions = np.asarray(chunk[ACTIONS_KEY])
-            switch = None if record[i] else image_switch(envs[i])
-            try:
+            with chunk_camera(envs[i], len(actions), every_step=record[i]) as camera:
                 for j, action in enumerate(actions):
-                    if switch is not None:  # only the chunk's last observation is read (by the next decision)
-                        switch.observe_images = j == len(actions) - 1
+                    camera(j)
                     obs[i], _, terminated, truncated, info = envs[i].step(action)
                     r.steps += 1
                     r.observe(info)
@@ -331,9 +348,6 @@ def run_episodes(
                     if terminated or truncated or r.success:
                         done = True
                         break
-            finally:
-                if switch is not None:
-                    switch.observe_images = True
             if not (done or (max_chunks and r.decisions >= max_chunks)):
                 still.append(i)
         running = still

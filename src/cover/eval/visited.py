@@ -125,10 +125,9 @@ def _record_rollout(
     """One rollout from a reset env: at every chunk boundary, one batched policy call over `texts` (K·M
     candidates) recorded in `rows` with the expert's chunk from that state; candidate `executed_row` is executed.
     Returns the rollout's success."""
-    from cover.eval.closed_loop import image_switch
+    from cover.eval.closed_loop import chunk_camera
     from cover.sim.expert import expert_chunk
 
-    switch = image_switch(env)  # the camera is off inside a chunk, as in the closed loop
     n = len(texts)
     executed: list[np.ndarray] = []
     success, done, decisions = bool(info.get("success", False)), False, 0
@@ -154,19 +153,15 @@ def _record_rollout(
             rows[key].append(value)
         decisions += 1
         actions = chunks[executed_row].numpy()
-        try:
+        with chunk_camera(env, len(actions)) as camera:  # the camera is off inside a chunk, as in the closed loop
             for j, action in enumerate(actions):
-                if switch is not None:  # only the chunk's last observation is read (by the next decision)
-                    switch.observe_images = j == len(actions) - 1
+                camera(j)
                 obs, _, terminated, truncated, info = env.step(action)
                 executed.append(np.asarray(action, np.float32))
                 success = success or bool(info.get("success", False))
                 if terminated or truncated or success:
                     done = True
                     break
-        finally:
-            if switch is not None:
-                switch.observe_images = True
     return success
 
 
