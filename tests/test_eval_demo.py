@@ -224,7 +224,7 @@ def _weights(folder):
 
 def test_quick_preset_twice_with_the_same_seed_is_bit_identical(tmp_path):
     """`make demo-quick` (about 2 min here) twice with the same seed and thread count, both at once, so each run
-    shares the cores with the other: identical policy and verifier weights, per-episode closed-loop results,
+    shares the cores with the other: identical policy, tower and verifier weights, per-episode closed-loop results,
     offline, scaling and compute JSON. Results must not depend on how busy the machine is."""
     import subprocess
     import sys
@@ -238,12 +238,25 @@ def test_quick_preset_twice_with_the_same_seed_is_bit_identical(tmp_path):
     for run in runs:
         printed, _ = run.communicate(timeout=900)
         assert run.returncode == 0, printed[-3000:]
-    assert json.loads((a / "manifest.json").read_text())["preset"] == "quick"
+    manifest = json.loads((a / "manifest.json").read_text())
+    assert manifest["preset"] == "quick"
     _assert_same_run(a, b)
+
+    # the tower trained beside the two policies (a third process): the weights of a run in this process alone
+    from cover.backbones.tower import pretrain_tower
+    from cover.data.windows import WindowDataset
+    from cover.eval.demo_config import QUICK
+    from cover.eval.stages.tower import tower_config
+    from cover.threads import torch_threads
+
+    assert manifest["tower"]["trained_beside"] == "policies" and manifest["tower"]["seconds"] > 0
+    with torch_threads(manifest["torch_threads"]):
+        pretrain_tower(WindowDataset.load(manifest["data"]["train"]), tmp_path / "alone", tower_config(QUICK))
+    assert _weights(tmp_path / "alone") == _weights(a / "tower"), "the tower trained beside the policies differs"
 
 
 def _assert_same_run(a, b):
-    for sub in ("policies/base", "policies/inst_aug", "verifier"):
+    for sub in ("policies/base", "policies/inst_aug", "tower", "verifier"):
         wa, wb = _weights(a / sub), _weights(b / sub)
         assert wa and wa.keys() == wb.keys(), sub
         assert all(wa[k] == wb[k] for k in wa), f"{sub}: weights differ between two runs with the same seed"
@@ -413,6 +426,47 @@ def test_until_stops_after_the_named_stage_and_an_unknown_one_is_named(tmp_path,
     ran.clear()
     manifest = pipeline.run_demo(dataclasses.replace(cfg, resume=True, from_stage="policies", until_stage="verifier"))
     assert ran == ["policies", "tower", "verifier"] and "report" not in manifest
+
+
+def test_a_stage_beside_another_gets_its_job_there_when_both_run_in_the_same_call(tmp_path, monkeypatch):
+    """`Stage.beside`: the tower's job reaches the policies stage when both run; not when the run stops before
+    the tower, nor when the policies are already done (resume from the tower: it trains in its own stage)."""
+    from cover.eval import pipeline
+    from cover.eval.demo import DemoArgs, config_from_args
+    from cover.eval.manifest import DemoState
+    from cover.eval.stages import Stage
+
+    seen, made = [], []
+
+    def policies(cfg, state, hooks):
+        seen.append(dict(state.beside))
+        state.beside_done.update({name: f"ran {job}" for name, job in state.beside.items()})
+
+    def tower(cfg, state, hooks):
+        seen.append(("tower", state.beside_done.pop("tower", "trained here")))
+
+    def job(cfg, state):
+        made.append(1)
+        return "tower job"
+
+    fake = (Stage("data", lambda cfg, state, hooks: None), Stage("policies", policies),
+            Stage("tower", tower, beside="policies", job=job), Stage("report", lambda cfg, state, hooks: None, always=True))
+    monkeypatch.setattr(pipeline, "STAGES", fake)
+    cfg = config_from_args(DemoArgs(preset="smoke", out=str(tmp_path / "a")))
+    pipeline.run_demo(cfg)
+    assert seen == [{"tower": "tower job"}, ("tower", "ran tower job")]
+
+    seen.clear()
+    pipeline.run_demo(dataclasses.replace(cfg, until_stage="policies"))
+    assert seen == [{}]  # the tower does not run in this call: no job for it
+
+    seen.clear()
+    made.clear()
+    monkeypatch.setattr(pipeline, "state_from_manifest", lambda m, out: DemoState(out=tmp_path / "a", manifest=m))
+    old = {"preset": "smoke", "data": {}, "timings_s": {"data": 1.0, "policies": 2.0, "tower": 3.0}}
+    (tmp_path / "a" / "manifest.json").write_text(json.dumps(old))
+    pipeline.run_demo(dataclasses.replace(cfg, resume=True, from_stage="tower"))
+    assert seen == [("tower", "trained here")] and not made
 
 
 def test_simpler_scene_labels_flag_turns_on_the_labels_and_the_tower_on_simpler_only():

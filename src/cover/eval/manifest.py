@@ -32,6 +32,10 @@ class DemoState:
     heldout_phrasings: dict[str, list[str]] | None = None  # rephrases never trained on, per template
     testtime_bank: dict[str, list[str]] | None = None  # test-time rephrases per held-out template
     timings: dict[str, float] = field(default_factory=dict)
+    # jobs of later stages to run beside this stage's processes ({stage: policies.Job}, `Stage.beside`), and the
+    # summaries of those that ran ({stage: summary}): the later stage then records instead of training
+    beside: dict[str, Any] = field(default_factory=dict)
+    beside_done: dict[str, Any] = field(default_factory=dict)
 
 
 def cpu_model() -> str:

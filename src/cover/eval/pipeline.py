@@ -81,9 +81,17 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
     if cfg.from_stage:
         done -= set(names[names.index(cfg.from_stage) :])
     last = names.index(cfg.until_stage) if cfg.until_stage else len(names) - 1
-    for stage in STAGES[: last + 1]:
+    stages = STAGES[: last + 1]
+    for i, stage in enumerate(stages):
         if stage.name in done and not stage.always:
             continue
+        # later stages of this call that run beside this one (`Stage.beside`): their jobs join its processes
+        state.beside = {}
+        for later in stages[i + 1 :]:
+            if later.beside == stage.name and later.job is not None and (later.name not in done or later.always):
+                job = later.job(cfg, state)
+                if job is not None:
+                    state.beside[later.name] = job
         t0 = time.perf_counter()
         stage.run(cfg, state, hooks)
         state.timings[stage.name] = time.perf_counter() - t0

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from cover.eval.demo_config import DemoConfig
 from cover.eval.manifest import DemoState
@@ -20,12 +21,16 @@ class Stage:
     name: str  # manifest key, `--from-stage` value and timing label
     run: Callable[[DemoConfig, DemoState, Hooks], None]
     always: bool = False  # rerun on --resume even when finished (the report reflects every later change)
+    # run as `job(cfg, state)` (a `policies.Job`, or None) in the processes of stage `beside`, when that stage runs
+    # in the same call; this stage then records what the job left (`DemoState.beside_done`)
+    beside: str = ""
+    job: Callable[[DemoConfig, DemoState], Any] | None = None
 
 
 STAGES: tuple[Stage, ...] = (
     Stage("data", data.run),
     Stage("policies", policies.run),
-    Stage("tower", tower.run),
+    Stage("tower", tower.run, beside="policies", job=tower.job),
     Stage("verifier", verifier.run),
     Stage("offline", offline.run),
     Stage("scaling", scaling.run),

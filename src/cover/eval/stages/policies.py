@@ -5,6 +5,10 @@ so the same seed and thread count give the same weights however busy the machine
 `policy_workers = 2` the two train at once, each in its own process with `torch_threads` threads (the same
 weights as one after the other: each run depends only on its config and data).
 
+Jobs of later stages that need only the training demos may join the two processes as a third
+(`DemoState.beside`, filled by `pipeline.run_demo` from `Stage.beside`): the tower pretrains here, on the core
+time the two single-threaded policy runs leave, with the same weights as in a stage of its own.
+
 With `policy_dagger_rounds` > 0 both train on the expert demos plus DAgger windows (Ross et al., 2011): each round
 trains a driver base policy on the data so far, lets it execute a share of the chunks of new training-mix episodes
 and keeps the scripted expert's chunk from every frame those episodes reach as the label (`cover data generate
@@ -19,6 +23,8 @@ import json
 import multiprocessing as mp
 import queue
 import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -53,36 +59,50 @@ def _load_windows(paths: list[str]) -> Any:
     return parts[0] if len(parts) == 1 else concat_windows(parts)
 
 
-def _train_in_process(name: str, tcfg: Any, train_paths: list[str], folder: str, bank: Any, messages: Any) -> None:
+@dataclass(frozen=True)
+class Job:
+    """A run for a spawned process of its own: `target(*args, progress=advance_to)` returns a picklable summary;
+    `advance_to(step)` reports the steps done so far."""
+
+    name: str  # progress-bar label; the summary lands under it
+    steps: int
+    target: Callable[..., Any]
+    args: tuple[Any, ...]
+
+
+def _train_policy_job(tcfg: Any, train_paths: list[str], folder: str, bank: Any,
+                      progress: Callable[[int], None]) -> None:
+    from cover.policies.training import train_policy
+
+    train_policy(tcfg, _load_windows(train_paths), folder, rephrase_bank=bank,
+                 progress=lambda step, total, loss: progress(step))
+
+
+def _run_job(job: Job, messages: Any) -> None:
     """Body of a training process: progress and the outcome go back through `messages`."""
     try:
-        from cover.policies.training import train_policy
+        def progress(step: int) -> None:
+            if step % PROGRESS_EVERY == 0 or step == job.steps:
+                messages.put(("step", job.name, step))
 
-        def progress(step: int, total: int, loss: float) -> None:
-            if step % PROGRESS_EVERY == 0 or step == total:
-                messages.put(("step", name, step))
-
-        train_policy(tcfg, _load_windows(train_paths), folder, rephrase_bank=bank, progress=progress)
-        messages.put(("done", name, None))
+        messages.put(("done", job.name, job.target(*job.args, progress=progress)))
     except BaseException:  # noqa: BLE001 - reported to the parent, which raises
-        messages.put(("error", name, traceback.format_exc()))
+        messages.put(("error", job.name, traceback.format_exc()))
 
 
-def _train_parallel(
-    jobs: list[tuple[str, Any]], tcfg: Any, state: DemoState, train_paths: list[str], hooks: Hooks
-) -> None:
+def run_jobs(jobs: list[Job], hooks: Hooks, on_done: Callable[[str, Any], None]) -> None:
+    """Every job in a spawned process of its own, all at once; `on_done(name, summary)` as each one finishes. A
+    failed job raises (the others are stopped)."""
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch state
     messages = ctx.Queue()
     advance, seen = {}, {}
     procs = []
-    for name, bank in jobs:
-        advance[name], seen[name] = hooks.stage(f"policy {name}", tcfg.steps), 0
-        folder = str(state.out / "policies" / name)
-        args = (name, tcfg, train_paths, folder, bank, messages)
-        procs.append(ctx.Process(target=_train_in_process, args=args, name=f"cover-policy-{name}"))
+    for job in jobs:
+        advance[job.name], seen[job.name] = hooks.stage(job.name, job.steps), 0
+        procs.append(ctx.Process(target=_run_job, args=(job, messages), name=f"cover-{job.name.replace(' ', '-')}"))
     for p in procs:
         p.start()
-    pending = {name for name, _ in jobs}
+    pending = {job.name for job in jobs}
     try:
         while pending:
             try:
@@ -90,21 +110,39 @@ def _train_parallel(
             except queue.Empty:
                 dead = [p.name for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
                 if dead:
-                    raise RuntimeError(f"policy training process(es) {dead} died without a report") from None
+                    raise RuntimeError(f"training process(es) {dead} died without a report") from None
                 continue
             if kind == "step":
                 advance[name](payload - seen[name])
                 seen[name] = payload
             elif kind == "error":
-                raise RuntimeError(f"training policy {name!r} failed:\n{payload}")
+                raise RuntimeError(f"{name} failed:\n{payload}")
             else:
                 pending.discard(name)
-                _record(state, name, hooks)
+                on_done(name, payload)
     finally:
         for p in procs:
             p.join(timeout=30)
             if p.is_alive():
                 p.terminate()
+
+
+def _train_parallel(
+    jobs: list[tuple[str, Any]], tcfg: Any, state: DemoState, train_paths: list[str], hooks: Hooks
+) -> None:
+    """The policies at once, one process each, with the jobs later stages left in `state.beside`."""
+    policy_jobs = [Job(f"policy {name}", tcfg.steps, _train_policy_job,
+                       (tcfg, train_paths, str(state.out / "policies" / name), bank)) for name, bank in jobs]
+    beside = {job.name: stage for stage, job in state.beside.items()}
+
+    def on_done(label: str, summary: Any) -> None:
+        if label in beside:
+            state.beside_done[beside[label]] = summary
+        else:
+            _record(state, label.removeprefix("policy "), hooks)
+
+    run_jobs(policy_jobs + list(state.beside.values()), hooks, on_done)
+    state.beside = {}
 
 
 def _record(state: DemoState, name: str, hooks: Hooks) -> None:
@@ -177,6 +215,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     if cfg.policy_workers > 1:
         _train_parallel(jobs, tcfg, state, train_paths, hooks)
     else:
+        state.beside = {}  # one after the other in this process: the later stages' jobs run in their own stages
         for name, bank in jobs:
             advance = hooks.stage(f"policy {name}", tcfg.steps)
             train_policy(tcfg, train, state.out / "policies" / name, rephrase_bank=bank,
