@@ -92,7 +92,7 @@ def _run_job(job: Job, messages: Any) -> None:
 
 def run_jobs(jobs: list[Job], hooks: Hooks, on_done: Callable[[str, Any], None]) -> None:
     """Every job in a spawned process of its own, all at once; `on_done(name, summary)` as each one finishes. A
-    failed job raises (the others are stopped)."""
+    failed job raises, and the others are stopped at once."""
     ctx = mp.get_context("spawn")  # fresh interpreters: no forked torch state
     messages = ctx.Queue()
     advance, seen = {}, {}
@@ -103,6 +103,7 @@ def run_jobs(jobs: list[Job], hooks: Hooks, on_done: Callable[[str, Any], None])
     for p in procs:
         p.start()
     pending = {job.name for job in jobs}
+    finished = False
     try:
         while pending:
             try:
@@ -120,8 +121,11 @@ def run_jobs(jobs: list[Job], hooks: Hooks, on_done: Callable[[str, Any], None])
             else:
                 pending.discard(name)
                 on_done(name, payload)
+        finished = True
     finally:
         for p in procs:
+            if not finished:  # a job failed (or the caller was interrupted): the others' results are not wanted
+                p.terminate()
             p.join(timeout=30)
             if p.is_alive():
                 p.terminate()
