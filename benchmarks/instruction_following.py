@@ -10,6 +10,8 @@ demo's held-out windows of unseen layouts (`cover.eval.offline.instruction_follo
   swapped    share where the counterfactual beats the true chunk under the template naming the other object;
   following  their mean: 1.0 goes where the instruction says, 0.5 ignores it.
 Each with the window's executed history and with it masked (the first decision of an episode has none).
+With `--red-team`, "named" is scored under the task's packaged red-team instruction, the words CoVer scores
+every candidate against, instead of its template.
 
 With `--train-mix ROOT ...` (LeRobot datasets whose counterfactual chunks record their task: `cover data
 generate` since `action.counterfactual_objects`) it runs instead on the training-mix templates the demo's split
@@ -64,6 +66,9 @@ def main() -> None:
                     help="run on the held-out templates of the demo's own verifier data (training demos and the "
                          "verifier's extra demos); --train-mix names other datasets instead")
     ap.add_argument("--split-seed", type=int, default=0, help="with --train-mix: the verifier's split seed")
+    ap.add_argument("--red-team", action="store_true",
+                    help="'named' under the task's packaged red-team instruction (what CoVer scores against) "
+                         "instead of its template; 'swapped' stays the template naming the other object")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.train_mix or args.held_out_templates:
@@ -88,11 +93,18 @@ def main() -> None:
     results: dict[str, dict] = {}
     print("| verifier | task | windows | with history: named / swapped / following | history masked: named / swapped / following |")
     print("|---|---|---|---|---|")
+    said = {}
+    if args.red_team:
+        from cover.eval.agents import load_redteam_instructions
+
+        redteam = load_redteam_instructions()
+        said = {task: redteam[task]["red_team"] for task in tasks if task in redteam}
     for vdir in verifiers:
         verifier = load_verifier(vdir).eval()
         results[vdir] = {}
-        for task, (named, swapped) in tasks.items():
-            sub = held.subset(np.flatnonzero(templates == named))
+        for task, (template, swapped) in tasks.items():
+            sub = held.subset(np.flatnonzero(templates == template))
+            named = said.get(task, template)
             row, cells = following_row(verifier, sub, [named] * len(sub), [swapped] * len(sub), 0)
             results[vdir][task] = row
             print(f"| {vdir} | {task} | {row['history']['windows']} | {cells} |", flush=True)
