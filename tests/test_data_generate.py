@@ -54,7 +54,7 @@ def test_perturbed_rollouts_record_the_expert_command_not_the_executed_action():
     env = TabletopEnv("train", image_size=32)
     drift = {}
     for perturbation in (0.0, 0.02):
-        episode = rollout((11, 32, None, 0.0, perturbation, False, "", 0.0, 0.0))
+        episode = rollout((11, 32, None, 0.0, perturbation, False, "", 0.0, 0.0, 0.0, "random"))
         assert episode is not None  # the expert still succeeds under perturbation
         env.reset(seed=11, options={"task": "train"})
         replayed = [env.step(a)[0]["state"] for a in episode.actions[:-1]]
@@ -72,7 +72,7 @@ def test_premature_closes_are_executed_and_the_expert_label_reopens():
 
     closes = {}
     for grip in (0.0, 0.15):
-        episode = rollout((11, 32, None, 0.0, 0.0, False, "", 0.0, grip))
+        episode = rollout((11, 32, None, 0.0, 0.0, False, "", 0.0, grip, 0.0, "random"))
         assert episode is not None  # recovers and succeeds
         closed = episode.states[:, 6] < 0.5
         starts = np.flatnonzero(closed[1:] & ~closed[:-1]) + 1  # frames where the recorded gripper is newly closed
@@ -114,6 +114,44 @@ def test_counterfactual_tasks_pick_another_target_and_another_receiver():
     assert picks == {("pingpong_ball", "orange"), ("orange", "pingpong_ball")}
 
 
+def test_counterfactual_pick_category_aims_at_the_distractor_of_the_targets_category():
+    from cover.data.generate import counterfactual_tasks
+    from cover.sim.tasks import TaskSpec
+
+    task = TaskSpec("t", "redbull_can", "plate", "on", distractors=("carrot", "coke_can", "orange", "towel"))
+    picks = {s: counterfactual_tasks(task, np.random.default_rng(s), "category")[0].target for s in range(12)}
+    assert set(picks.values()) == {"coke_can"}, picks  # the one drink can among the graspable distractors
+    plain = {counterfactual_tasks(task, np.random.default_rng(s))[0].target for s in range(12)}
+    assert plain == {"carrot", "coke_can", "orange"}  # the plain rule: any graspable distractor
+    # no distractor of the target's category: the plain seeded choice, draw for draw
+    task = TaskSpec("u", "spoon", "plate", "on", distractors=("carrot", "orange"))
+    for s in range(6):
+        assert (counterfactual_tasks(task, np.random.default_rng(s), "category")
+                == counterfactual_tasks(task, np.random.default_rng(s)))
+    with pytest.raises(ValueError, match="'random' or 'category'"):
+        counterfactual_tasks(task, np.random.default_rng(0), "nearest")
+
+
+def test_confuser_episodes_hold_a_distractor_of_the_targets_category():
+    """`confusers` reaches the env's training sampler through a rollout; the scene labels name the confuser."""
+    from cover.data.generate import rollout
+    from cover.sim.objects import OBJECTS
+
+    from cover.sim.tasks import MOVABLE
+
+    names, checked = list(OBJECTS), 0
+    for seed in range(6):
+        episode = rollout((seed, 32, None, 0.0, 0.0, True, "", 0.0, 0.0, 1.0, "category"))
+        assert episode is not None
+        target = episode.task_id.removeprefix("train/").split("-")[0]
+        if not any(OBJECTS[n].category == OBJECTS[target].category for n in MOVABLE if n != target):
+            continue  # a category of one (spoon, cup, sponge): no confuser exists
+        c0 = names[int(episode.counterfactual_objects[0, 0, 0])]
+        assert c0 != target and OBJECTS[c0].category == OBJECTS[target].category, (seed, target, c0)
+        checked += 1
+    assert checked >= 3, checked
+
+
 def test_scene_labels_leave_the_rollout_unchanged_and_hold_imagined_chunks():
     """With labels on, the recorded episode (DART-perturbed here) is bit-identical to one without; every
     frame's counterfactual is what a fresh expert for the other task does from that frame's state."""
@@ -123,7 +161,7 @@ def test_scene_labels_leave_the_rollout_unchanged_and_hold_imagined_chunks():
     from cover.sim.objects import OBJECTS
 
     job = (5, 32, "redbull_on_plate", 0.0, 0.02)
-    plain, labelled = rollout((*job, False, "", 0.0, 0.0)), rollout((*job, True, "", 0.0, 0.0))
+    plain, labelled = rollout((*job, False, "", 0.0, 0.0, 0.0, "random")), rollout((*job, True, "", 0.0, 0.0, 0.0, "random"))
     assert plain is not None and labelled is not None and plain.objects is None
     for name in ("images", "states", "actions", "keypoints", "positions"):
         np.testing.assert_array_equal(getattr(plain, name), getattr(labelled, name), err_msg=name)
@@ -205,7 +243,7 @@ def test_driven_rollouts_execute_the_driver_and_record_the_expert_from_each_stat
     policy = FlowPolicy(cfg, ActionStats(np.zeros(7, np.float32), np.full(7, 0.02, np.float32)),
                         ActionStats(np.zeros(STATE_DIM, np.float32), np.ones(STATE_DIM, np.float32)))
     policy.save_pretrained(tmp_path / "driver")
-    episode = rollout((11, 32, None, 0.0, 0.0, False, str(tmp_path / "driver"), 1.0, 0.0))
+    episode = rollout((11, 32, None, 0.0, 0.0, False, str(tmp_path / "driver"), 1.0, 0.0, 0.0, "random"))
     assert episode is not None  # kept: an untrained driver does not finish the task
     env = TabletopEnv("train", image_size=32)
     obs, _ = env.reset(seed=11, options={"task": "train"})
@@ -227,7 +265,7 @@ def test_driven_rollouts_execute_the_driver_and_record_the_expert_from_each_stat
     assert label_replay_differs  # the recorded labels are not what was executed
     assert episode.executed.shape == episode.actions.shape and episode.expert_chunks.shape == (len(episode.actions), 4, 7)
     # undriven episodes record neither
-    plain = rollout((11, 32, None, 0.0, 0.0, False, "", 0.0, 0.0))
+    plain = rollout((11, 32, None, 0.0, 0.0, False, "", 0.0, 0.0, 0.0, "random"))
     assert plain is not None and plain.executed is None and plain.expert_chunks is None
     with pytest.raises(ValueError, match="driver_share"):
         generate_dataset(tmp_path / "d", 1, driver=tmp_path / "driver", driver_share=0.0)

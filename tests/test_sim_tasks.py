@@ -131,3 +131,40 @@ def test_gym_ids_are_registered_on_import():
         assert env.spec is not None and env.spec.max_episode_steps == 50
     finally:
         env.close()
+
+
+def test_training_sampler_without_confusers_draws_what_it_always_drew():
+    """Recorded from the sampler before `confuser_share` existed: the same tasks and the same generator state."""
+    from cover.sim.tasks import sample_training_task
+
+    rng = np.random.default_rng(123)
+    got = [(t.target, t.receptacle, t.distractors) for t in (sample_training_task(rng) for _ in range(4))]
+    assert got == [
+        ("spoon", "plate", ("eggplant", "sponge", "blue_block", "red_plate")),
+        ("potato", "red_plate", ("pingpong_ball", "lemon", "tennis_ball")),
+        ("strawberry", "bowl", ("orange", "green_plate")),
+        ("apple", "bowl", ("banana", "tennis_ball", "yellow_block")),
+    ]
+    assert int(rng.integers(1000)) == 739
+
+
+def test_confuser_share_puts_a_same_category_distractor_in_that_share_of_scenes():
+    from cover.sim.objects import OBJECTS
+    from cover.sim.tasks import MOVABLE, confusers, sample_training_task
+
+    def share(p: float) -> float:
+        rng, hits, eligible = np.random.default_rng(7), 0, 0
+        for _ in range(3000):
+            t = sample_training_task(rng, confuser_share=p)
+            if confusers(t.target, [n for n in MOVABLE if n not in (t.target, t.receptacle)]):
+                eligible += 1
+                hits += any(OBJECTS[d].category == OBJECTS[t.target].category for d in t.distractors if d != t.target)
+        return hits / eligible
+
+    plain, half, every = share(0.0), share(0.5), share(1.0)
+    assert every == 1.0
+    assert plain < 0.35, plain  # by chance only (1-3 distractors of 20 objects)
+    # half the eligible scenes get one on purpose, and the others still by chance
+    assert abs(half - (0.5 + 0.5 * plain)) < 0.04, (plain, half)
+    with pytest.raises(ValueError, match="confuser_share"):
+        sample_training_task(np.random.default_rng(0), confuser_share=1.5)

@@ -29,6 +29,8 @@ class GenerateConfig:
     driver: str | None = None  # FlowPolicy checkpoint that executes a share of the chunks (expert-labelled, DAgger)
     driver_share: float = 0.5  # with --driver: the share of chunks the driver executes
     grip_perturbation: float = 0.0  # per approach step: probability of a premature close (executed, not recorded)
+    confusers: float = 0.0  # share of training scenes given a distractor of the target's category, where one exists
+    counterfactual_pick: Literal["random", "category"] = "random"  # c = 0 toward such a distractor ("category")
 
 
 def generate(argv: list[str]) -> None:

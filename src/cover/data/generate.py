@@ -101,8 +101,9 @@ def _env(image_size: int) -> Any:
 PERTURBED_SHARE = 1 / 3  # share of moving steps whose executed Δxyz is perturbed (`perturbation` > 0)
 GRIP_FLIP_STEPS = 3  # executed steps a premature close lasts (`grip_perturbation` > 0)
 # seed, image size, eval task id or None, noise, perturbation, scene labels (objects + counterfactuals),
-# driver policy checkpoint or "" (none), share of chunks the driver executes, premature-close probability
-Job = tuple[int, int, str | None, float, float, bool, str, float, float]
+# driver policy checkpoint or "" (none), share of chunks the driver executes, premature-close probability,
+# share of training scenes with a same-category distractor, counterfactual pick rule
+Job = tuple[int, int, str | None, float, float, bool, str, float, float, float, str]
 _DRIVERS: dict[str, Any] = {}  # driver policy per checkpoint folder, one per process
 
 
@@ -144,22 +145,30 @@ def _driver_chunk(policy: Any, obs: dict[str, Any], instruction: str, seed: int)
     return chunk[0].numpy().astype(np.float32)
 
 
-def counterfactual_tasks(task: Any, rng: np.random.Generator) -> list[Any]:
+CounterfactualPick = Literal["random", "category"]
+
+
+def counterfactual_tasks(task: Any, rng: np.random.Generator, pick_rule: CounterfactualPick = "random") -> list[Any]:
     """The NC = 2 alternative tasks of a scene (TaskSpecs, None where the scene offers none):
 
     c = 0  another graspable object of the scene onto the same receiver (a seeded choice among the
-           graspable distractors);
+           graspable distractors; with `pick_rule="category"` among those of the target's category when the
+           scene holds one, `cover.sim.tasks.confusers`: the hardest pair for the words to decide);
     c = 1  the same target onto another receiver of the scene that it fits (`cover.sim.tasks._fits`), else
            another graspable distractor (not c = 0's) onto the same receiver.
     """
     from cover.sim.objects import OBJECTS
-    from cover.sim.tasks import TaskSpec, _fits
+    from cover.sim.tasks import TaskSpec, _fits, confusers
+
+    if pick_rule not in ("random", "category"):
+        raise ValueError(f"counterfactual pick rule must be 'random' or 'category', got {pick_rule!r}")
 
     def pick(names: list[str]) -> str | None:
         return names[int(rng.integers(len(names)))] if names else None
 
     graspable = [n for n in task.distractors if OBJECTS[n].kind == "object"]
-    other_target = pick(graspable)
+    same = confusers(task.target, graspable) if pick_rule == "category" else []
+    other_target = pick(same or graspable)
     other_receiver = pick(
         [n for n in task.distractors if OBJECTS[n].is_receiver and n != task.target and _fits(task.target, n)]
     )
@@ -228,7 +237,8 @@ def rollout(job: Job) -> Rollout | None:
     """
     from cover.sim.expert import ScriptedExpert, imagine_chunk
 
-    seed, image_size, task_id, noise, perturbation, scene_labels, driver_path, driver_share, grip_perturbation = job
+    (seed, image_size, task_id, noise, perturbation, scene_labels, driver_path, driver_share, grip_perturbation,
+     confuser_share, pick_rule) = job
     grip_rng = np.random.default_rng([seed, 4])
     flip_left, resume_next = 0, False
     driver = _driver(driver_path) if driver_path else None
@@ -237,11 +247,12 @@ def rollout(job: Job) -> Rollout | None:
     perturb_rng = np.random.default_rng([seed, 1])
     env = _env(image_size)
     expert = ScriptedExpert(noise=noise, seed=seed)
-    options = {"task": task_id} if task_id is not None else {"task": "train"}
+    options = {"task": task_id} if task_id is not None else {"task": "train", "confusers": confuser_share}
     obs, info = env.reset(seed=seed, options=options)
     expert.reset()
     # its own stream, so the expert noise and the DART perturbation are the same with or without these labels
-    alternatives = counterfactual_tasks(env.unwrapped.task, np.random.default_rng([seed, 2])) if scene_labels else []
+    alternatives = (counterfactual_tasks(env.unwrapped.task, np.random.default_rng([seed, 2]), pick_rule)  # type: ignore[arg-type]
+                    if scene_labels else [])
     images, states, actions, keypoints, positions = [], [], [], [], []
     objects, counterfactuals = [], []
     ran, expert_chunks = [], []
@@ -312,14 +323,15 @@ def rollout(job: Job) -> Rollout | None:
 
 def _jobs(
     seed: int, image_size: int, split: Split, noise: float, perturbation: float, scene_labels: bool,
-    driver: str = "", driver_share: float = 0.0, grip_perturbation: float = 0.0,
+    driver: str = "", driver_share: float = 0.0, grip_perturbation: float = 0.0, confuser_share: float = 0.0,
+    pick_rule: CounterfactualPick = "random",
 ) -> Iterator[Job]:
     eval_ids = _eval_task_ids() if split == "eval" else None
     i = 0
     while True:
         task_id = eval_ids[i % len(eval_ids)] if eval_ids else None
         yield (seed * 1_000_003 + i, image_size, task_id, noise, perturbation, scene_labels, driver, driver_share,
-               grip_perturbation)
+               grip_perturbation, confuser_share, pick_rule)
         i += 1
 
 
@@ -355,6 +367,8 @@ def generate_dataset(
     driver: str | Path | None = None,
     driver_share: float = 0.5,
     grip_perturbation: float = 0.0,
+    confusers: float = 0.0,
+    counterfactual_pick: CounterfactualPick = "random",
 ) -> GenerateSummary:
     """Write `episodes` successful expert episodes to a LeRobot v3.0 dataset at `out`.
 
@@ -372,17 +386,27 @@ def generate_dataset(
 
     `driver` (a FlowPolicy checkpoint folder) executes a `driver_share` of the chunks, every frame labelled by
     the expert (`rollout`); driven episodes are written whether or not they succeed.
+
+    `confusers` is the share of training scenes given a distractor of the target's category where one exists
+    (`cover.sim.tasks.sample_training_task`); `counterfactual_pick="category"` aims counterfactual c = 0 at such
+    a distractor when the scene holds one (`counterfactual_tasks`). Both default to the plain recipe.
     """
     if suite == "simpler":
         if perturbation > 0 or grip_perturbation > 0:
             raise ValueError("perturbation / grip_perturbation are not supported for suite='simpler'; use expert_noise")
         if driver is not None:
             raise ValueError("a driver policy is not supported for suite='simpler'")
+        if confusers > 0 or counterfactual_pick != "random":
+            raise ValueError("confusers / counterfactual_pick are not supported for suite='simpler'")
     if driver is not None:
         if not Path(driver).is_dir():
             raise FileNotFoundError(f"driver policy {driver} does not exist; pass a FlowPolicy checkpoint folder")
         if not 0.0 < driver_share <= 1.0:
             raise ValueError(f"driver_share must be in (0, 1], got {driver_share}")
+    if not 0.0 <= confusers <= 1.0:
+        raise ValueError(f"confusers must be in [0, 1], got {confusers}")
+    if counterfactual_pick not in ("random", "category"):
+        raise ValueError(f"counterfactual_pick must be 'random' or 'category', got {counterfactual_pick!r}")
     if not 0.0 <= grip_perturbation < 1.0:
         raise ValueError(f"grip_perturbation must be in [0, 1), got {grip_perturbation}")
     if episodes < 1:
@@ -421,7 +445,7 @@ def generate_dataset(
         else:
             jobs = _jobs(seed, image_size, split, expert_noise, perturbation, scene_labels,
                          str(driver) if driver is not None else "", driver_share if driver is not None else 0.0,
-                         grip_perturbation)
+                         grip_perturbation, confusers, counterfactual_pick)
             roll = rollout
         bounded = (next(jobs) for _ in range(max_attempts))
         results = in_order(pool, roll, bounded, window=2 * workers) if pool else map(roll, bounded)

@@ -45,6 +45,11 @@ class DemoArgs:
     verifier_dagger: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     # the verifier trains on the expert demos' windows only, even where the preset adds the DAgger rounds'
     no_verifier_dagger: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
+    # hard pairs for the words: the share of the verifier's extra scenes given a distractor of the target's
+    # category (DemoConfig.verifier_extra_confusers; -1 = the preset's), and counterfactual c = 0's rule in the
+    # training-mix data ("category": toward such a distractor; "" = the preset's)
+    verifier_extra_confusers: float = -1.0
+    counterfactual_pick: Literal["", "random", "category"] = ""
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
     until: str = ""  # stop after this stage (e.g. tower: data, policies and the tower for an ablation); no report
@@ -165,6 +170,10 @@ def config_from_args(args: DemoArgs) -> DemoConfig:
                              "suite's scene labels already")
         changes.update(simpler_scene_labels=True, tower_preset=FULL.tower_preset,
                        verifier_image_size=FULL.verifier_image_size)
+    if args.verifier_extra_confusers >= 0:
+        changes["verifier_extra_confusers"] = args.verifier_extra_confusers
+    if args.counterfactual_pick:
+        changes["counterfactual_pick"] = args.counterfactual_pick
     if args.seed >= 0:
         changes["seed"] = args.seed
     if args.torch_threads >= 0:

@@ -50,6 +50,12 @@ class DemoConfig:
     # demos' perturbation); their windows of a template the policy data lacks are dropped (the bank has no
     # rephrases for it). The policies train on `episodes` alone. 0 = the verifier trains on the policy data
     verifier_extra_episodes: int = 0
+    # hard pairs for the words (sim): the share of the verifier's extra scenes given a distractor of the target's
+    # category where one exists (`cover data generate --confusers`; the policy data is left as it is), and the rule
+    # for counterfactual c = 0 in the training-mix datasets ("category": toward such a distractor when the scene
+    # holds one; the held-out demos keep "random", so the offline metrics score the same chunks)
+    verifier_extra_confusers: float = 0.0
+    counterfactual_pick: str = "random"
     testtime_rephrases: int = 40  # offline rephrases per held-out template for the scaling analysis
     bank_size: int = 16  # training rephrases per template (the paper's 16x)
     heldout_phrasings: int = 8  # extra rephrases per template kept out of training, for held-out evaluation
@@ -126,6 +132,13 @@ class DemoConfig:
             ]
             if problems:
                 raise ValueError("data_source 'simpler' cannot run this config: " + "; ".join(problems))
+        if self.counterfactual_pick not in ("random", "category"):
+            raise ValueError(f"counterfactual_pick must be 'random' or 'category', got {self.counterfactual_pick!r}")
+        if not 0.0 <= self.verifier_extra_confusers <= 1.0:
+            raise ValueError(f"verifier_extra_confusers must be in [0, 1], got {self.verifier_extra_confusers}")
+        if self.data_source != "sim" and (self.verifier_extra_confusers or self.counterfactual_pick != "random"):
+            raise ValueError("verifier_extra_confusers / counterfactual_pick need data_source 'sim' (the embedded "
+                             "suite's training mix); leave them at 0 / 'random'")
         if self.verifier_extra_episodes and self.data_source != "sim":
             raise ValueError(f"verifier_extra_episodes needs data_source 'sim' (the embedded suite's expert), got "
                              f"{self.data_source!r}; set it to 0")

@@ -198,7 +198,7 @@ class TabletopEnv(gym.Env):
         if task == TRAIN:
             # a sampled scene with several long objects may not fit the table: draw another (still seeded)
             for _ in range(TRAIN_LAYOUT_TRIES):
-                self.task = sample_training_task(rng)
+                self.task = sample_training_task(rng, confuser_share=float((options or {}).get("confusers", 0.0)))
                 try:
                     layout = sample_layout(self.task, rng)
                     break

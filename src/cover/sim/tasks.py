@@ -93,14 +93,33 @@ TRAIN_COMBINATIONS: tuple[tuple[str, str], ...] = tuple(
 )
 
 
-def sample_training_task(rng: np.random.Generator, max_distractors: int = 3) -> TaskSpec:
-    """A training task: a combination from `TRAIN_COMBINATIONS`, 1..max_distractors distractors, maybe a wrong receiver."""
+def confusers(target: str, candidates: list[str]) -> list[str]:
+    """The `candidates` of `target`'s category ("drink can", "vegetable", ...): the distractors that only the
+    instruction's words tell apart from the target, as in the OOD tasks (the Coke can beside the Red Bull can)."""
+    return [n for n in candidates if n != target and OBJECTS[n].category == OBJECTS[target].category]
+
+
+def sample_training_task(rng: np.random.Generator, max_distractors: int = 3, confuser_share: float = 0.0) -> TaskSpec:
+    """A training task: a combination from `TRAIN_COMBINATIONS`, 1..max_distractors distractors, maybe a wrong receiver.
+
+    With `confuser_share` > 0, that share of the scenes whose target has another object of its category
+    (`confusers`) holds one of them as the first distractor; the other distractors are drawn as usual. At 0
+    the draws are exactly those of the plain sampler (no extra random numbers are taken).
+    """
+    if not 0.0 <= confuser_share <= 1.0:
+        raise ValueError(f"confuser_share must be in [0, 1], got {confuser_share}")
     target, receiver = TRAIN_COMBINATIONS[int(rng.integers(len(TRAIN_COMBINATIONS)))]
     relation = OBJECTS[receiver].relation
     assert relation is not None
     others = [n for n in MOVABLE if n not in (target, receiver)]
     n_distractors = int(rng.integers(1, max_distractors + 1))
-    distractors = [others[i] for i in rng.choice(len(others), size=n_distractors, replace=False)]
+    same = confusers(target, others) if confuser_share > 0 else []
+    if same and rng.random() < confuser_share:
+        first = same[int(rng.integers(len(same)))]
+        rest = [n for n in others if n != first]
+        distractors = [first, *(rest[i] for i in rng.choice(len(rest), size=n_distractors - 1, replace=False))]
+    else:
+        distractors = [others[i] for i in rng.choice(len(others), size=n_distractors, replace=False)]
     if rng.random() < 0.5:  # a second receiver makes the receiver word matter as well
         wrong = [n for n in RECEPTACLES if n != receiver]
         distractors.append(wrong[int(rng.integers(len(wrong)))])

@@ -33,14 +33,15 @@ def _sim_data(cfg: DemoConfig, folder: Path, hooks: Hooks) -> tuple[Any, Any, di
     from cover.sim.tasks import TASKS
 
     roots = {"train": folder / "lerobot_train", "heldout": folder / "lerobot_heldout"}
-    for name, episodes, split, seed, perturbation, grip in (
-        ("train", cfg.episodes, "train", cfg.seed, cfg.perturbation, cfg.grip_perturbation),
+    for name, episodes, split, seed, perturbation, grip, pick in (
+        ("train", cfg.episodes, "train", cfg.seed, cfg.perturbation, cfg.grip_perturbation, cfg.counterfactual_pick),
         # unseen layouts of the 7 eval tasks, clean expert paths (the offline metrics score the expert's chunks)
-        ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0, 0.0),
+        ("heldout", cfg.heldout_episodes, "eval", cfg.seed + 10_000, 0.0, 0.0, "random"),
     ):
         generate_dataset(
             roots[name], episodes, seed=seed, split=split, workers=2, perturbation=perturbation, overwrite=True,
             progress=ticker(hooks.stage(f"expert demos ({name})", episodes)), grip_perturbation=grip,
+            counterfactual_pick=pick,  # type: ignore[arg-type]
         )
     train = load_windows(roots["train"], DEFAULT_HISTORY, DEFAULT_CHUNK)
     heldout = load_windows(roots["heldout"], DEFAULT_HISTORY, DEFAULT_CHUNK)
@@ -70,6 +71,7 @@ def _verifier_extra(cfg: DemoConfig, folder: Path, train: Any, hooks: Hooks) -> 
         root, cfg.verifier_extra_episodes, seed=cfg.seed + 20_000, split="train", workers=2,
         perturbation=cfg.perturbation, overwrite=True, grip_perturbation=cfg.grip_perturbation,
         progress=ticker(hooks.stage("expert demos (verifier extra)", cfg.verifier_extra_episodes)),
+        confusers=cfg.verifier_extra_confusers, counterfactual_pick=cfg.counterfactual_pick,  # type: ignore[arg-type]
     )
     extra = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
     kept = extra.of_templates(train.tasks)

@@ -179,6 +179,7 @@ def _dagger(cfg: DemoConfig, state: DemoState, hooks: Hooks, tcfg: Any) -> dict[
         generate_dataset(
             root, episodes, seed=seed, split="train", workers=2, perturbation=cfg.perturbation, overwrite=True,
             driver=driver, driver_share=cfg.policy_dagger_share, grip_perturbation=cfg.grip_perturbation,
+            counterfactual_pick=cfg.counterfactual_pick,  # type: ignore[arg-type]
             progress=ticker(hooks.stage(f"DAgger episodes (round {r})", episodes)),
         )
         windows = load_windows(root, DEFAULT_HISTORY, DEFAULT_CHUNK)
