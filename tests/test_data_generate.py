@@ -136,7 +136,6 @@ def test_confuser_episodes_hold_a_distractor_of_the_targets_category():
     """`confusers` reaches the env's training sampler through a rollout; the scene labels name the confuser."""
     from cover.data.generate import rollout
     from cover.sim.objects import OBJECTS
-
     from cover.sim.tasks import MOVABLE
 
     names, checked = list(OBJECTS), 0

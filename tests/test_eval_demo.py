@@ -468,6 +468,16 @@ def test_a_stage_beside_another_gets_its_job_there_when_both_run_in_the_same_cal
     pipeline.run_demo(dataclasses.replace(cfg, resume=True, from_stage="tower"))
     assert seen == [("tower", "trained here")] and not made
 
+    # a stage that leaves its job unrun (one process, policy_workers 1): the next stage starts without it
+    seen.clear()
+    looked = []
+    fake = (Stage("data", lambda cfg, state, hooks: None), Stage("policies", lambda cfg, state, hooks: None),
+            Stage("tower", lambda cfg, state, hooks: looked.append((dict(state.beside), dict(state.beside_done))),
+                  beside="policies", job=job), Stage("report", lambda cfg, state, hooks: None, always=True))
+    monkeypatch.setattr(pipeline, "STAGES", fake)
+    pipeline.run_demo(dataclasses.replace(cfg, out=str(tmp_path / "b")))
+    assert made and looked == [({}, {})]
+
 
 def test_simpler_scene_labels_flag_turns_on_the_labels_and_the_tower_on_simpler_only():
     from cover.eval.demo import DemoArgs, config_from_args

@@ -94,6 +94,7 @@ def run_demo(cfg: DemoConfig, hooks: Hooks | None = None) -> dict[str, Any]:
                     state.beside[later.name] = job
         t0 = time.perf_counter()
         stage.run(cfg, state, hooks)
+        state.beside = {}  # a job the stage did not run (e.g. policy_workers 1) runs in its own stage instead
         state.timings[stage.name] = time.perf_counter() - t0
         state.manifest["timings_s"] = {**state.manifest.get("timings_s", {}), **state.timings}
         save_manifest(state)

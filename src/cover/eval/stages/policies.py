@@ -146,7 +146,6 @@ def _train_parallel(
             _record(state, label.removeprefix("policy "), hooks)
 
     run_jobs(policy_jobs + list(state.beside.values()), hooks, on_done)
-    state.beside = {}
 
 
 def _record(state: DemoState, name: str, hooks: Hooks) -> None:
@@ -220,7 +219,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
     if cfg.policy_workers > 1:
         _train_parallel(jobs, tcfg, state, train_paths, hooks)
     else:
-        state.beside = {}  # one after the other in this process: the later stages' jobs run in their own stages
+        # one after the other in this process: later stages' jobs are left undone and run in their own stages
         for name, bank in jobs:
             advance = hooks.stage(f"policy {name}", tcfg.steps)
             train_policy(tcfg, train, state.out / "policies" / name, rephrase_bank=bank,

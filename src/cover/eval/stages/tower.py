@@ -33,18 +33,25 @@ def tower_config(cfg: DemoConfig):
     )
 
 
+def _pretrain(train: Any, folder: Any, tcfg: Any, progress: Callable[[int], None]) -> dict:
+    """Pretrain on the training windows `train`; the manifest's summary (the result and its seconds).
+    `progress(step)` gets the steps done so far."""
+    from cover.backbones.tower import pretrain_tower
+
+    t0 = time.perf_counter()
+    result = pretrain_tower(train, folder, tcfg, progress=lambda step, loss: progress(step))
+    return {**dataclasses.asdict(result), "seconds": time.perf_counter() - t0}
+
+
 def _pretrain_job(train_path: str, folder: str, tcfg: Any, threads: int, progress: Callable[[int], None]) -> dict:
     """The tower's training in a process of its own (`policies.Job`): the training demos from disk, the demo's
     thread count, so the weights are those `run` trains in the demo's process."""
     import torch
 
-    from cover.backbones.tower import pretrain_tower
     from cover.data.windows import WindowDataset
 
     torch.set_num_threads(threads)
-    t0 = time.perf_counter()
-    result = pretrain_tower(WindowDataset.load(train_path), folder, tcfg, progress=lambda step, loss: progress(step))
-    return {**dataclasses.asdict(result), "seconds": time.perf_counter() - t0}
+    return _pretrain(WindowDataset.load(train_path), folder, tcfg, progress)
 
 
 def job(cfg: DemoConfig, state: DemoState) -> Any:
@@ -68,16 +75,17 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         save_manifest(state)
         hooks.done("tower", "skipped: the verifier reads the random conv net")
         return
-    from cover.backbones.tower import pretrain_tower
-
     tcfg = tower_config(cfg)
     summary = state.beside_done.pop("tower", None)
     beside = summary is not None
     if summary is None:
-        advance = hooks.stage("image tower", tcfg.steps)
-        t0 = time.perf_counter()
-        result = pretrain_tower(state.train, state.out / "tower", tcfg, progress=lambda step, loss: advance(1))
-        summary = {**dataclasses.asdict(result), "seconds": time.perf_counter() - t0}
+        advance, seen = hooks.stage("image tower", tcfg.steps), [0]
+
+        def progress(step: int) -> None:
+            advance(step - seen[0])
+            seen[0] = step
+
+        summary = _pretrain(state.train, state.out / "tower", tcfg, progress)
     state.manifest["tower"] = {"dir": summary["path"], **summary, **({"trained_beside": "policies"} if beside else {})}
     save_manifest(state)
     err = "n/a" if summary["val_error"] is None else f"{summary['val_error']:.3f}"
