@@ -91,3 +91,16 @@ def test_agent_drives_the_real_flow_policy() -> None:
     out = agent.infer(obs)
     assert out["actions"].shape == (4, 7) and np.isfinite(out["actions"]).all()
     assert torch.is_tensor(torch.from_numpy(out["actions"]))
+
+
+def test_a_state_beyond_float32_is_rejected_by_name_without_a_warning() -> None:
+    import warnings
+
+    from cover.policies.base import as_batch
+
+    obs = {"observation/image": np.zeros((8, 8, 3), np.uint8), "observation/state": np.array([0.0, 1e39]),
+           "prompt": "put carrot on plate"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the cast's overflow is expected and handled: no RuntimeWarning
+        with pytest.raises(ValueError, match="finite 1-D float array"):
+            as_batch(obs)

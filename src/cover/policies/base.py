@@ -60,7 +60,8 @@ def as_batch(obs: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, str]:
     image = np.asarray(obs[IMAGE_KEY])
     if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
         raise ValueError(f"{IMAGE_KEY} must be an (H, W, 3) uint8 array, got shape {image.shape} dtype {image.dtype}")
-    state = np.asarray(obs[STATE_KEY], dtype=np.float32)
+    with np.errstate(over="ignore"):  # a value beyond float32 becomes inf, which the check below rejects
+        state = np.asarray(obs[STATE_KEY], dtype=np.float32)
     if state.ndim != 1 or not np.isfinite(state).all():
         raise ValueError(f"{STATE_KEY} must be a finite 1-D float array, got shape {state.shape}")
     prompt = obs[PROMPT_KEY]
