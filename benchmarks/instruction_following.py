@@ -10,6 +10,9 @@ demo's held-out windows of unseen layouts (`cover.eval.offline.instruction_follo
   swapped    share where the counterfactual beats the true chunk under the template naming the other object;
   following  their mean: 1.0 goes where the instruction says, 0.5 ignores it.
 Each with the window's executed history and with it masked (the first decision of an episode has none).
+Beside them two mean score margins, m = s(true) − s(counterfactual): prior, (m_named + m_swapped) / 2, what the
+verifier prefers whatever the words; sensitivity, m_named − m_swapped, how far the words move it toward the
+object they name (< 0: against them).
 With `--red-team`, "named" is scored under the task's packaged red-team instruction, the words CoVer scores
 every candidate against, instead of its template.
 
@@ -91,7 +94,7 @@ def main() -> None:
         raise SystemExit("no evaluation task has exactly one other graspable object")
     verifiers = args.verifier or [manifest["verifier"]["dir"]]
     results: dict[str, dict] = {}
-    print("| verifier | task | windows | with history: named / swapped / following | history masked: named / swapped / following |")
+    print("| verifier | task | windows | with history: named / swapped / following (prior, sensitivity) | history masked: named / swapped / following (prior, sensitivity) |")
     print("|---|---|---|---|---|")
     said = {}
     if args.red_team:
@@ -120,7 +123,8 @@ def following_row(verifier, sub, named: list[str], swapped: list[str], c: int) -
     row = {h: instruction_following(verifier, sub, named, swapped, counterfactual=c, history=h == "history")
            for h in ("history", "masked")}
     cells = " | ".join(f"{100 * row[h]['named']:.1f} / {100 * row[h]['swapped']:.1f} / "
-                       f"{100 * row[h]['following']:.1f} %" for h in ("history", "masked"))
+                       f"{100 * row[h]['following']:.1f} % ({row[h]['prior']:+.3f}, {row[h]['sensitivity']:+.3f})"
+                       for h in ("history", "masked"))
     return row, cells
 
 
@@ -138,8 +142,8 @@ def simpler_heldout(args: argparse.Namespace, manifest: dict, held) -> None:
     said = counterfactual_instructions(held)
     templates = np.asarray(held.tasks)[held.task_index]
     results: dict[str, dict] = {}
-    print("| verifier | template | counterfactual | windows | with history: named / swapped / following | "
-          "history masked: named / swapped / following |")
+    print("| verifier | template | counterfactual | windows | with history: named / swapped / following (prior, sensitivity) | "
+          "history masked: named / swapped / following (prior, sensitivity) |")
     print("|---|---|---|---|---|---|")
     for vdir in args.verifier or [manifest["verifier"]["dir"]]:
         verifier = load_verifier(vdir).eval()
@@ -200,8 +204,8 @@ def held_out_templates(args: argparse.Namespace) -> None:
     _, val = split_for_verifier(DemoConfig(verifier_split=split, seed=args.split_seed), windows)
     named_all = counterfactual_instructions(val)
     results: dict[str, dict] = {}
-    print("| verifier | counterfactual | windows (episodes) | with history: named / swapped / following | "
-          "history masked: named / swapped / following |")
+    print("| verifier | counterfactual | windows (episodes) | with history: named / swapped / following (prior, sensitivity) | "
+          "history masked: named / swapped / following (prior, sensitivity) |")
     print("|---|---|---|---|---|")
     for vdir in args.verifier or [manifest["verifier"]["dir"]]:
         verifier = load_verifier(vdir).eval()

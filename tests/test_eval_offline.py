@@ -161,12 +161,19 @@ def test_instruction_following_is_one_for_a_verifier_that_reads_the_instruction_
     named, swapped = ["put a on plate"] * n, ["put b on plate"] * n
     reader = _DirectionVerifier(reads=True)
     got = instruction_following(reader, data, named, swapped)
+    # margins s(true) - s(cf): windows 0, 1 +1 under "a", -1 under "b"; window 2 +1 under both
     assert got == {"windows": 3, "named": 1.0, "swapped": pytest.approx(2 / 3), "following": pytest.approx(5 / 6),
-                   "per_episode": {"episode": [0, 1], "following": [1.0, 0.5]}}
-    blind = _DirectionVerifier(reads=False)
+                   "per_episode": {"episode": [0, 1], "following": [1.0, 0.5]},
+                   "prior": pytest.approx(1 / 3), "sensitivity": pytest.approx(4 / 3)}
+    blind = _DirectionVerifier(reads=False)  # +1 under either: it prefers the true chunk, the words move nothing
     assert instruction_following(blind, data, named, swapped) == {"windows": 3, "named": 1.0, "swapped": 0.0,
                                                                   "following": 0.5,
-                                                                  "per_episode": {"episode": [0, 1], "following": [0.5, 0.5]}}
+                                                                  "per_episode": {"episode": [0, 1], "following": [0.5, 0.5]},
+                                                                  "prior": pytest.approx(1.0), "sensitivity": 0.0}
+    # a verifier that reads the words backwards ("a" -> +y): sensitivity below 0
+    backwards = _DirectionVerifier(reads=True)
+    got = instruction_following(backwards, data, swapped, named)
+    assert got["sensitivity"] == pytest.approx(-4 / 3) and got["prior"] == pytest.approx(1 / 3)
     assert all(m.all() for m in blind.history_masks)
     blind.history_masks.clear()
     instruction_following(blind, data, named, swapped, history=False)

@@ -215,7 +215,12 @@ def instruction_following(
     object); "following", their mean: 1.0 for a verifier that goes where the instruction says, 0.5 for one that
     ignores it (whatever it prefers); "per_episode", each episode's "following" over its windows (for intervals
     that resample episodes). Both chunks are scored with the window's own history, or with it masked
-    (`history=False`: the first decision of an episode has none). Ties count as misses."""
+    (`history=False`: the first decision of an episode has none). Ties count as misses.
+
+    The shares say which chunk wins; two mean score margins say why. With m = s(true) − s(counterfactual) under
+    each instruction: "prior", the mean of (m_named + m_swapped) / 2, what the verifier prefers whatever the words
+    (> 0: the true chunk); "sensitivity", the mean of m_named − m_swapped, how far naming the target instead of
+    the other object moves the choice toward it (> 0 follows the words, 0 ignores them, < 0 goes against them)."""
     if data.counterfactuals is None or data.counterfactual_mask is None:
         raise ValueError("instruction_following needs windows with counterfactual chunks (scene labels); this "
                          "dataset has none: generate it with `cover data generate --scene-labels`")
@@ -225,7 +230,8 @@ def instruction_following(
         raise ValueError(f"named and swapped need one instruction per window ({len(data)}), got {len(named)} and "
                          f"{len(swapped)}")
     keep = np.flatnonzero(data.counterfactual_mask[:, counterfactual])
-    wins = {"named": [], "swapped": []}
+    wins: dict[str, list[np.ndarray]] = {"named": [], "swapped": []}
+    margins: dict[str, list[np.ndarray]] = {"named": [], "swapped": []}
     for sl in _batches(len(keep), batch_size):
         idx = keep[sl]
         images = torch.from_numpy(data.images[idx])
@@ -241,10 +247,14 @@ def instruction_following(
             s_true = verifier.score(ctx, true[:, None]).squeeze(1).numpy()
             s_other = verifier.score(ctx, other[:, None]).squeeze(1).numpy()
             wins[key].append(s_true > s_other if want_true else s_other > s_true)
+            margins[key].append(s_true - s_other)
     out: dict[str, Any] = {"windows": int(len(keep))}
     for key, parts in wins.items():
         out[key] = float(np.concatenate(parts).mean()) if len(keep) else float("nan")
     out["following"] = (out["named"] + out["swapped"]) / 2
+    m_named, m_swapped = (np.concatenate(margins[k]) if len(keep) else np.full(1, np.nan) for k in ("named", "swapped"))
+    out["prior"] = float(((m_named + m_swapped) / 2).mean())
+    out["sensitivity"] = float((m_named - m_swapped).mean())
     # per episode (windows of one episode are not independent: intervals resample episodes)
     both = (np.concatenate(wins["named"]).astype(float) + np.concatenate(wins["swapped"])) / 2 if len(keep) else np.zeros(0)
     episodes = data.episode[keep]
