@@ -69,6 +69,9 @@ def main() -> None:
                     help="run on the held-out templates of the demo's own verifier data (training demos and the "
                          "verifier's extra demos); --train-mix names other datasets instead")
     ap.add_argument("--split-seed", type=int, default=0, help="with --train-mix: the verifier's split seed")
+    ap.add_argument("--receivers", nargs="*", default=[], metavar="RECEIVER",
+                    help="also score each OOD pair under the templates putting both objects on these receivers "
+                         "(catalogue names, e.g. green_plate towel): the same scenes and chunks, other words")
     ap.add_argument("--red-team", action="store_true",
                     help="'named' under the task's packaged red-team instruction (what CoVer scores against) "
                          "instead of its template; 'swapped' stays the template naming the other object")
@@ -111,8 +114,28 @@ def main() -> None:
             row, cells = following_row(verifier, sub, [named] * len(sub), [swapped] * len(sub), 0)
             results[vdir][task] = row
             print(f"| {vdir} | {task} | {row['history']['windows']} | {cells} |", flush=True)
+            for receiver in args.receivers:
+                pair = receiver_pair(task, receiver)
+                row, cells = following_row(verifier, sub, [pair[0]] * len(sub), [pair[1]] * len(sub), 0)
+                results[vdir][f"{task} @ {receiver}"] = row
+                print(f"| {vdir} | {task}: '{pair[0]}' / '{pair[1]}' | {row['history']['windows']} | {cells} |",
+                      flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2))
+
+
+def receiver_pair(task: str, receiver: str) -> tuple[str, str]:
+    """(target, the scene's other graspable object) put on `receiver`, as templates: the words change, the
+    chunks scored (toward the task's own receiver) do not."""
+    from cover.sim.objects import OBJECTS
+    from cover.sim.tasks import get_task, instruction_for
+
+    if receiver not in OBJECTS or not OBJECTS[receiver].is_receiver:
+        raise SystemExit(f"--receivers: {receiver!r} is not a receiver of the catalogue; choose from "
+                         f"{sorted(n for n, o in OBJECTS.items() if o.is_receiver)}")
+    spec = get_task(task)
+    other = next(d for d in spec.distractors if OBJECTS[d].kind == "object")
+    return instruction_for(spec.target, receiver), instruction_for(other, receiver)
 
 
 def following_row(verifier, sub, named: list[str], swapped: list[str], c: int) -> tuple[dict, str]:
