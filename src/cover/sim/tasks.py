@@ -6,8 +6,9 @@ image alone decides what is right ("red" in "redbull" pulls towards the red Coke
 both vegetables; tennis ball, ping-pong ball and orange are all balls).
 
 Training: `sample_training_task` draws an (object, receiver) combination from `TRAIN_COMBINATIONS` plus 1-3
-distractor objects and sometimes a second, wrong receiver, so reading the instruction matters in training too.
-The three OOD (target, receiver) pairs never occur in training.
+distractor objects and sometimes a second, wrong receiver, so reading the instruction matters in training too;
+`confuser_share` makes one distractor share the target's category in that share of scenes. The three OOD
+(target, receiver) pairs never occur in training.
 """
 
 from __future__ import annotations
