@@ -130,6 +130,12 @@ def test_counterfactual_pick_category_aims_at_the_distractor_of_the_targets_cate
                 == counterfactual_tasks(task, np.random.default_rng(s)))
     with pytest.raises(ValueError, match="'random' or 'category'"):
         counterfactual_tasks(task, np.random.default_rng(0), "nearest")
+    from cover.eval.demo_config import DemoConfig
+
+    with pytest.raises(ValueError, match="'random' or 'category', got 'nearest'"):
+        DemoConfig(counterfactual_pick="nearest")
+    with pytest.raises(ValueError, match="need data_source 'sim'"):
+        DemoConfig(data_source="synthetic", verifier_extra_confusers=0.5)
 
 
 def test_confuser_episodes_hold_a_distractor_of_the_targets_category():

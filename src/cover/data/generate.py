@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -148,6 +148,13 @@ def _driver_chunk(policy: Any, obs: dict[str, Any], instruction: str, seed: int)
 CounterfactualPick = Literal["random", "category"]
 
 
+def check_counterfactual_pick(rule: str) -> None:
+    """Raise a ValueError naming the choices unless `rule` is a `CounterfactualPick`."""
+    choices = get_args(CounterfactualPick)
+    if rule not in choices:
+        raise ValueError(f"counterfactual_pick must be {' or '.join(map(repr, choices))}, got {rule!r}")
+
+
 def counterfactual_tasks(task: Any, rng: np.random.Generator, pick_rule: CounterfactualPick = "random") -> list[Any]:
     """The NC = 2 alternative tasks of a scene (TaskSpecs, None where the scene offers none):
 
@@ -160,8 +167,7 @@ def counterfactual_tasks(task: Any, rng: np.random.Generator, pick_rule: Counter
     from cover.sim.objects import OBJECTS
     from cover.sim.tasks import TaskSpec, _fits, confusers
 
-    if pick_rule not in ("random", "category"):
-        raise ValueError(f"counterfactual pick rule must be 'random' or 'category', got {pick_rule!r}")
+    check_counterfactual_pick(pick_rule)
 
     def pick(names: list[str]) -> str | None:
         return names[int(rng.integers(len(names)))] if names else None
@@ -405,8 +411,7 @@ def generate_dataset(
             raise ValueError(f"driver_share must be in (0, 1], got {driver_share}")
     if not 0.0 <= confusers <= 1.0:
         raise ValueError(f"confusers must be in [0, 1], got {confusers}")
-    if counterfactual_pick not in ("random", "category"):
-        raise ValueError(f"counterfactual_pick must be 'random' or 'category', got {counterfactual_pick!r}")
+    check_counterfactual_pick(counterfactual_pick)
     if not 0.0 <= grip_perturbation < 1.0:
         raise ValueError(f"grip_perturbation must be in [0, 1), got {grip_perturbation}")
     if episodes < 1:

@@ -132,8 +132,9 @@ class DemoConfig:
             ]
             if problems:
                 raise ValueError("data_source 'simpler' cannot run this config: " + "; ".join(problems))
-        if self.counterfactual_pick not in ("random", "category"):
-            raise ValueError(f"counterfactual_pick must be 'random' or 'category', got {self.counterfactual_pick!r}")
+        from cover.data.generate import check_counterfactual_pick
+
+        check_counterfactual_pick(self.counterfactual_pick)
         if not 0.0 <= self.verifier_extra_confusers <= 1.0:
             raise ValueError(f"verifier_extra_confusers must be in [0, 1], got {self.verifier_extra_confusers}")
         if self.data_source != "sim" and (self.verifier_extra_confusers or self.counterfactual_pick != "random"):
