@@ -28,9 +28,15 @@ extra demos: `DemoConfig.verifier_extra_episodes`), the split the demo's verifie
 On a SIMPLER demo recorded with `--simpler-scene-labels` the default run takes every held-out task whose scene
 holds another object or receiver (the OOD variants), with SIMPLER's instruction templates.
 
+With `--fresh ROOT` (a training-mix dataset no verifier trained on, e.g. `cover data generate --seed 50000
+--confusers 1 --counterfactual-pick category`) it runs on all of ROOT's windows, c = 0, one row per (target,
+other object) pair of one category (the OOD tasks' kind of pair: the Red Bull and the Coke can) and one row for
+all other pairs, each split by whether the demo's verifier trained on the window's template: do the words tell
+the two objects apart on scenes of the training distribution, where the OOD scenes say they do not?
+
     .venv/bin/python benchmarks/instruction_following.py --demo artifacts/demo \\
         [--verifier artifacts/demo/verifier/verifier other/verifier ...] [--out following.json] \\
-        [--train-mix regenerated_train extra_a extra_b --split-seed 0 | --held-out-templates]
+        [--train-mix regenerated_train extra_a extra_b --split-seed 0 | --held-out-templates | --fresh ROOT]
 """
 
 from __future__ import annotations
@@ -69,6 +75,9 @@ def main() -> None:
                     help="run on the held-out templates of the demo's own verifier data (training demos and the "
                          "verifier's extra demos); --train-mix names other datasets instead")
     ap.add_argument("--split-seed", type=int, default=0, help="with --train-mix: the verifier's split seed")
+    ap.add_argument("--fresh", default="", metavar="LEROBOT_ROOT",
+                    help="run on every window of this unseen training-mix dataset, per same-category pair (above)")
+    ap.add_argument("--min-windows", type=int, default=40, help="with --fresh: the fewest windows a pair row needs")
     ap.add_argument("--receivers", nargs="*", default=[], metavar="RECEIVER",
                     help="also score each OOD pair under the templates putting both objects on these receivers "
                          "(catalogue names, e.g. green_plate towel): the same scenes and chunks, other words")
@@ -77,6 +86,9 @@ def main() -> None:
                          "instead of its template; 'swapped' stays the template naming the other object")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.fresh:
+        fresh_pairs(args)
+        return
     if args.train_mix or args.held_out_templates:
         held_out_templates(args)
         return
@@ -245,6 +257,60 @@ def held_out_templates(args: argparse.Namespace) -> None:
             results[vdir][kind] = row
             print(f"| {vdir} | {kind} | {row['history']['windows']} ({row['episodes']}) | {cells} |", flush=True)
     compare_to_first(results)
+    if args.out:
+        Path(args.out).write_text(json.dumps(results, indent=2))
+
+
+def fresh_pairs(args: argparse.Namespace) -> None:
+    """The swap test (c = 0) on every window of an unseen dataset, per same-category (target, other object) pair,
+    split by whether the demo's verifier trained on the window's template."""
+    from cover.data.lerobot import load_windows
+    from cover.ensemble import load_verifier
+    from cover.eval.demo_config import DemoConfig
+    from cover.eval.manifest import load_manifest, state_from_manifest, verifier_windows
+    from cover.eval.stages.verifier import split_for_verifier
+    from cover.sim.objects import OBJECTS
+    from cover.sim.tasks import TRAIN_COMBINATIONS, instruction_for
+    from cover.training.negatives import counterfactual_instructions
+
+    manifest = load_manifest(args.demo)
+    state = state_from_manifest(manifest, args.demo)
+    split = json.loads((Path(args.demo) / "demo_config.json").read_text()).get("verifier_split", "template")
+    trained, _ = split_for_verifier(DemoConfig(verifier_split=split, seed=args.split_seed), verifier_windows(state))
+    trained_templates = set(trained.tasks[i] for i in np.unique(trained.task_index))
+    windows = load_windows(args.fresh)
+    if windows.counterfactual_objects is None:
+        raise SystemExit(f"{args.fresh}: its counterfactual chunks do not say which object they head to; generate "
+                         "it with this version's `cover data generate`")
+    swapped_all = [row[0] for row in counterfactual_instructions(windows)]
+    target_of = {instruction_for(t, r): t for t, r in TRAIN_COMBINATIONS}
+    names = list(OBJECTS)
+    groups: dict[tuple[str, bool], list[int]] = {}
+    for w in range(len(windows)):
+        if swapped_all[w] is None:
+            continue
+        template = windows.instruction(w)
+        target, other = target_of[template], names[int(windows.counterfactual_objects[w, 0, 0])]
+        pair = f"{target} vs {other}" if OBJECTS[target].category == OBJECTS[other].category else "other categories"
+        groups.setdefault((pair, template in trained_templates), []).append(w)
+    results: dict[str, dict] = {}
+    print("| verifier | pair (target vs other object) | templates | windows (episodes) | with history: named / swapped / "
+          "following (prior, sensitivity) | history masked: named / swapped / following (prior, sensitivity) |")
+    print("|---|---|---|---|---|---|")
+    for vdir in args.verifier or [manifest["verifier"]["dir"]]:
+        verifier = load_verifier(vdir).eval()
+        results[vdir] = {}
+        for (pair, seen), keep in sorted(groups.items()):
+            if len(keep) < args.min_windows:
+                continue
+            sub = windows.subset(np.asarray(keep))
+            named = [sub.instruction(i) for i in range(len(sub))]
+            row, cells = following_row(verifier, sub, named, [swapped_all[k] for k in keep], 0)
+            row["episodes"] = int(len(np.unique(sub.episode)))
+            kind = "trained" if seen else "not trained"
+            results[vdir][f"{pair} ({kind})"] = row
+            print(f"| {vdir} | {pair} | {kind} | {row['history']['windows']} ({row['episodes']}) | {cells} |",
+                  flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(results, indent=2))
 

@@ -397,6 +397,30 @@ class VerifierHead(nn.Module):
         fused = self.fuse_mlp(torch.cat(parts, dim=-1))
         return F.normalize(fused, dim=-1)
 
+    def text_attention(
+        self,
+        image_tokens: torch.Tensor,
+        image_mask: torch.Tensor,
+        text_tokens: torch.Tensor,
+        text_mask: torch.Tensor,
+        states: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Where the instruction looks: the first fusion layer's attention over the patches, averaged over its
+        heads and the real text tokens -> (B, P), each row a distribution over the real patches. `fuse`'s
+        inputs (`states` is accepted and unused), so a context source's tuple passes as is."""
+        del states
+        block = self.fusion[0]
+        attn = block.attn
+        w, b, width = attn.in_proj_weight, attn.in_proj_bias, attn.width
+        image_mask, text_mask = image_mask.bool(), text_mask.bool()
+        q = F.linear(block.norm_q(self.text_proj(text_tokens.float())), w[:width], b[:width])
+        k = F.linear(block.norm_kv(self.image_proj(image_tokens.float())), w[width : 2 * width], b[width : 2 * width])
+        (q,) = attn._split(q, 1)
+        (k,) = attn._split(k, 1)
+        logits = (q @ k.transpose(-1, -2)) / math.sqrt(width // attn.heads)  # (B, heads, L, P)
+        weights = logits.masked_fill(~image_mask[:, None, None, :], float("-inf")).softmax(-1).mean(1)  # (B, L, P)
+        return masked_mean(weights, text_mask)
+
     # -- action path -------------------------------------------------------------------------------------------
     def encode_actions(
         self,

@@ -50,6 +50,9 @@ class DemoArgs:
     # training-mix data ("category": toward such a distractor; "" = the preset's)
     verifier_extra_confusers: float = -1.0
     counterfactual_pick: Literal["", "random", "category"] = ""
+    # weight of the verifier's grounding loss (DemoConfig.verifier_grounding: the words' attention on the objects
+    # they name, from the scene labels); -1 = the preset's
+    verifier_grounding: float = -1.0
     resume: bool = False  # skip stages already recorded in the output folder's manifest
     from_stage: str = ""  # with --resume: rerun from this stage on (data, policies, verifier, offline, ...)
     until: str = ""  # stop after this stage (e.g. tower: data, policies and the tower for an ablation); no report
@@ -174,6 +177,8 @@ def config_from_args(args: DemoArgs) -> DemoConfig:
         changes["verifier_extra_confusers"] = args.verifier_extra_confusers
     if args.counterfactual_pick:
         changes["counterfactual_pick"] = args.counterfactual_pick
+    if args.verifier_grounding >= 0:
+        changes["verifier_grounding"] = args.verifier_grounding
     if args.seed >= 0:
         changes["seed"] = args.seed
     if args.torch_threads >= 0:

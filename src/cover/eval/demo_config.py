@@ -88,6 +88,7 @@ class DemoConfig:
     policy_negative_samples: int = 8  # base-policy samples drawn per training window for the policy negatives
     policy_negative_rephrased: int = 0  # of those, drawn under a bank rephrase of the window's template
     verifier_history_dropout: float = 0.0  # TrainConfig.history_dropout: share of pairs trained without h_t
+    verifier_grounding: float = 0.0  # TrainConfig.grounding: weight of the loss that puts the words' attention on the objects they name
     verifier_proprio: bool = False  # the verifier's context also reads the proprio state (VerifierConfig.state_dim)
     verifier_split: str = "template"  # verifier validation: "template" (held-out templates) or "episode"
     # training windows at the base policy's own states on the training mix, added to the expert windows
@@ -135,6 +136,11 @@ class DemoConfig:
         from cover.data.generate import check_counterfactual_pick
 
         check_counterfactual_pick(self.counterfactual_pick)
+        if self.verifier_grounding < 0:
+            raise ValueError(f"verifier_grounding must be >= 0, got {self.verifier_grounding}")
+        if self.verifier_grounding and not (self.data_source == "sim" or self.simpler_scene_labels):
+            raise ValueError("verifier_grounding needs scene labels: data_source 'sim', or 'simpler' with "
+                             f"simpler_scene_labels; got data_source {self.data_source!r}")
         if not 0.0 <= self.verifier_extra_confusers <= 1.0:
             raise ValueError(f"verifier_extra_confusers must be in [0, 1], got {self.verifier_extra_confusers}")
         if self.data_source != "sim" and (self.verifier_extra_confusers or self.counterfactual_pick != "random"):

@@ -61,6 +61,10 @@ class TrainConfig:
     # the head cannot score a chunk by how smoothly it continues the expert's past actions alone: in closed
     # loop the history is the policy's own (docs/results.md, "The action history"); 0 = the paper's recipe
     history_dropout: float = 0.0
+    # weight of the grounding loss (`cover.training.grounding`): the first fusion layer's attention should fall on
+    # the objects the row's instruction names (privileged scene labels; an extension, 0 = the paper's recipe)
+    grounding: float = 0.0
+    grounding_sigma: float = 0.6  # std of each named object's Gaussian over the patch centres, in patches
     device: Literal["auto", "cpu", "cuda"] = "auto"  # auto: cuda:<local rank> when available
 
     def __post_init__(self) -> None:
@@ -86,6 +90,9 @@ class TrainConfig:
             )
         if not 0.0 <= self.history_dropout <= 1.0:
             raise ValueError(f"TrainConfig.history_dropout must be in [0, 1], got {self.history_dropout}")
+        if self.grounding < 0 or self.grounding_sigma <= 0:
+            raise ValueError(f"TrainConfig needs grounding >= 0 and grounding_sigma > 0, got grounding={self.grounding}, "
+                             f"grounding_sigma={self.grounding_sigma}")
         if self.interrupt_at >= self.steps:
             raise ValueError(f"interrupt_at={self.interrupt_at} must be below steps={self.steps}")
         if self.mode == "end_to_end" and not self.verifier.backbone.train_image_encoder:

@@ -40,6 +40,7 @@ from cover.training import checkpoint as ckpt
 from cover.training import distributed
 from cover.training.config import TrainConfig
 from cover.training.gradcache import grad_cache_step
+from cover.training.grounding import grounding_loss, grounding_targets, patch_grid, template_rows
 from cover.training.inputs import ActionTensors, ContextSource
 from cover.training.negatives import MirrorPairs, NegativeBank, build_negative_bank, swapped_instructions
 from cover.training.validate import heldout_top1
@@ -321,6 +322,11 @@ class _Run:
     # device; a batch row with index >= len(pairs) is mirror `index - len(pairs)` (`MirrorPairs.decode`)
     mirror: MirrorPairs | None = None
     mirror_chunks: torch.Tensor | None = None
+    # TrainConfig.grounding: every window's scene labels (N, O, 6) and the (target, receiver) rows its template
+    # names (N, 2), on the device (`cover.training.grounding`)
+    ground_objects: torch.Tensor | None = None
+    ground_named: torch.Tensor | None = None
+    mirror_objects: torch.Tensor | None = None  # (N, NC, 2) the rows each counterfactual's task names
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
         cfg = self.cfg
@@ -330,8 +336,8 @@ class _Run:
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
     def embed(self, head: VerifierHead, pair_index: np.ndarray) -> tuple[torch.Tensor, ...]:
-        """Pairs (b,) -> (context (b, D), actions (b, D)[, extra negatives (b, Q, D)][, swapped-instruction
-        contexts (b, 1, D)]) float32; grad follows the ambient grad mode."""
+        """Pairs (b,) -> (context (b, D), actions (b, D)[, extra negatives (b, Q, D)][, grounding loss per row
+        (b,)][, swapped-instruction contexts (b, 1, D)]) float32; grad follows the ambient grad mode."""
         parts = self._embed(head, pair_index)
         if self.swapped is None:
             return parts
@@ -375,7 +381,9 @@ class _Run:
         windows, slots, texts = self.rows(pair_index)
         rows = torch.from_numpy(windows).to(self.device)
         with self.autocast():
-            context = head.fuse(*self.train_source.context(windows, texts))
+            inputs = self.train_source.context(windows, texts)
+            context = head.fuse(*inputs)
+            ground = None if self.ground_objects is None else self._grounding(head, inputs, rows, slots)
             histories, chunks, history_mask, chunk_mask = self.train_actions.rows(rows)
             mirrored = np.flatnonzero(slots >= 0)
             if len(mirrored):  # the counterfactual chunk is the positive; the window's history and chunk mask stay
@@ -389,8 +397,9 @@ class _Run:
                 history_mask = history_mask & keep[:, None]
                 histories = histories * keep[:, None, None]
             actions = head.encode_actions(histories, chunks, history_mask, chunk_mask)
+            tail = () if ground is None else (ground,)
             if self.negatives is None:
-                return context.float(), actions.float()
+                return context.float(), actions.float(), *tail
             # each extra chunk is scored with its own row's history: same scene, same past, wrong future
             neg = self.negatives
             q = neg.chunks.shape[1]
@@ -400,7 +409,24 @@ class _Run:
                 history_mask.repeat_interleave(q, 0),
                 neg.chunk_mask[rows].flatten(0, 1),
             ).reshape(len(rows), q, -1)
-        return context.float(), actions.float(), extra.float()
+        return context.float(), actions.float(), extra.float(), *tail
+
+    def _grounding(self, head: VerifierHead, inputs: tuple[torch.Tensor, ...], rows: torch.Tensor,
+                   slots: np.ndarray) -> torch.Tensor:
+        """Per batch row, the grounding loss of the first fusion layer's attention: at the objects of the row's
+        template, or of its counterfactual's task for a mirrored row."""
+        assert self.ground_objects is not None and self.ground_named is not None
+        named = self.ground_named[rows]
+        mirrored = np.flatnonzero(slots >= 0)
+        if len(mirrored):
+            assert self.mirror_objects is not None
+            at = torch.from_numpy(mirrored).to(self.device)
+            named = named.clone()
+            named[at] = self.mirror_objects[rows[at], torch.from_numpy(slots[mirrored]).to(self.device)]
+        attention = head.text_attention(*inputs).float()
+        target, valid = grounding_targets(self.ground_objects[rows], named, patch_grid(attention.shape[1]),
+                                          self.cfg.grounding_sigma)
+        return grounding_loss(attention, target, valid)
 
     def step(self, member: _Member, sampler: PairSampler) -> StepInfo:
         cfg, world = self.cfg, self.world
@@ -426,12 +452,15 @@ class _Run:
         if self.swapped_valid is not None:
             context_mask = (self.swapped_valid[window_rows] & own)[:, None]
 
-        def loss_fn(context: torch.Tensor, actions: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
-            extra = rest[0] if self.negatives is not None else None
-            swapped = rest[-1] if self.swapped is not None else None
+        def loss_fn(context: torch.Tensor, actions: torch.Tensor, *parts: torch.Tensor) -> torch.Tensor:
+            rest = list(parts)  # embed's order: [extra negatives][, grounding][, swapped contexts]
+            swapped = rest.pop() if self.swapped is not None else None
+            ground = rest.pop() if self.ground_objects is not None else None
+            extra = rest.pop() if self.negatives is not None else None
             scale = member.head.logit_scale()
             if member.logit_bias is not None:
-                return sigmoid_loss(context, actions, scale, member.logit_bias, window_ids=window_ids)
+                loss = sigmoid_loss(context, actions, scale, member.logit_bias, window_ids=window_ids)
+                return loss if ground is None else loss + cfg.grounding * ground.mean()
             loss = info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra, extra_mask=extra_mask,
                             extra_contexts=swapped, extra_context_mask=context_mask)
             if extra is not None and neg_cfg.rank_weight > 0:
@@ -439,6 +468,8 @@ class _Run:
                     context, actions, extra, scale, distance, rankable, neg_cfg.rank_temperature,
                     include_true=neg_cfg.rank_true,
                 )
+            if ground is not None:
+                loss = loss + cfg.grounding * ground.mean()
             return loss
 
         member.optimizer.zero_grad(set_to_none=True)
@@ -556,6 +587,33 @@ def save_privileged(directory: Path, cfg: TrainConfig, backbone: Backbone, heads
     return write_checkpoint(directory, meta, checkpoint_tensors(backbone, {f"members.{i}.": h for i, h in enumerate(heads)}))
 
 
+def _grounding_labels(
+    train: WindowDataset, mirror: MirrorPairs | None, image_tokens: Any, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """TrainConfig.grounding's labels on the device: scene labels, the rows each template names, and those of
+    each counterfactual's task (for mirrored rows); errors that name what is missing."""
+    if image_tokens is not None:
+        raise ValueError("grounding supervises the attention over image patches; the privileged head reads object "
+                         "labels instead: set TrainConfig.grounding to 0")
+    if train.objects is None:
+        raise ValueError("grounding needs the privileged scene labels (LeRobot feature observation.objects): "
+                         "generate the data with `cover data generate --scene-labels`, or set grounding to 0")
+    named = template_rows(train)
+    known = int((named[:, 0] >= 0).sum())
+    if not known:
+        raise ValueError("grounding: no training window's instruction is a template of the object catalogue, so "
+                         "none names an object row; set TrainConfig.grounding to 0")
+    log.info("grounding: %d of %d windows name catalogue objects", known, len(train))
+    mirror_objects = None
+    if mirror is not None:
+        if train.counterfactual_objects is None:
+            raise ValueError("grounding mirrored rows needs action.counterfactual_objects: regenerate the data with "
+                             "`cover data generate`, or set grounding or NegativesConfig.mirror to 0")
+        mirror_objects = torch.from_numpy(train.counterfactual_objects).long().to(device)
+    return (torch.from_numpy(np.ascontiguousarray(train.objects)).float().to(device),
+            torch.from_numpy(named).to(device), mirror_objects)
+
+
 def _resolve_actions(cfg: TrainConfig, data: WindowDataset) -> TrainConfig:
     """The data decides the action layout (A, C, T); the head is built for it. A head that reads the proprio
     state must be told its size S (`VerifierConfig.state_dim`), which has to be the data's."""
@@ -655,6 +713,9 @@ def train_verifier(
             texts = list(dict.fromkeys(texts + mirror.texts()))
             log.info("mirrored pairs: %d of %d windows have one (%d templates); %.0f%% of each batch",
                      int(mirror.valid().any(1).sum()), len(train), len(mirror.sets), 100 * cfg.negatives.mirror)
+        ground_objects = ground_named = mirror_objects = None
+        if cfg.grounding > 0:
+            ground_objects, ground_named, mirror_objects = _grounding_labels(train, mirror, image_tokens, device)
         train_cache = val_cache = None
         if image_tokens is not None and cfg.mode != "cached":
             raise ValueError(f"privileged image tokens replace cached features; use mode='cached', not {cfg.mode!r}")
@@ -686,6 +747,9 @@ def train_verifier(
             swapped_valid,
             mirror,
             mirror_chunks,
+            ground_objects,
+            ground_named,
+            mirror_objects,
         )  # fmt: skip
         log.info(
             "training on %d pairs (%d windows x rephrases), %d process(es)",

@@ -24,6 +24,7 @@ def verifier_train_config(cfg: DemoConfig, **overrides: Any) -> Any:
         negatives=cfg.negatives,
         ensemble_combine=cfg.ensemble_combine,
         history_dropout=cfg.verifier_history_dropout,
+        grounding=cfg.verifier_grounding,
         steps=cfg.verifier_steps,
         batch_size=cfg.verifier_batch_size,
         warmup_steps=min(base.warmup_steps, max(1, cfg.verifier_steps // 10)),
