@@ -137,7 +137,8 @@ def object_labels(objects: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(objects[..., :3], dtype=np.float32)
 
 
-def _pixels(images: np.ndarray, size: int) -> torch.Tensor:
+def frame_pixels(images: np.ndarray, size: int) -> torch.Tensor:
+    """uint8 frames (N, H, W, 3) -> the conv net's input (N, 3, size, size) in [-1, 1], resized where needed."""
     x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float() / 127.5 - 1.0
     if x.shape[-2:] != (size, size):
         x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
@@ -189,7 +190,7 @@ def pretrain_tower(
     net.train()
     for step in range(cfg.steps):
         rows = train_rows[order.integers(0, len(train_rows), size=min(cfg.batch_size, len(train_rows)))]
-        pixels = _pixels(data.images[np.sort(rows)], cfg.image_size)
+        pixels = frame_pixels(data.images[np.sort(rows)], cfg.image_size)
         labels = torch.from_numpy(labels_all[np.sort(rows)])
         loss, _ = localisation_loss(
             head(net(pixels)), labels, centres, cfg.sigma_cells * 2 / net.grid, cfg.position_weight, cfg.presence_weight
@@ -219,7 +220,7 @@ def localisation_error(
     """(mean image-plane error of present objects' expected positions, presence accuracy) on held-out frames."""
     errs, correct, count = [], 0, 0
     for i in range(0, len(images), batch):
-        logits = head(net(_pixels(images[i : i + batch], size)))
+        logits = head(net(frame_pixels(images[i : i + batch], size)))
         lab = torch.from_numpy(labels[i : i + batch])
         present = lab[..., 0] > 0.5
         centres = patch_centres(int(math.isqrt(logits.shape[1])))
