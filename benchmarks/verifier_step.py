@@ -10,7 +10,11 @@ cached-feature-shaped random inputs, alternating the two so machine load hits bo
 time of each, their ratio, and the largest difference of the two heads' embeddings (the twins compute the same
 function).
 
-    .venv/bin/python benchmarks/verifier_step.py [--batch 1024] [--steps 20] [--threads 2]
+With `--grounding` it times instead the same head with and without the grounding loss
+(`cover.training.grounding`: the first fusion layer's attention against the named objects' patches, random
+scene labels here), alternating the two, and prints the ratio: what the loss adds to a training step.
+
+    .venv/bin/python benchmarks/verifier_step.py [--batch 1024] [--steps 20] [--threads 2] [--grounding]
 """
 
 from __future__ import annotations
@@ -71,12 +75,21 @@ def embed(head, x):
     return context, actions
 
 
-def step(head, optimizer, x) -> float:
+def step(head, optimizer, x, ground=None) -> float:
+    """One optimizer step; `ground` = (scene labels (B, O, 6), named rows (B, 2)) adds the grounding loss."""
     from cover.loss import info_nce
+    from cover.training.grounding import grounding_loss, grounding_targets, patch_grid
 
     start = time.perf_counter()
-    context, actions = embed(head, x)
+    if ground is None:
+        context, actions = embed(head, x)
+    else:
+        context, attention = head.fuse_attending(x["image_tokens"], x["image_mask"], x["text_tokens"], x["text_mask"])
+        actions = head.encode_actions(x["histories"], x["chunks"], x["history_mask"])
     loss = info_nce(context, actions, head.logit_scale())
+    if ground is not None:
+        target, valid = grounding_targets(ground[0], ground[1], patch_grid(attention.shape[1]), 0.6)
+        loss = loss + grounding_loss(attention, target, valid).mean()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
@@ -91,6 +104,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=1024)
     parser.add_argument("--steps", type=int, default=20, help="timed steps per head (after 2 warm-up steps)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--grounding", action="store_true", help="time the step with and without the grounding loss")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -101,6 +115,9 @@ def main() -> None:
     ours = VerifierHead(config, image_dim=image_dim, text_dim=text_dim).train()
     theirs = torch_twin(ours).train()
     x = inputs(args.batch, spec, patches, image_dim, tokens, text_dim)
+    if args.grounding:
+        grounding(ours, x, args)
+        return
     with torch.no_grad():
         diff = max((a - b).abs().max().item() for a, b in zip(embed(ours, x), embed(theirs, x)))
     heads = {"cover Attention / Encoder": ours, "torch MultiheadAttention / TransformerEncoder": theirs}
@@ -119,6 +136,29 @@ def main() -> None:
         print(f"{name:48s} median step {m * 1e3:8.1f} ms  ({args.batch / m:,.0f} pairs/s)")
     ours_s, theirs_s = medians.values()
     print(f"speed-up of cover's attention over torch's: {theirs_s / ours_s:.2f}x")
+
+
+def grounding(head, x, args) -> None:
+    """Median step time of `head` with and without the grounding loss, alternated."""
+    g = torch.Generator().manual_seed(1)
+    objects = torch.zeros(args.batch, 23, 6)
+    objects[..., 0] = 1.0
+    objects[..., 1:3] = torch.rand(args.batch, 23, 2, generator=g) * 2 - 1
+    named = torch.randint(0, 22, (args.batch, 2), generator=g)
+    heads = {"InfoNCE": head, "InfoNCE + grounding": copy.deepcopy(head)}
+    optimizers = {name: torch.optim.AdamW(h.parameters(), lr=1e-4) for name, h in heads.items()}
+    times: dict[str, list[float]] = {name: [] for name in heads}
+    for i in range(args.steps + 2):
+        for name, h in heads.items():
+            seconds = step(h, optimizers[name], x, (objects, named) if "grounding" in name else None)
+            if i >= 2:
+                times[name].append(seconds)
+    print(f"head 'small', batch {args.batch}, {args.threads} thread(s), {args.steps} timed steps each")
+    medians = {name: statistics.median(t) for name, t in times.items()}
+    for name, m in medians.items():
+        print(f"{name:24s} median step {m * 1e3:8.1f} ms")
+    plain, grounded = medians.values()
+    print(f"the grounding loss costs {grounded / plain:.2f}x a plain step")
 
 
 if __name__ == "__main__":

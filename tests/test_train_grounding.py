@@ -104,6 +104,19 @@ def test_text_attention_equals_multihead_attention_weights_averaged_over_real_te
         assert got[b][~image_mask[b]].abs().sum() == 0 and got[b].sum().item() == pytest.approx(1.0)
 
 
+def test_fuse_attending_is_fuse_and_text_attention_in_one_pass():
+    """The written-out first block (what training runs with grounding) computes what the SDPA path computes."""
+    torch.manual_seed(1)
+    head = VerifierHead(VerifierConfig.preset("debug"), image_dim=12, text_dim=10).eval()
+    image, text = torch.randn(4, 4, 12), torch.randn(4, 5, 10)
+    image_mask = torch.ones(4, 4, dtype=torch.bool)
+    image_mask[1, 3] = False
+    text_mask = torch.tensor([[1, 1, 1, 0, 0]] * 2 + [[1, 1, 1, 1, 1]] * 2, dtype=torch.bool)
+    context, attention = head.fuse_attending(image, image_mask, text, text_mask)
+    torch.testing.assert_close(context, head.fuse(image, image_mask, text, text_mask), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(attention, head.text_attention(image, image_mask, text, text_mask), atol=1e-7, rtol=1e-6)
+
+
 def _cfg(tmp_path, **overrides) -> TrainConfig:
     base = dict(steps=40, batch_size=16, micro_batch_size=0, interrupt_at=0, checkpoint_every=0, tensorboard=False,
                 lr=5e-3, warmup_steps=2, cache=FeatureCacheConfig(root=str(tmp_path / "cache")))

@@ -204,6 +204,22 @@ class Attention(nn.Module):
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
         return self.out_proj(out.transpose(1, 2).reshape(queries.shape))
 
+    def forward_with_weights(
+        self, queries: torch.Tensor, keys: torch.Tensor, key_pad: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward` for cross-attention, written out so the attention weights come back too: (output (B, L, W),
+        weights (B, L, P) averaged over heads, before dropout). The same function as `forward`, up to float
+        rounding; the grounding loss (`cover.training.grounding`) reads the weights."""
+        w, b = self.in_proj_weight, self.in_proj_bias
+        (q,) = self._split(F.linear(queries, w[: self.width], b[: self.width]), 1)
+        k, v = self._split(F.linear(keys, w[self.width :], b[self.width :]), 2)
+        logits = (q @ k.transpose(-1, -2)) / math.sqrt(self.width // self.heads)  # (B, heads, L, P)
+        if key_pad is not None:
+            logits = logits.masked_fill(key_pad.bool()[:, None, None, :], float("-inf"))
+        weights = logits.softmax(-1)
+        out = F.dropout(weights, self.dropout, self.training) @ v
+        return self.out_proj(out.transpose(1, 2).reshape(queries.shape)), weights.mean(1)
+
 
 class CrossAttentionBlock(nn.Module):
     """Pre-norm block where text tokens (queries) attend over image patches (keys/values), then an MLP."""
@@ -222,6 +238,14 @@ class CrossAttentionBlock(nn.Module):
         """queries (B, L, W), patches (B, P, W), patch_pad (B, P) bool True = padding -> (B, L, W)."""
         x = queries + self.attn(self.norm_q(queries), self.norm_kv(patches), patch_pad)
         return x + self.mlp(self.norm_mlp(x))
+
+    def forward_with_weights(
+        self, queries: torch.Tensor, patches: torch.Tensor, patch_pad: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward`, and the attention weights (B, L, P) averaged over heads."""
+        out, weights = self.attn.forward_with_weights(self.norm_q(queries), self.norm_kv(patches), patch_pad)
+        x = queries + out
+        return x + self.mlp(self.norm_mlp(x)), weights
 
 
 class EncoderLayer(nn.Module):
@@ -380,22 +404,50 @@ class VerifierHead(nn.Module):
     ) -> torch.Tensor:
         """image (B,P,Di) + mask (B,P), text (B,L,Dt) + mask (B,L)[, proprio states (B,S)] -> F_combined (B, D),
         L2-normalised. `states` is read only by a head with `state_dim` > 0 (and required there)."""
+        return self._fuse(image_tokens, image_mask, text_tokens, text_mask, states, attending=False)[0]
+
+    def fuse_attending(
+        self,
+        image_tokens: torch.Tensor,
+        image_mask: torch.Tensor,
+        text_tokens: torch.Tensor,
+        text_mask: torch.Tensor,
+        states: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`fuse` and, from the same pass, `text_attention`'s map (B, P): what the grounding loss trains."""
+        context, attention = self._fuse(image_tokens, image_mask, text_tokens, text_mask, states, attending=True)
+        assert attention is not None
+        return context, attention
+
+    def _fuse(
+        self,
+        image_tokens: torch.Tensor,
+        image_mask: torch.Tensor,
+        text_tokens: torch.Tensor,
+        text_mask: torch.Tensor,
+        states: torch.Tensor | None,
+        attending: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         check_context_features(
             image_tokens, image_mask, text_tokens, text_mask, self.image_dim, self.text_dim
         )
         image_mask, text_mask = image_mask.bool(), text_mask.bool()
         patches = self.image_proj(image_tokens.float())  # (B, P, W)
         text = self.text_proj(text_tokens.float())  # (B, L, W)
-        x = text
-        for block in self.fusion:
-            x = block(x, patches, ~image_mask)  # each text token gathers the patches it refers to
+        x, attention = text, None
+        for i, block in enumerate(self.fusion):
+            if attending and i == 0:
+                x, weights = block.forward_with_weights(x, patches, ~image_mask)
+                attention = masked_mean(weights, text_mask)  # (B, P)
+            else:
+                x = block(x, patches, ~image_mask)  # each text token gathers the patches it refers to
         visual = masked_mean(x, text_mask)  # instruction-relevant visual features, (B, W)
         words = masked_mean(text, text_mask)  # (B, W)
         parts = [visual, words, visual * words]
         if self.state_dim:
             parts.append(self.embed_state(states, visual.shape[0]).to(visual.dtype))
         fused = self.fuse_mlp(torch.cat(parts, dim=-1))
-        return F.normalize(fused, dim=-1)
+        return F.normalize(fused, dim=-1), attention
 
     def text_attention(
         self,

@@ -382,8 +382,11 @@ class _Run:
         rows = torch.from_numpy(windows).to(self.device)
         with self.autocast():
             inputs = self.train_source.context(windows, texts)
-            context = head.fuse(*inputs)
-            ground = None if self.ground_objects is None else self._grounding(head, inputs, rows, slots)
+            if self.ground_objects is None:
+                context, ground = head.fuse(*inputs), None
+            else:
+                context, attention = head.fuse_attending(*inputs)
+                ground = self._grounding(attention.float(), rows, slots)
             histories, chunks, history_mask, chunk_mask = self.train_actions.rows(rows)
             mirrored = np.flatnonzero(slots >= 0)
             if len(mirrored):  # the counterfactual chunk is the positive; the window's history and chunk mask stay
@@ -411,10 +414,9 @@ class _Run:
             ).reshape(len(rows), q, -1)
         return context.float(), actions.float(), extra.float(), *tail
 
-    def _grounding(self, head: VerifierHead, inputs: tuple[torch.Tensor, ...], rows: torch.Tensor,
-                   slots: np.ndarray) -> torch.Tensor:
-        """Per batch row, the grounding loss of the first fusion layer's attention: at the objects of the row's
-        template, or of its counterfactual's task for a mirrored row."""
+    def _grounding(self, attention: torch.Tensor, rows: torch.Tensor, slots: np.ndarray) -> torch.Tensor:
+        """Per batch row, the grounding loss of the first fusion layer's attention (B, P): at the objects of the
+        row's template, or of its counterfactual's task for a mirrored row."""
         assert self.ground_objects is not None and self.ground_named is not None
         named = self.ground_named[rows]
         mirrored = np.flatnonzero(slots >= 0)
@@ -423,7 +425,6 @@ class _Run:
             at = torch.from_numpy(mirrored).to(self.device)
             named = named.clone()
             named[at] = self.mirror_objects[rows[at], torch.from_numpy(slots[mirrored]).to(self.device)]
-        attention = head.text_attention(*inputs).float()
         target, valid = grounding_targets(self.ground_objects[rows], named, patch_grid(attention.shape[1]),
                                           self.cfg.grounding_sigma)
         return grounding_loss(attention, target, valid)
