@@ -531,3 +531,24 @@ def test_mirrored_pairs_join_the_batch_with_the_counterfactual_chunk_and_their_o
                     assert torch.equal(h[k], hist[window])
                     matched += 1
         assert matched >= 8 * len(seen) // 2, matched
+
+
+def test_metrics_log_holds_one_run_a_rerun_replaces_it_and_a_resume_continues_it(tmp_path, tiny_split):
+    """Training twice into one folder from step 0 (a rerun, e.g. the demo's verifier stage again) leaves only the
+    second run's lines; the debug preset's interrupt-and-resume appends to its own log, each step once."""
+    train, val = tiny_split
+
+    def steps_logged(folder):
+        lines = [json.loads(line) for line in (folder / "member-0" / "metrics.jsonl").read_text().splitlines()]
+        return [r["step"] for r in lines if "loss" in r], [r["loss"] for r in lines if "loss" in r]
+
+    debug = TrainConfig.preset("debug", cache=FeatureCacheConfig(root=str(tmp_path / "cache")))
+    train_verifier(debug, train, val, None, tmp_path / "run")  # interrupted at step 2, resumed from disk
+    first_steps, _ = steps_logged(tmp_path / "run")
+    assert first_steps == [1, 2, 3, 4]
+    again = dataclasses.replace(debug, interrupt_at=0, resume=False, lr=debug.lr * 3)
+    train_verifier(again, train, val, None, tmp_path / "run")
+    second_steps, second_losses = steps_logged(tmp_path / "run")
+    assert second_steps == [1, 2, 3, 4]
+    alone = train_verifier(again, train, val, None, tmp_path / "alone")
+    assert second_losses == steps_logged(tmp_path / "alone")[1] and alone.members

@@ -225,13 +225,17 @@ def _restore(
 class _Sinks:
     """metrics.jsonl, TensorBoard and (optionally) W&B on the main rank; no-ops elsewhere."""
 
-    def __init__(self, cfg: TrainConfig, out: Path, member: int, active: bool) -> None:
+    def __init__(self, cfg: TrainConfig, out: Path, member: int, active: bool, fresh: bool = True) -> None:
+        """fresh: the member starts at step 0, so an old metrics.jsonl (a previous run into the same folder) is
+        replaced; a resumed member appends to its own."""
         self.active = active
         self.jsonl = out / f"member-{member}" / "metrics.jsonl"
         self.tb = self.wandb = None
         if not active:
             return
         self.jsonl.parent.mkdir(parents=True, exist_ok=True)
+        if fresh:
+            self.jsonl.unlink(missing_ok=True)
         if cfg.tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -534,7 +538,7 @@ class _Run:
         if latest is not None:
             _restore(member, latest, cfg, self.backbone, self.device)
         sampler = PairSampler(len(self.pairs), cfg.batch_size, member.seed)
-        sinks = _Sinks(cfg, self.out, index, self.world.is_main)
+        sinks = _Sinks(cfg, self.out, index, self.world.is_main, fresh=member.step == 0)
         try:
             while member.step < cfg.steps:
                 info = self.step(member, sampler)
