@@ -200,16 +200,21 @@ def test_demo_smoke_end_to_end(tmp_path, capsys, caplog):
     state = state_from_manifest(load_manifest(out), out)
     assert len(state.verifier_extra) == extra["windows"]
     assert len(state.dagger) == manifest["dagger"]["windows"]  # a resumed run reloads the policies' DAgger data
-    mirrored = dataclasses.replace(SMOKE, out=str(out), negatives=FULL.negatives, verifier_visited=None)
+    # the full preset's verifier recipe through the stage: mirrored pairs and the grounding loss
+    mirrored = dataclasses.replace(SMOKE, out=str(out), negatives=FULL.negatives, verifier_visited=None,
+                                   verifier_grounding=FULL.verifier_grounding)
     verifier_stage.run(mirrored, state, Hooks())
     v = state.manifest["verifier"]
     assert v["negatives"]["mirror"] == FULL.negatives.mirror > 0
+    assert v["grounding"] == FULL.verifier_grounding > 0
     assert 0 < v["training"]["mirror_windows"] <= v["train_windows"]
     assert v["train_windows"] + v["val_windows"] == (
         manifest["data"]["train_windows"] + extra["windows"] + manifest["verifier"]["dagger_windows"])
     assert v["dagger_windows"] == manifest["verifier"]["dagger_windows"] > 0
     with pytest.raises(ValueError, match="verifier_visited to None"):
         dataclasses.replace(mirrored, verifier_visited=SMOKE.verifier_visited)
+    with pytest.raises(ValueError, match="verifier_visited to None or verifier_grounding to 0"):
+        dataclasses.replace(mirrored, negatives=SMOKE.negatives, verifier_visited=SMOKE.verifier_visited)
     # its training compute counts every row a step trained on: the batch's pairs and its mirrored pairs
     from cover.eval.stages.compute import compute_costs
 
@@ -318,6 +323,9 @@ def test_visited_rollouts_flag_turns_on_visited_training_and_slot_ranking():
     # a preset without mirrors keeps its recipe, only the slot ranking changes
     quick = config_from_args(DemoArgs(preset="quick", visited_rollouts=5))
     assert quick.negatives == dataclasses.replace(QUICK.negatives, rank_true=False)
+    # visited windows carry no scene labels: the grounding loss goes off with them, on either preset
+    assert QUICK.verifier_grounding > 0 and FULL.verifier_grounding > 0
+    assert quick.verifier_grounding == 0 and on.verifier_grounding == 0
     assert quick.verifier_batch_size == QUICK.verifier_batch_size
     # the smoke preset's own sizes stay, only the count changes
     smoke = config_from_args(DemoArgs(preset="smoke", visited_rollouts=3))

@@ -157,6 +157,7 @@ def config_from_args(args: DemoArgs) -> DemoConfig:
             changes.update(VISITED_RECIPE)
         else:
             changes["negatives"] = dataclasses.replace(cfg.negatives, rank_true=False)
+        changes["verifier_grounding"] = 0.0  # visited windows carry no scene labels either
     if args.dagger_rounds < -1:
         raise SystemExit(f"--dagger-rounds must be >= 0 (or -1 = the preset's), got {args.dagger_rounds}")
     if args.dagger_rounds >= 0:

@@ -138,6 +138,9 @@ class DemoConfig:
         check_counterfactual_pick(self.counterfactual_pick)
         if self.verifier_grounding < 0:
             raise ValueError(f"verifier_grounding must be >= 0, got {self.verifier_grounding}")
+        if self.verifier_grounding and self.verifier_visited is not None:
+            raise ValueError("verifier_grounding reads the scene labels, which the visited windows "
+                             "(verifier_visited) do not record: set verifier_visited to None or verifier_grounding to 0")
         if self.verifier_grounding and not (self.data_source == "sim" or self.simpler_scene_labels):
             raise ValueError("verifier_grounding needs scene labels: data_source 'sim', or 'simpler' with "
                              f"simpler_scene_labels; got data_source {self.data_source!r}")
@@ -195,11 +198,18 @@ VISITED_RECIPE = dict(
     verifier_batch_size=128,
     ensemble=2,
     verifier_extra_episodes=0,
+    verifier_grounding=0.0,  # the visited windows carry no scene labels
 )
 
-QUICK = DemoConfig()
+# The words' attention on the objects they name (`TrainConfig.grounding`): without it the verifier followed the
+# instruction at chance for the OOD tasks' pairs (the Red Bull vs the Coke can) even on training-mix scenes; with
+# it base + CoVer − base was +26.7 / +32.2 (seed 0) and +30.0 / +13.3 (seed 1) ID / OOD on the full preset, both
+# significant on both draws (docs/results.md, "Grounding the words")
+GROUNDING = 1.0
+QUICK = DemoConfig(verifier_grounding=GROUNDING)
 FULL = DemoConfig(
     preset="full",
+    verifier_grounding=GROUNDING,
     episodes=360,
     tower_preset="demo",
     verifier_image_size=128,  # the pretrained tower's 8 x 8 patches (64 px gives 4 x 4: 0.24 vs 0.11 localisation error)
@@ -238,6 +248,7 @@ SMOKE = dataclasses.replace(
     policy_dagger_rounds=2,  # two rounds: the second driver trains on the first round's windows too
     policy_dagger_episodes=3,
     verifier_dagger=True,
+    verifier_grounding=0.0,  # its verifier trains on visited windows, which carry no scene labels
     tower_preset="debug",
     heldout_episodes=7,
     bank_size=4,
@@ -270,6 +281,7 @@ SIMPLER = dataclasses.replace(
     verifier_batch_size=128,
     ensemble=2,
     negatives=NegativesConfig(time_shift=2, policy=8, rank_weight=1.0),
+    verifier_grounding=0.0,  # needs scene labels (`--simpler-scene-labels` records them; not measured there yet)
     visited=None,
     closed_loop=dataclasses.replace(cl.FULL, tasks=SIMPLER_TASK_IDS),
 )
@@ -289,6 +301,7 @@ SIMPLER_SMOKE = dataclasses.replace(
     simpler_scene_labels=True,
     tower_preset="debug",
     negatives=NegativesConfig(counterfactual=2, time_shift=2, policy=4, rank_weight=1.0, mirror=0.25),
+    verifier_grounding=0.0,  # as SIMPLER's
     visited=None,
     verifier_visited=None,
     closed_loop=dataclasses.replace(SMOKE.closed_loop, tasks=("simpler/carrot_on_plate", "simpler/eggplant_on_plate"),

@@ -179,6 +179,7 @@ def run(cfg: DemoConfig, state: DemoState, hooks: Hooks) -> None:
         "ensemble": tcfg.ensemble,
         "preset": cfg.verifier_preset,
         "negatives": dataclasses.asdict(tcfg.negatives),
+        "grounding": tcfg.grounding,
         "ensemble_combine": tcfg.ensemble_combine,
         "tower": tcfg.verifier.backbone.image_weights,
         "split": cfg.verifier_split,
