@@ -35,6 +35,15 @@ class TorchAttention(nn.MultiheadAttention):
         return super().forward(queries, keys, keys, key_padding_mask=key_pad, need_weights=False)[0]
 
 
+class TorchEncoder(nn.TransformerEncoder):
+    """nn.TransformerEncoder called the way `cover.verifier.Encoder` is (`keep`: every position is computed; only
+    the CLS output is read)."""
+
+    def forward(self, src, src_key_padding_mask=None, keep=None):  # type: ignore[override]
+        del keep
+        return super().forward(src, src_key_padding_mask=src_key_padding_mask)
+
+
 def torch_twin(head):
     """A copy of `head` whose attention is torch's modules, loaded with the same weights."""
     twin = copy.deepcopy(head)
@@ -45,7 +54,7 @@ def torch_twin(head):
         cfg.width, cfg.action_heads, 4 * cfg.width, cfg.dropout, activation="gelu", batch_first=True,
         norm_first=True,
     )  # fmt: skip
-    twin.action_encoder = nn.TransformerEncoder(
+    twin.action_encoder = TorchEncoder(
         layer, cfg.action_layers, norm=nn.LayerNorm(cfg.width), enable_nested_tensor=False
     )
     twin.load_state_dict(head.state_dict())  # strict: the same names and shapes
@@ -96,6 +105,19 @@ def step(head, optimizer, x, ground=None) -> float:
     return time.perf_counter() - start
 
 
+def median_steps(heads: dict, x, steps: int, grounds: dict) -> dict[str, float]:
+    """Median seconds of an optimizer step per head over `steps` timed steps (after 2 warm-up ones), the heads
+    alternated so load changes hit all alike; `grounds[name]` adds the grounding loss to that head's steps."""
+    optimizers = {name: torch.optim.AdamW(h.parameters(), lr=1e-4) for name, h in heads.items()}
+    times: dict[str, list[float]] = {name: [] for name in heads}
+    for i in range(steps + 2):
+        for name, head in heads.items():
+            seconds = step(head, optimizers[name], x, grounds.get(name))
+            if i >= 2:
+                times[name].append(seconds)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
 def main() -> None:
     from cover.types import ActionSpec
     from cover.verifier import VerifierConfig, VerifierHead
@@ -121,17 +143,10 @@ def main() -> None:
     with torch.no_grad():
         diff = max((a - b).abs().max().item() for a, b in zip(embed(ours, x), embed(theirs, x)))
     heads = {"cover Attention / Encoder": ours, "torch MultiheadAttention / TransformerEncoder": theirs}
-    optimizers = {name: torch.optim.AdamW(h.parameters(), lr=1e-4) for name, h in heads.items()}
-    times: dict[str, list[float]] = {name: [] for name in heads}
-    for i in range(args.steps + 2):
-        for name, head in heads.items():  # alternate, so load changes hit both
-            seconds = step(head, optimizers[name], x)
-            if i >= 2:
-                times[name].append(seconds)
+    medians = median_steps(heads, x, args.steps, {})
     print(f"head 'small', batch {args.batch}, {patches} patches, {tokens} text tokens, {spec.history}+{spec.chunk} "
           f"action steps, {args.threads} thread(s), {args.steps} timed steps each")  # fmt: skip
     print(f"largest embedding difference between the twins before training: {diff:.2e}")
-    medians = {name: statistics.median(t) for name, t in times.items()}
     for name, m in medians.items():
         print(f"{name:48s} median step {m * 1e3:8.1f} ms  ({args.batch / m:,.0f} pairs/s)")
     ours_s, theirs_s = medians.values()
@@ -146,15 +161,8 @@ def grounding(head, x, args) -> None:
     objects[..., 1:3] = torch.rand(args.batch, 23, 2, generator=g) * 2 - 1
     named = torch.randint(0, 22, (args.batch, 2), generator=g)
     heads = {"InfoNCE": head, "InfoNCE + grounding": copy.deepcopy(head)}
-    optimizers = {name: torch.optim.AdamW(h.parameters(), lr=1e-4) for name, h in heads.items()}
-    times: dict[str, list[float]] = {name: [] for name in heads}
-    for i in range(args.steps + 2):
-        for name, h in heads.items():
-            seconds = step(h, optimizers[name], x, (objects, named) if "grounding" in name else None)
-            if i >= 2:
-                times[name].append(seconds)
+    medians = median_steps(heads, x, args.steps, {"InfoNCE + grounding": (objects, named)})
     print(f"head 'small', batch {args.batch}, {args.threads} thread(s), {args.steps} timed steps each")
-    medians = {name: statistics.median(t) for name, t in times.items()}
     for name, m in medians.items():
         print(f"{name:24s} median step {m * 1e3:8.1f} ms")
     plain, grounded = medians.values()

@@ -461,17 +461,11 @@ class VerifierHead(nn.Module):
         heads and the real text tokens -> (B, P), each row a distribution over the real patches. `fuse`'s
         inputs (`states` is accepted and unused), so a context source's tuple passes as is."""
         del states
+        check_context_features(image_tokens, image_mask, text_tokens, text_mask, self.image_dim, self.text_dim)
         block = self.fusion[0]
-        attn = block.attn
-        w, b, width = attn.in_proj_weight, attn.in_proj_bias, attn.width
-        image_mask, text_mask = image_mask.bool(), text_mask.bool()
-        q = F.linear(block.norm_q(self.text_proj(text_tokens.float())), w[:width], b[:width])
-        k = F.linear(block.norm_kv(self.image_proj(image_tokens.float())), w[width : 2 * width], b[width : 2 * width])
-        (q,) = attn._split(q, 1)
-        (k,) = attn._split(k, 1)
-        logits = (q @ k.transpose(-1, -2)) / math.sqrt(width // attn.heads)  # (B, heads, L, P)
-        weights = logits.masked_fill(~image_mask[:, None, None, :], float("-inf")).softmax(-1).mean(1)  # (B, L, P)
-        return masked_mean(weights, text_mask)
+        patches, text = self.image_proj(image_tokens.float()), self.text_proj(text_tokens.float())
+        _, weights = block.attn.forward_with_weights(block.norm_q(text), block.norm_kv(patches), ~image_mask.bool())
+        return masked_mean(weights, text_mask.bool())
 
     # -- action path -------------------------------------------------------------------------------------------
     def encode_actions(
