@@ -100,3 +100,14 @@ def test_cli_trains_with_mirrored_pairs_and_names_data_that_cannot_have_them(tmp
     assert saved["negatives"]["mirror"] == 0.25
     with pytest.raises(ValueError, match="scene-labels"):
         main([*common, "--data", str(tmp_path / "plain.npz"), "--out", str(tmp_path / "out2")])
+
+
+def test_cli_grounding_reaches_the_config_and_names_data_without_scene_labels(tmp_path, capsys):
+    data = make_synthetic(preset("tiny"))
+    data.save(tmp_path / "plain.npz")
+    common = ["train", "verifier", "--preset", "debug", "--cache-dir", str(tmp_path / "cache"), "--tensorboard", "False",
+              "--grounding", "0.5", "--data", str(tmp_path / "plain.npz")]
+    with pytest.raises(ValueError, match="scene-labels"):
+        main([*common, "--out", str(tmp_path / "out")])
+    saved = json.loads((tmp_path / "out" / "train_config.json").read_text())
+    assert saved["grounding"] == 0.5

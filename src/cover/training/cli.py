@@ -51,6 +51,7 @@ class TrainVerifierArgs:
     tensorboard: bool | None = None  # TensorBoard scalars under --out/tensorboard
     num_threads: int | None = None  # torch CPU threads (1 avoids stalls on a shared CPU)
     history_dropout: float | None = None  # share of pairs trained with the action history masked (1 = never a history)
+    grounding: float | None = None  # weight of the loss putting the words' attention on the objects they name (scene labels)
     visited: tuple[Path, ...] = ()  # `cover data visited` files: windows at the base policy's own states, added to training
     proprio: bool = False  # the context also reads the robot's proprio state at t (VerifierConfig.state_dim from the data)
 
@@ -59,7 +60,7 @@ def _config(args: TrainVerifierArgs):
     from cover.training.config import TrainConfig
 
     fields = ("ensemble", "steps", "batch_size", "micro_batch_size", "lr", "mode", "loss", "max_rephrases",
-              "seed", "resume", "device", "tensorboard", "ensemble_combine", "history_dropout")  # fmt: skip
+              "seed", "resume", "device", "tensorboard", "ensemble_combine", "history_dropout", "grounding")  # fmt: skip
     overrides = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
     cfg = TrainConfig.preset(args.preset, negatives=args.negatives, **overrides)
     towers = {k: v for k, v in (("image_weights", args.image_weights), ("image_size", args.image_size)) if v is not None}
