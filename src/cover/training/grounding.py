@@ -62,10 +62,10 @@ def grounding_targets(
     object rows (-1 = none); grid: patches per side; sigma: the Gaussian's std in patches. -> (target (B, P), a
     distribution over the row-major patches with equal mass around each named object in the frame; valid (B,)
     bool, False where none is)."""
+    from cover.backbones.tower import patch_centres
+
     b = objects.shape[0]
-    c = (torch.arange(grid, dtype=torch.float32, device=objects.device) + 0.5) / grid * 2 - 1
-    ys, xs = torch.meshgrid(c, c, indexing="ij")
-    centres = torch.stack([xs.flatten(), ys.flatten()], dim=1)  # (P, 2)
+    centres = patch_centres(grid).to(objects.device)  # (P, 2), the tower's own patch layout
     rows = named.clamp_min(0)
     picked = objects[torch.arange(b, device=objects.device)[:, None], rows]  # (B, K, 6)
     present = (named >= 0) & (picked[..., 0] > 0.5)  # (B, K)
