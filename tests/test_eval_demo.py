@@ -304,7 +304,7 @@ def test_demo_config_refuses_visited_training_with_fewer_candidates_than_policy_
     from cover.eval.visited import VisitedConfig
 
     with pytest.raises(ValueError, match="K·M = 4 candidates per decision"):
-        dataclasses.replace(QUICK, verifier_visited=VisitedConfig(num_rephrases=2, num_samples=2))
+        dataclasses.replace(QUICK, verifier_grounding=0.0, verifier_visited=VisitedConfig(num_rephrases=2, num_samples=2))
 
 
 def test_visited_rollouts_flag_turns_on_visited_training_and_slot_ranking():
