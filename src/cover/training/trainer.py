@@ -465,9 +465,9 @@ class _Run:
             scale = member.head.logit_scale()
             if member.logit_bias is not None:
                 loss = sigmoid_loss(context, actions, scale, member.logit_bias, window_ids=window_ids)
-                return loss if ground is None else loss + cfg.grounding * ground.mean()
-            loss = info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra, extra_mask=extra_mask,
-                            extra_contexts=swapped, extra_context_mask=context_mask)
+            else:
+                loss = info_nce(context, actions, scale, window_ids=window_ids, extra_actions=extra,
+                                extra_mask=extra_mask, extra_contexts=swapped, extra_context_mask=context_mask)
             if extra is not None and neg_cfg.rank_weight > 0:
                 loss = loss + neg_cfg.rank_weight * same_scene_ranking(
                     context, actions, extra, scale, distance, rankable, neg_cfg.rank_temperature,
